@@ -1,0 +1,32 @@
+"""Events: the DVS simulator, stacked histograms and event file I/O.
+
+Public names are imported lazily so that `import evdg.events` stays cheap and
+each submodule loads only when used.
+"""
+
+import importlib
+
+from evdg.events.types import EVENT_DTYPE, empty_events, make_events
+
+_LAZY = {
+    # simulator.py: CARLA-semantics DVS simulation (JAX core + host API).
+    "simulate": "simulator",
+    "log_intensity": "simulator",
+    "rgb_to_gray": "simulator",
+    "DVSSimulator": "simulator",
+    # histogram.py: stacked histograms inside jit.
+    "stacked_histogram": "histogram",
+    "stacked_histogram_jax": "histogram",
+    # io.py: real-data formats.
+    "read_dat": "io",
+    "write_dat": "io",
+}
+
+__all__ = ["EVENT_DTYPE", "empty_events", "make_events", *_LAZY]
+
+
+def __getattr__(name):
+  if name in _LAZY:
+    module = importlib.import_module(f"evdg.events.{_LAZY[name]}")
+    return getattr(module, name)
+  raise AttributeError(f"module 'evdg.events' has no attribute {name!r}")
