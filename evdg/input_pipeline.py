@@ -1,0 +1,261 @@
+"""[B, L] sequence batches over a mixture of sensor configurations.
+
+The sampler decides, for every step and batch row ("slot"), which sensor
+configuration, sequence and frames the row gets; the collate step loads those
+frames and pads them to fixed shapes, so the jitted train step compiles once
+per event-count bucket.
+
+Sampling modes (RVT's, `models.md` §9.2):
+  random  each row draws a configuration from the mixture, a sequence of that
+          configuration's split and L consecutive frames; state reset.
+  stream  each row walks through whole sequences in consecutive L-chunks with
+          the recurrent state carried; a new sequence (configuration drawn
+          from the mixture) resets the state.
+  mixed   the first `B - round(B/2)` rows stream, the rest are random (RVT
+          puts stream rows first).
+
+Determinism and resumption: every random draw comes from
+`np.random.default_rng((seed, step, row, purpose))`, so the stream is a pure
+function of the seed, the step and the stream slots' positions. `state()`
+returns those positions as JSON; `restore()` puts them back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from evdg.events.types import EVENT_DTYPE
+
+
+class FrameSource(Protocol):
+  """What the sampler needs from a dataset (one split, several configs)."""
+
+  def sequences(self, config: str) -> Sequence[str]:
+    """Sequence ids of `config`, in a fixed order."""
+
+  def num_frames(self, config: str, sequence_id: str) -> int:
+    """Number of label frames of a sequence."""
+
+  def frame(self, config: str, sequence_id: str, index: int) -> dict:
+    """One schema example (see data_pipeline/schema.py)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Slot:
+  """Where one batch row is: configuration, sequence, first frame of the
+  chunk, and whether the recurrent state must be reset at the chunk start."""
+  config: str
+  sequence_id: str
+  start: int
+  reset: bool
+
+
+class MixtureSampler:
+  """Chooses the (configuration, sequence, frames) of every batch row."""
+
+  def __init__(self, source: FrameSource, names: Sequence[str],
+               weights: Sequence[float], batch_size: int, seq_len: int,
+               mode: str = "mixed", seed: int = 0):
+    if mode not in ("random", "stream", "mixed"):
+      raise ValueError(f"unknown sampling mode {mode!r}")
+    if batch_size < 1 or seq_len < 1:
+      raise ValueError("batch_size and seq_len must be >= 1")
+    self.source = source
+    self.names = tuple(names)
+    w = np.asarray(weights, np.float64)
+    self.weights = w / w.sum()
+    self.batch_size, self.seq_len, self.seed = batch_size, seq_len, seed
+    # Per configuration: the sequences long enough for one chunk.
+    self.seqs = {}
+    for n in self.names:
+      ok = [s for s in source.sequences(n)
+            if source.num_frames(n, s) >= seq_len]
+      if not ok:
+        raise ValueError(
+            f"configuration {n!r} has no sequence with >= {seq_len} frames")
+      self.seqs[n] = ok
+    if mode == "random":
+      n_stream = 0
+    elif mode == "stream":
+      n_stream = batch_size
+    else:
+      n_stream = batch_size - min(round(batch_size / 2), batch_size - 1)
+    self.n_stream = n_stream
+    self.step = 0
+    self.streams: list[dict | None] = [None] * n_stream
+
+  def _rng(self, step, row, purpose):
+    return np.random.default_rng((self.seed, step, row, purpose))
+
+  def _draw_sequence(self, rng):
+    name = self.names[rng.choice(len(self.names), p=self.weights)]
+    seq = self.seqs[name][rng.integers(len(self.seqs[name]))]
+    return name, seq
+
+  def next_slots(self) -> list[Slot]:
+    """The slots of the next batch (advances the sampler)."""
+    step, L = self.step, self.seq_len
+    slots = []
+    for b in range(self.batch_size):
+      if b < self.n_stream:
+        s = self.streams[b]
+        if s is None or s["pos"] + L > self.source.num_frames(
+            s["config"], s["seq"]):
+          name, seq = self._draw_sequence(self._rng(step, b, 1))
+          s = {"config": name, "seq": seq, "pos": 0}
+          reset = True
+        else:
+          reset = False
+        slots.append(Slot(s["config"], s["seq"], s["pos"], reset))
+        self.streams[b] = dict(s, pos=s["pos"] + L)
+      else:
+        rng = self._rng(step, b, 0)
+        name, seq = self._draw_sequence(rng)
+        n = self.source.num_frames(name, seq)
+        slots.append(Slot(name, seq, int(rng.integers(n - L + 1)), True))
+    self.step += 1
+    return slots
+
+  def state(self) -> dict:
+    return {"step": self.step, "streams": list(self.streams)}
+
+  def restore(self, state: dict) -> None:
+    self.step = int(state["step"])
+    self.streams = [None if s is None else dict(s) for s in state["streams"]]
+    if len(self.streams) != self.n_stream:
+      raise ValueError("sampler state does not match the batch layout")
+
+
+def bucket_size(n: int, minimum: int = 4096) -> int:
+  """The padded event count for `n` events: the next power of two."""
+  return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
+            config_index: dict[str, int], min_events: int = 4096,
+            max_events: int | None = None) -> dict[str, np.ndarray]:
+  """Pads a [B][L] grid of schema examples into fixed-shape arrays.
+
+  Args:
+    frames: frames[b][l] = schema example (all of one resolution).
+    max_boxes: M, boxes per frame are padded (or, if more, the largest kept).
+    config_index: configuration name -> integer id (for per-config logging).
+    min_events: the smallest event bucket.
+    max_events: if set, a hard cap on the bucket; a window with more events
+      raises (nothing is ever dropped silently).
+  Returns:
+    dict with
+      ev_t      float32 [B, L, N] seconds since the window start,
+      ev_x, ev_y int32 [B, L, N], ev_p int32 [B, L, N],
+      ev_valid  bool [B, L, N],
+      window_s  float32 [B, L] window lengths in seconds,
+      boxes     float32 [B, L, M, 4] (x, y, w, h) top-left pixels,
+      labels    int32 [B, L, M], box_valid bool [B, L, M],
+      config_id int32 [B], frame_index int32 [B, L].
+  """
+  B, L = len(frames), len(frames[0])
+  counts = [[f["events"].shape[0] for f in row] for row in frames]
+  n = bucket_size(max(max(c) for c in counts), min_events)
+  if max_events is not None and n > max_events:
+    raise ValueError(f"a window holds {max(max(c) for c in counts)} events, "
+                     f"more than max_events={max_events}")
+  out = {
+      "ev_t": np.zeros((B, L, n), np.float32),
+      "ev_x": np.zeros((B, L, n), np.int32),
+      "ev_y": np.zeros((B, L, n), np.int32),
+      "ev_p": np.zeros((B, L, n), np.int32),
+      "ev_valid": np.zeros((B, L, n), bool),
+      "window_s": np.zeros((B, L), np.float32),
+      "boxes": np.zeros((B, L, max_boxes, 4), np.float32),
+      "labels": np.zeros((B, L, max_boxes), np.int32),
+      "box_valid": np.zeros((B, L, max_boxes), bool),
+      "config_id": np.zeros((B,), np.int32),
+      "frame_index": np.zeros((B, L), np.int32),
+  }
+  for b, row in enumerate(frames):
+    out["config_id"][b] = config_index[row[0]["config"]]
+    for l, f in enumerate(row):
+      ev = f["events"]
+      k = ev.shape[0]
+      assert ev.dtype == EVENT_DTYPE
+      # Relative int64 us first, then float32 s: exact to well below 1 us
+      # inside a window of <= 1 s.
+      out["ev_t"][b, l, :k] = (ev["t"] - f["t_start_us"]) * 1e-6
+      out["ev_x"][b, l, :k] = ev["x"]
+      out["ev_y"][b, l, :k] = ev["y"]
+      out["ev_p"][b, l, :k] = ev["p"]
+      out["ev_valid"][b, l, :k] = True
+      out["window_s"][b, l] = (f["t_end_us"] - f["t_start_us"]) * 1e-6
+      out["frame_index"][b, l] = f["frame_index"]
+      m = f["boxes"].shape[0]
+      boxes, labels = f["boxes"], f["labels"]
+      if m > max_boxes:
+        # Keep the largest boxes; the rest cannot be represented.
+        keep = np.argsort(-(boxes[:, 2] * boxes[:, 3]), kind="stable")
+        keep = np.sort(keep[:max_boxes])
+        boxes, labels, m = boxes[keep], labels[keep], max_boxes
+      out["boxes"][b, l, :m] = boxes
+      out["labels"][b, l, :m] = labels
+      out["box_valid"][b, l, :m] = True
+  return out
+
+
+class BatchIterator:
+  """Sampler + collate: yields (slots, batch) for training."""
+
+  def __init__(self, source: FrameSource, sampler: MixtureSampler,
+               max_boxes: int, min_events: int = 4096,
+               max_events: int | None = None):
+    self.source, self.sampler = source, sampler
+    self.max_boxes, self.min_events = max_boxes, min_events
+    self.max_events = max_events
+    self.config_index = {n: i for i, n in enumerate(sampler.names)}
+
+  def __iter__(self):
+    return self
+
+  def __next__(self) -> tuple[list[Slot], dict[str, Any]]:
+    slots = self.sampler.next_slots()
+    L = self.sampler.seq_len
+    frames = [[self.source.frame(s.config, s.sequence_id, s.start + l)
+               for l in range(L)] for s in slots]
+    batch = collate(frames, self.max_boxes, self.config_index,
+                    self.min_events, self.max_events)
+    batch["reset"] = np.asarray([s.reset for s in slots], bool)
+    return slots, batch
+
+
+class InMemorySource:
+  """A `FrameSource` over a list of schema examples held in memory.
+
+  Frames are grouped by (config, sequence_id) and ordered by frame_index;
+  the indices of a sequence must be consecutive (0..n-1 after sorting).
+  """
+
+  def __init__(self, examples):
+    self._frames: dict[tuple[str, str], list[dict]] = {}
+    for ex in examples:
+      self._frames.setdefault((ex["config"], ex["sequence_id"]), []).append(ex)
+    for key, fs in self._frames.items():
+      fs.sort(key=lambda f: f["frame_index"])
+      idx = [f["frame_index"] for f in fs]
+      if idx != list(range(idx[0], idx[0] + len(idx))):
+        raise ValueError(f"sequence {key} has missing or repeated frames")
+
+  def configs(self) -> list[str]:
+    return sorted({c for c, _ in self._frames})
+
+  def sequences(self, config):
+    seqs = sorted(s for c, s in self._frames if c == config)
+    if not seqs:
+      raise ValueError(f"no sequences for configuration {config!r}")
+    return seqs
+
+  def num_frames(self, config, sequence_id):
+    return len(self._frames[(config, sequence_id)])
+
+  def frame(self, config, sequence_id, index):
+    return self._frames[(config, sequence_id)][index]
