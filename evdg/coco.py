@@ -1,0 +1,122 @@
+"""COCO box metrics through the pycocotools API.
+
+One COCO image per label frame; `category_id = class + 1`; GT `area = w*h`;
+detections scored by class confidence (RVT's `to_prophesee`). The same box
+filter is applied to ground truth and predictions before matching, as the
+Prophesee/RVT evaluators do.
+
+Area ranges are pycocotools' defaults (small < 32^2, medium 32^2-96^2,
+large > 96^2 px^2, in the evaluated image's pixels). The paper describes
+AP_M / AP_L by side length (32-96 px, > 96 px); evdg reports the area-based
+values that pycocotools computes. At a resolution below 720x1280 the same
+absolute bins are used, so the same object falls into a smaller bin (at
+180x320, a 96 px side at 720x1280 is 24 px): compare AP_S/M/L only between
+runs at one resolution.
+
+faster-coco-eval can serve as the engine (`engine='faster'`); it gives
+identical numbers (tested) and is several times faster. pycocotools stays
+the reference.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from typing import Sequence
+
+import numpy as np
+
+METRIC_NAMES = ("AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L")
+
+
+def box_filter_mask(boxes: np.ndarray, min_side: float = 0.0,
+                    min_diag: float = 0.0) -> np.ndarray:
+  """Keep mask for (x, y, w, h) boxes: w, h >= min_side and diag >= min_diag.
+
+  Args:
+    boxes: float [K, 4] (x, y, w, h) pixels.
+    min_side, min_diag: thresholds in pixels.
+  Returns:
+    bool [K].
+  """
+  boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+  w, h = boxes[:, 2], boxes[:, 3]
+  return (w >= min_side) & (h >= min_side) & (w * w + h * h >= min_diag ** 2)
+
+
+def _engine(name):
+  if name == "pycocotools":
+    from pycocotools.coco import COCO  # pylint: disable=g-import-not-at-top
+    from pycocotools.cocoeval import COCOeval  # pylint: disable=g-import-not-at-top
+    return COCO, COCOeval
+  if name == "faster":
+    from faster_coco_eval import COCO  # pylint: disable=g-import-not-at-top
+    from faster_coco_eval import COCOeval_faster  # pylint: disable=g-import-not-at-top
+    return COCO, COCOeval_faster
+  raise ValueError(f"unknown COCO engine {name!r} (pycocotools | faster)")
+
+
+def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
+                 det: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 height: int, width: int, num_classes: int = 1,
+                 min_side: float = 0.0, min_diag: float = 0.0,
+                 engine: str = "pycocotools") -> dict[str, float | None]:
+  """COCO AP metrics over a list of frames.
+
+  Args:
+    gt: per frame (boxes float [M, 4] xywh px, labels int [M]).
+    det: per frame (boxes float [K, 4] xywh px, scores float [K] = class
+      confidence, labels int [K]); same length as `gt`.
+    height, width: image size in pixels.
+    num_classes: number of classes (categories 1..num_classes).
+    min_side, min_diag: the box filter applied to GT and detections.
+    engine: "pycocotools" (reference) or "faster" (faster-coco-eval).
+  Returns:
+    {AP, AP50, AP75, AP_S, AP_M, AP_L}: floats in [0, 1], or None where
+    COCO leaves a metric undefined (no GT in that size range). With no GT
+    box at all every metric is None.
+  """
+  if len(gt) != len(det):
+    raise ValueError(f"{len(gt)} GT frames but {len(det)} detection frames")
+  images, annotations, results = [], [], []
+  for i, ((gb, gl), (db, ds, dl)) in enumerate(zip(gt, det), start=1):
+    images.append({"id": i, "height": int(height), "width": int(width)})
+    gb = np.asarray(gb, np.float64).reshape(-1, 4)
+    gl = np.asarray(gl).reshape(-1)
+    keep = box_filter_mask(gb, min_side, min_diag)
+    for b, l in zip(gb[keep], gl[keep]):
+      annotations.append({
+          "id": len(annotations) + 1, "image_id": i,
+          "category_id": int(l) + 1, "bbox": [float(v) for v in b],
+          "area": float(b[2] * b[3]), "iscrowd": 0, "ignore": 0})
+    db = np.asarray(db, np.float64).reshape(-1, 4)
+    ds = np.asarray(ds, np.float64).reshape(-1)
+    dl = np.asarray(dl).reshape(-1)
+    keep = box_filter_mask(db, min_side, min_diag)
+    for b, s, l in zip(db[keep], ds[keep], dl[keep]):
+      results.append({"image_id": i, "category_id": int(l) + 1,
+                      "bbox": [float(v) for v in b], "score": float(s),
+                      "area": float(b[2] * b[3])})
+  if not annotations:
+    return {k: None for k in METRIC_NAMES}
+  COCO, COCOeval = _engine(engine)
+  with contextlib.redirect_stdout(io.StringIO()):
+    coco_gt = COCO()
+    coco_gt.dataset = {
+        "images": images, "annotations": annotations,
+        "categories": [{"id": c + 1, "name": str(c)}
+                       for c in range(num_classes)]}
+    coco_gt.createIndex()
+    coco_dt = coco_gt.loadRes(results) if results else COCO()
+    if not results:
+      coco_dt.dataset = {"images": images, "annotations": [],
+                         "categories": coco_gt.dataset["categories"]}
+      coco_dt.createIndex()
+    ev = COCOeval(coco_gt, coco_dt, "bbox")
+    ev.params.imgIds = [im["id"] for im in images]
+    ev.evaluate()
+    ev.accumulate()
+    ev.summarize()
+  stats = np.asarray(ev.stats[:6], np.float64)
+  return {k: (None if v < 0 else float(v))
+          for k, v in zip(METRIC_NAMES, stats)}
