@@ -1,0 +1,536 @@
+"""Event file formats of real data: Prophesee DAT, box `.npy`, CARLA DVS.
+
+Prophesee DAT (`events.md` §10.2): text header lines starting with b"% ",
+then (if there was a header) two bytes `ev_type`, `ev_size`, then 8-byte
+little-endian records: uint32 t (us) and uint32 w with x = bits 0-13,
+y = bits 14-27, p = bit 28 (1 = ON). The reader memory-maps the records
+(`np.memmap`), finds a time window by binary search on the t column (touching
+O(log N) pages), and decodes only that slice, vectorised.
+
+Nothing is silently wrong: a payload that is not a multiple of the record
+size, an unknown event type/size, decreasing timestamps or coordinates
+outside the declared sensor size raise `ValueError` naming the file and the
+byte offset of the first bad record. Documented repairs are opt-in:
+`truncate=True` drops a trailing partial record and `repair='clip_time'`
+replaces t by its running maximum (as RVT's preprocessing does).
+
+Box files (`events.md` §10.3) come in two spellings (`ts`/`t`,
+`confidence`/`class_confidence`); `read_boxes_npy` / `normalize_boxes` map
+both to one `BBOX_DTYPE`.
+
+CARLA DVS records (`events.md` §1.6) are 13-byte packed
+(x u16, y u16, t i64 ns, pol bool); `decode_carla_dvs` converts them to
+`EVENT_DTYPE` (t_us = t_ns // 1000, p = pol).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Optional, Union
+
+import numpy as np
+
+from evdg.events.types import EVENT_DTYPE
+
+PathLike = Union[str, os.PathLike]
+
+DAT_RECORD_SIZE = 8
+# Event types with the 8-byte (t, x|y|p) layout: 0 = Event2D (ATIS/Gen1),
+# 12 = EventCD (Metavision name of the same CD record, used by newer files).
+DAT_EVENT_TYPES = {0: "Event2D", 12: "EventCD"}
+DAT_MAX_COORD = (1 << 14) - 1
+_X_MASK, _Y_MASK, _P_MASK = 0x3FFF, 0x0FFFC000, 0x10000000
+_REPAIRS = (None, "clip_time")
+
+# The Prophesee evaluation box dtype (toolbox `src/io/box_loading.py`, RVT).
+BBOX_DTYPE = np.dtype({
+    "names": ["t", "x", "y", "w", "h", "class_id", "track_id",
+              "class_confidence"],
+    "formats": ["<i8", "<f4", "<f4", "<f4", "<f4", "<u4", "<u4", "<f4"],
+    "offsets": [0, 8, 12, 16, 20, 24, 28, 32],
+    "itemsize": 40,
+})
+# Accepted alternative field names -> BBOX_DTYPE names.
+_BOX_ALIASES = {"ts": "t", "confidence": "class_confidence"}
+
+# CARLA `DVSEvent`, `#pragma pack(1)`: never an aligned dtype.
+CARLA_DVS_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("t", "<i8"),
+                            ("pol", "?")])
+assert CARLA_DVS_DTYPE.itemsize == 13
+
+
+# ---------------------------------------------------------------------------
+# DAT header.
+
+
+@dataclasses.dataclass(frozen=True)
+class DatHeader:
+  """Parsed header of a Prophesee DAT file.
+
+  Attributes:
+    path: the file.
+    width, height: declared sensor size in pixels, or None when the header
+      has no `% Width` / `% Height` line (e.g. ATIS N-CARS files).
+    version: the `% Version` value (None if absent).
+    ev_type, ev_size: event type id and record size in bytes.
+    data_offset: byte offset of the first record.
+    num_events: number of whole records in the payload.
+    trailing_bytes: payload bytes after the last whole record (0 when well
+      formed).
+    file_size: total size in bytes.
+    lines: the raw header lines (decoded latin-1, without "% ").
+  """
+
+  path: str
+  width: Optional[int]
+  height: Optional[int]
+  version: Optional[str]
+  ev_type: int
+  ev_size: int
+  data_offset: int
+  num_events: int
+  trailing_bytes: int
+  file_size: int
+  lines: tuple[str, ...]
+
+
+def dat_header(path: PathLike) -> DatHeader:
+  """Parses the header of a DAT file (reads only the header bytes).
+
+  The header is every line starting with b"% "; it ends at the first line not
+  starting with it. With at least one header line, two bytes (ev_type,
+  ev_size) follow; without one, type 0 and size 8 are assumed (toolbox
+  behaviour).
+
+  Args:
+    path: the `.dat` file.
+
+  Returns:
+    A `DatHeader`. Trailing bytes are reported, not rejected (`read_dat`
+    decides).
+
+  Raises:
+    ValueError: unknown event type or size, a header without the type/size
+      bytes, or unparsable Width/Height.
+  """
+  path = os.fspath(path)
+  file_size = os.path.getsize(path)
+  lines = []
+  with open(path, "rb") as f:
+    while True:
+      pos = f.tell()
+      if f.read(2) != b"% ":
+        f.seek(pos)
+        break
+      f.seek(pos)
+      line = f.readline()
+      if not line.endswith(b"\n"):
+        raise ValueError(f"{path}: unterminated header line at byte offset "
+                         f"{pos}")
+      lines.append(line[2:].rstrip(b"\r\n").decode("latin-1"))
+    if lines:
+      type_offset = f.tell()
+      pair = f.read(2)
+      if len(pair) != 2:
+        raise ValueError(f"{path}: file ends at byte offset {type_offset} "
+                         "before the event type/size bytes")
+      ev_type, ev_size = pair[0], pair[1]
+    else:
+      type_offset, ev_type, ev_size = 0, 0, DAT_RECORD_SIZE
+    data_offset = f.tell()
+  if ev_type not in DAT_EVENT_TYPES:
+    raise ValueError(f"{path}: unknown DAT event type {ev_type} at byte "
+                     f"offset {type_offset}; known: {DAT_EVENT_TYPES}")
+  if ev_size != DAT_RECORD_SIZE:
+    raise ValueError(f"{path}: unsupported DAT event size {ev_size} at byte "
+                     f"offset {type_offset + 1}; expected {DAT_RECORD_SIZE}")
+  fields = {}
+  for ln in lines:
+    key, _, value = ln.partition(" ")
+    fields.setdefault(key.lower(), value.strip())
+
+  def size_field(name):
+    if name not in fields:
+      return None
+    try:
+      v = int(fields[name])
+    except ValueError:
+      raise ValueError(f"{path}: bad header line '% {name.title()} "
+                       f"{fields[name]}'") from None
+    if not 0 < v <= DAT_MAX_COORD + 1:
+      raise ValueError(f"{path}: header {name} {v} outside 1..16384")
+    return v
+
+  payload = file_size - data_offset
+  return DatHeader(
+      path=path, width=size_field("width"), height=size_field("height"),
+      version=fields.get("version"), ev_type=ev_type, ev_size=ev_size,
+      data_offset=data_offset, num_events=payload // ev_size,
+      trailing_bytes=payload % ev_size, file_size=file_size,
+      lines=tuple(lines))
+
+
+# ---------------------------------------------------------------------------
+# DAT reading.
+
+
+def _lower_bound(tcol: np.ndarray, value: int, lo: int, hi: int) -> int:
+  """First index i in [lo, hi] with tcol[i] >= value (tcol non-decreasing).
+
+  A hand-written bisection: `np.searchsorted` on a strided memmap view would
+  first copy the whole column into memory.
+  """
+  while lo < hi:
+    mid = (lo + hi) // 2
+    if int(tcol[mid]) < value:
+      lo = mid + 1
+    else:
+      hi = mid
+  return lo
+
+
+class DatFile:
+  """A memory-mapped DAT file: header, time column and slice decoding.
+
+  Nothing is read at construction beyond the header; `times()` and
+  `decode(i0, i1)` touch only what they return. Use `read_dat` for the common
+  one-shot case.
+
+  Args:
+    path: the `.dat` file.
+    truncate: drop a trailing partial record instead of raising.
+    width, height: sensor size used for the coordinate check when the header
+      declares none (an explicit value must agree with the header's).
+  """
+
+  def __init__(self, path: PathLike, *, truncate: bool = False,
+               width: Optional[int] = None, height: Optional[int] = None):
+    self.header = h = dat_header(path)
+    self.path = h.path
+    if h.trailing_bytes and not truncate:
+      raise ValueError(
+          f"{self.path}: payload of {h.file_size - h.data_offset} bytes is "
+          f"not a multiple of the {h.ev_size}-byte record; partial record at "
+          f"byte offset {h.data_offset + h.num_events * h.ev_size} "
+          "(pass truncate=True to drop it)")
+    for name, given, declared in (("width", width, h.width),
+                                  ("height", height, h.height)):
+      if given is not None and declared is not None and given != declared:
+        raise ValueError(f"{self.path}: {name}={given} disagrees with the "
+                         f"header's {declared}")
+    self.width = h.width if h.width is not None else width
+    self.height = h.height if h.height is not None else height
+    self.num_events = h.num_events
+    if self.num_events:
+      # Plain uint32 pairs (t, w): slicing copies are then a memcpy, which a
+      # structured dtype is not.
+      self._rec = np.memmap(self.path, "<u4", mode="r",
+                            offset=h.data_offset, shape=(self.num_events, 2))
+    else:
+      self._rec = np.zeros((0, 2), "<u4")
+    self._t = self._rec[:, 0]
+
+  def offset_of(self, i: int) -> int:
+    """Byte offset in the file of record i."""
+    return self.header.data_offset + int(i) * DAT_RECORD_SIZE
+
+  def times(self, i0: int = 0, i1: Optional[int] = None) -> np.ndarray:
+    """Raw uint32 timestamps (us) of records [i0, i1), as an int64 copy."""
+    return np.asarray(self._t[i0:i1], np.int64)
+
+  def search(self, t_us: int) -> int:
+    """Index of the first record with t >= t_us (binary search; assumes the
+    file's timestamps are non-decreasing, which `decode` verifies locally)."""
+    return _lower_bound(self._t, int(t_us), 0, self.num_events)
+
+  def check_times(self, t: np.ndarray, i0: int) -> None:
+    """Raises if times `t` (of records i0.., any integer dtype), preceded by
+    the record before i0, decrease anywhere."""
+    if i0 > 0 and t.size and int(self._t[i0 - 1]) > int(t[0]):
+      bad = i0
+    elif t.size > 1 and np.any(t[1:] < t[:-1]):
+      bad = i0 + int(np.argmax(t[1:] < t[:-1])) + 1
+    else:
+      return
+    prev = int(self._t[bad - 1])
+    raise ValueError(
+        f"{self.path}: timestamps decrease at byte offset "
+        f"{self.offset_of(bad)} (record {bad}: t={int(self._t[bad])} "
+        f"us after t={prev} us); pass repair='clip_time' for RVT's running "
+        "maximum")
+
+  def check_coords(self, ev: np.ndarray, i0: int) -> None:
+    """Raises if decoded events (records i0..) fall outside width x height."""
+    if not ev.size:
+      return
+    # Reductions first: the index search runs only on failure.
+    over_x = self.width is not None and int(ev["x"].max()) >= self.width
+    over_y = self.height is not None and int(ev["y"].max()) >= self.height
+    if not (over_x or over_y):
+      return
+    bad_mask = np.zeros(ev.shape, bool)
+    if over_x:
+      bad_mask |= ev["x"] >= self.width
+    if over_y:
+      bad_mask |= ev["y"] >= self.height
+    k = int(np.argmax(bad_mask))
+    raise ValueError(
+        f"{self.path}: event (x={int(ev['x'][k])}, y={int(ev['y'][k])}) "
+        f"at byte offset {self.offset_of(i0 + k)} is outside the declared "
+        f"{self.width}x{self.height} sensor")
+
+  def decode(self, i0: int, i1: int,
+             t: Optional[np.ndarray] = None) -> np.ndarray:
+    """Decodes records [i0, i1) into EVENT_DTYPE, checking coordinates.
+
+    Args:
+      i0, i1: record range.
+      t: optional int64 [i1 - i0] replacement times (e.g. repaired); by
+        default the stored times, which are then checked for order.
+    """
+    # One contiguous copy of the slice as uint32 pairs: column access on it
+    # is cheaper than on the structured memmap.
+    raw = np.array(self._rec[i0:i1])
+    if t is None:
+      t = raw[:, 0]
+      self.check_times(t, i0)
+    w = raw[:, 1]
+    ev = np.empty(raw.shape[0], EVENT_DTYPE)
+    ev["t"] = t
+    ev["x"] = w & _X_MASK
+    ev["y"] = (w & _Y_MASK) >> 14
+    ev["p"] = (w & _P_MASK) >> 28
+    self.check_coords(ev, i0)
+    return ev
+
+
+def read_dat(path: PathLike, t_start_us: Optional[int] = None,
+             t_end_us: Optional[int] = None, *, repair: Optional[str] = None,
+             truncate: bool = False, width: Optional[int] = None,
+             height: Optional[int] = None) -> np.ndarray:
+  """Reads the events of a Prophesee DAT file in a half-open time window.
+
+  Without `repair`, the window is found by binary search on the
+  memory-mapped time column and only its records are decoded; the order of
+  timestamps is verified over the decoded slice and its left neighbour (a
+  full read verifies the whole file). With `repair='clip_time'` the whole
+  time column (4 bytes per event) is read once to form the running maximum,
+  so a window read costs a scan of the column.
+
+  Args:
+    path: the `.dat` file.
+    t_start_us: window start in us, inclusive (None: from the first event).
+    t_end_us: window end in us, exclusive (None: to the last event).
+    repair: None (strict) or 'clip_time': t <- running max of t (RVT's
+      preprocessing), so decreasing timestamps are accepted and the window is
+      selected on the repaired times.
+    truncate: drop a trailing partial record instead of raising.
+    width, height: sensor size for the coordinate check when the header has
+      no Width/Height lines (must agree with the header otherwise).
+
+  Returns:
+    EVENT_DTYPE [N]: t int64 us, x/y uint16, p uint8 (0 OFF, 1 ON), in file
+    order, with t_start_us <= t < t_end_us.
+
+  Raises:
+    ValueError: partial trailing record (without `truncate`), unknown event
+      type/size, decreasing timestamps (without `repair`), coordinates outside
+      the declared size, an unknown `repair`; messages name the file and the
+      byte offset.
+  """
+  if repair not in _REPAIRS:
+    raise ValueError(f"repair must be one of {_REPAIRS}, got {repair!r}")
+  dat = DatFile(path, truncate=truncate, width=width, height=height)
+  n = dat.num_events
+  if repair == "clip_time":
+    t_all = np.maximum.accumulate(dat.times()) if n else np.zeros(0, np.int64)
+    i0 = 0 if t_start_us is None else int(
+        np.searchsorted(t_all, t_start_us, "left"))
+    i1 = n if t_end_us is None else int(
+        np.searchsorted(t_all, t_end_us, "left"))
+    i1 = max(i0, i1)
+    return dat.decode(i0, i1, t=t_all[i0:i1])
+  i0 = 0 if t_start_us is None else dat.search(t_start_us)
+  i1 = n if t_end_us is None else dat.search(t_end_us)
+  i1 = max(i0, i1)
+  ev = dat.decode(i0, i1)  # Checks the slice and its left neighbour.
+  # The right neighbour too: a bisection over unsorted data must not pass.
+  if 0 < i1 < n:
+    dat.check_times(dat.times(i1 - 1, i1 + 1), i1 - 1)
+  return ev
+
+
+def write_dat(path: PathLike, events: np.ndarray, width: int, height: int,
+              *, date: str = "1970-01-01 00:00:00") -> None:
+  """Writes EVENT_DTYPE events as a Prophesee DAT file (Event2D, 8 bytes).
+
+  Args:
+    path: output file.
+    events: EVENT_DTYPE [N], t non-decreasing in [0, 2**32) us, x < width,
+      y < height, p in {0, 1}.
+    width, height: sensor size written to the header (1..16384).
+    date: the `% Date` header value.
+
+  Raises:
+    ValueError: events that the format cannot hold or that are out of order.
+  """
+  events = np.asarray(events)
+  if events.dtype != EVENT_DTYPE or events.ndim != 1:
+    raise ValueError(f"write_dat wants 1-D EVENT_DTYPE events, got "
+                     f"{events.dtype} {events.shape}")
+  for name, v in (("width", width), ("height", height)):
+    if not 0 < int(v) <= DAT_MAX_COORD + 1:
+      raise ValueError(f"{name}={v} outside 1..16384")
+  t = events["t"]
+  if events.size:
+    if t.min() < 0 or t.max() >= 1 << 32:
+      raise ValueError("DAT timestamps must lie in [0, 2**32) us")
+    if np.any(np.diff(t) < 0):
+      raise ValueError("events must be sorted by t")
+    if events["x"].max() >= width or events["y"].max() >= height:
+      raise ValueError(f"event coordinates outside {width}x{height}")
+    if events["p"].max() > 1:
+      raise ValueError("polarity must be 0 or 1")
+  rec = np.empty((events.shape[0], 2), "<u4")
+  rec[:, 0] = t
+  rec[:, 1] = (events["x"].astype(np.uint32)
+               | (events["y"].astype(np.uint32) << 14)
+               | (events["p"].astype(np.uint32) << 28))
+  header = ("% Data file containing Event2D events.\n% Version 2\n"
+            f"% Date {date}\n% Height {int(height)}\n% Width {int(width)}\n")
+  with open(path, "wb") as f:
+    f.write(header.encode("latin-1"))
+    f.write(bytes([0, DAT_RECORD_SIZE]))
+    f.write(rec.tobytes())
+
+
+# ---------------------------------------------------------------------------
+# Box files.
+
+
+def normalize_boxes(boxes: np.ndarray, *, source: str = "boxes") -> np.ndarray:
+  """Maps a Prophesee box array of either spelling onto `BBOX_DTYPE`.
+
+  Accepts `ts` or `t` (us) and `confidence` or `class_confidence`; a missing
+  confidence becomes 1 and a missing track_id 0 (GT files always have them).
+
+  Args:
+    boxes: structured array [M] with at least t|ts, x, y, w, h, class_id.
+    source: name used in error messages (e.g. the file).
+
+  Returns:
+    BBOX_DTYPE [M]: t int64 us, x/y/w/h float32 px (top-left, size),
+    class_id/track_id uint32, class_confidence float32.
+
+  Raises:
+    ValueError: not a structured array, both spellings present, a required
+      field missing, negative times or non-finite coordinates.
+  """
+  boxes = np.asarray(boxes)
+  names = boxes.dtype.names
+  if names is None or boxes.ndim != 1:
+    raise ValueError(f"{source}: expected a 1-D structured box array, got "
+                     f"{boxes.dtype} {boxes.shape}")
+  mapping = {}
+  for n in names:
+    target = _BOX_ALIASES.get(n, n)
+    if target in mapping:
+      raise ValueError(f"{source}: both {mapping[target]!r} and {n!r} present")
+    mapping[target] = n
+  missing = [k for k in ("t", "x", "y", "w", "h", "class_id")
+             if k not in mapping]
+  if missing:
+    raise ValueError(f"{source}: box array lacks fields {missing} "
+                     f"(has {list(names)})")
+  out = np.zeros(boxes.shape, BBOX_DTYPE)
+  out["class_confidence"] = 1.0
+  for k in BBOX_DTYPE.names:
+    if k in mapping:
+      out[k] = boxes[mapping[k]]
+  if boxes.size:
+    if np.any(np.asarray(boxes[mapping["t"]]) < 0):
+      raise ValueError(f"{source}: negative box timestamps")
+    xywh = np.stack([out[k] for k in "xywh"], -1)
+    if not np.all(np.isfinite(xywh)):
+      bad = int(np.flatnonzero(~np.isfinite(xywh).all(-1))[0])
+      raise ValueError(f"{source}: non-finite box at row {bad}")
+  return out
+
+
+def read_boxes_npy(path: PathLike) -> np.ndarray:
+  """Reads a `*_bbox.npy` file into `BBOX_DTYPE` [M] (see `normalize_boxes`).
+
+  Raises:
+    ValueError: as `normalize_boxes`, naming the file.
+  """
+  path = os.fspath(path)
+  return normalize_boxes(np.load(path, allow_pickle=False), source=path)
+
+
+# ---------------------------------------------------------------------------
+# CARLA DVS records.
+
+
+def decode_carla_dvs(raw, *, width: Optional[int] = None,
+                     height: Optional[int] = None,
+                     source: str = "CARLA DVS records") -> np.ndarray:
+  """CARLA `DVSEventArray` bytes (or a CARLA_DVS_DTYPE array) -> events.
+
+  Args:
+    raw: bytes-like raw_data of a `carla.DVSEventArray` (13 bytes per event)
+      or a CARLA_DVS_DTYPE [N] array.
+    width, height: optional sensor size to check coordinates against.
+    source: name used in error messages.
+
+  Returns:
+    EVENT_DTYPE [N] in record order: t = t_ns // 1000 (us, sub-us dropped),
+    p = uint8(pol).
+
+  Raises:
+    ValueError: a byte length not a multiple of 13, negative times or
+      coordinates outside the given size.
+  """
+  if isinstance(raw, np.ndarray) and raw.dtype == CARLA_DVS_DTYPE:
+    rec = raw.reshape(-1)
+  else:
+    buf = memoryview(raw).cast("B")
+    if len(buf) % CARLA_DVS_DTYPE.itemsize:
+      raise ValueError(
+          f"{source}: {len(buf)} bytes is not a multiple of the 13-byte DVS "
+          f"record; partial record at byte offset "
+          f"{len(buf) // 13 * 13}")
+    rec = np.frombuffer(buf, CARLA_DVS_DTYPE)
+  ev = np.empty(rec.shape, EVENT_DTYPE)
+  t_ns = rec["t"]
+  if rec.size and t_ns.min() < 0:
+    k = int(np.argmax(t_ns < 0))
+    raise ValueError(f"{source}: negative timestamp at byte offset {13 * k}")
+  ev["t"] = t_ns // 1000
+  ev["x"], ev["y"] = rec["x"], rec["y"]
+  ev["p"] = rec["pol"].astype(np.uint8)
+  for name, lim, col in (("width", width, "x"), ("height", height, "y")):
+    if lim is not None and rec.size and ev[col].max() >= lim:
+      k = int(np.argmax(ev[col] >= lim))
+      raise ValueError(f"{source}: {col}={int(ev[col][k])} >= {name} {lim} "
+                       f"at byte offset {13 * k}")
+  return ev
+
+
+def encode_carla_dvs(events: np.ndarray, *, t_ns: Optional[np.ndarray] = None
+                     ) -> bytes:
+  """EVENT_DTYPE events -> CARLA's 13-byte packed records (for tests).
+
+  Args:
+    events: EVENT_DTYPE [N].
+    t_ns: optional int64 [N] nanosecond times (default t_us * 1000), to
+      exercise the sub-microsecond truncation.
+
+  Returns:
+    N * 13 bytes, the layout of `carla.DVSEventArray.raw_data`.
+  """
+  rec = np.empty(events.shape, CARLA_DVS_DTYPE)
+  rec["x"], rec["y"] = events["x"], events["y"]
+  rec["t"] = events["t"].astype(np.int64) * 1000 if t_ns is None else t_ns
+  rec["pol"] = events["p"] > 0
+  return rec.tobytes()
