@@ -20,6 +20,16 @@ _LAZY = {
     # io.py: real-data formats.
     "read_dat": "io",
     "write_dat": "io",
+    "dat_header": "io",
+    "DatFile": "io",
+    "BBOX_DTYPE": "io",
+    "normalize_boxes": "io",
+    "read_boxes_npy": "io",
+    "CARLA_DVS_DTYPE": "io",
+    "decode_carla_dvs": "io",
+    "encode_carla_dvs": "io",
+    "pad_events": "histogram",
+    "stacked_histogram_batch": "histogram",
 }
 
 __all__ = ["EVENT_DTYPE", "empty_events", "make_events", *_LAZY]

@@ -1,0 +1,322 @@
+"""Stacked event histograms (RVT's detector input), built inside jit.
+
+The representation is RVT's `StackedHistogram` (`uzh-rpg/RVT:
+data/utils/representations.py`): uint8 [2 * n_bins, H, W] with channel
+`p * n_bins + bin` (OFF bins first, oldest to newest), per-cell counts clipped
+at `clip`.
+
+Two binnings:
+  'window': `bin = floor((t - t_start) / (t_end - t_start) * n_bins)` over the
+     half-open window [t_start, t_end); independent of the events.
+  'rvt':    RVT's rule, normalised by the first and last event in the window:
+     `bin = min(floor((t - t0) / max(t1 - t0, 1 us) * n_bins), n_bins - 1)`.
+Events outside [t_start, t_end), padded entries, and entries with coordinates
+outside the image or a polarity other than 0/1 are ignored. Counts never wrap
+(RVT's fast mode accumulates in uint8 and can): either int32 counts clipped
+afterwards, or, faster on CPU, uint8 saturating increments `c + (c < clip)`,
+which give the identical result.
+
+Time and exactness. Inside jit, times are float32 seconds relative to the
+window start (the project convention). Event times are whole microseconds, and
+`round(t * 1e6)` recovers the integer microsecond exactly for |t| < 8 s
+(float32 seconds carry ~2^-24 relative error; tested exhaustively over
+[0, 2^22) us). Bins are then computed in integer arithmetic: a float32
+estimate of `dt * n_bins / span` followed by an exact int32 correction of
++-1. The correction is needed because XLA rewrites `a / s` into
+`a * (1 / s)`, which is not correctly rounded and moves events that sit
+exactly on a bin edge. The result equals the integer rule for every event of
+a window with `span_us * n_bins < 2^31` (and |t| < 8 s).
+
+Host side: `stacked_histogram` takes an `EVENT_DTYPE` array and int64
+microsecond window edges, pads the events to a power-of-two bucket so that one
+trace serves every window of similar size, and returns a NumPy array.
+`pad_events` is the padding step on its own, for data loaders.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evdg.events.types import EVENT_DTYPE
+
+BINNINGS = ("window", "rvt")
+ACCUMULATE = ("auto", "saturate", "int32")
+
+# Relative times beyond this many microseconds no longer survive the
+# float32-seconds round trip exactly (measured: the first failure is at
+# 8 000 007 us); keep a safety margin.
+MAX_ABS_REL_US = 1 << 22
+# int32 products `dt * n_bins` must not overflow.
+_MAX_SPAN_TIMES_BINS = (1 << 31) - 1
+_MIN_BUCKET = 1024
+
+
+def _to_us(t: jax.Array) -> jax.Array:
+  """float32 seconds -> int32 whole microseconds (exact for |t| < 8 s)."""
+  return jnp.round(t.astype(jnp.float32) * jnp.float32(1e6)).astype(jnp.int32)
+
+
+def _floor_div_bins(num_dt: jax.Array, span: jax.Array,
+                    n_bins: int) -> jax.Array:
+  """Exact `floor(num_dt * n_bins / span)` for int32 inputs, span >= 1.
+
+  A float32 estimate (at most one off) is corrected by exact int32
+  comparisons, avoiding integer division, which does not vectorise on CPU.
+  """
+  num = num_dt * n_bins
+  inv = jnp.float32(n_bins) / span.astype(jnp.float32)
+  q = jnp.floor(num_dt.astype(jnp.float32) * inv).astype(jnp.int32)
+  q = q - (q * span > num).astype(jnp.int32)
+  q = q + ((q + 1) * span <= num).astype(jnp.int32)
+  return q
+
+
+def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
+                          p: jax.Array, valid: jax.Array, t_end: jax.Array,
+                          t_start: jax.Array | float = 0.0, *, height: int,
+                          width: int, n_bins: int = 10, clip: int = 10,
+                          binning: str = "window",
+                          accumulate: str = "auto") -> jax.Array:
+  """Stacked histogram of one padded event chunk; jittable and vmappable.
+
+  Shapes are fixed by the padding, and the window edges are traced, so one
+  trace serves every window and every number of valid events. For a batch
+  [B, L, N], `jax.vmap` twice (window edges [B, L] or broadcast scalars).
+
+  Args:
+    t: float32 [N], event times in seconds relative to the window start
+      origin (whole microseconds, |t| < 8 s; see the module docstring).
+    x: int [N] pixel column in [0, width); others are dropped.
+    y: int [N] pixel row in [0, height); others are dropped.
+    p: int [N] polarity, 0 = OFF, 1 = ON; other values are dropped.
+    valid: bool [N], False for padding.
+    t_end: float32 scalar, window end in seconds (exclusive), same origin as
+      `t`; must be > t_start (not checked inside jit).
+    t_start: float32 scalar, window start in seconds (inclusive).
+    height: image height H in pixels (static).
+    width: image width W in pixels (static).
+    n_bins: number of time bins per polarity (static, >= 1).
+    clip: counts are clipped to [0, clip] (static, 1..255).
+    binning: 'window' (window edges) or 'rvt' (first/last event) (static).
+    accumulate: 'saturate' (uint8 saturating increments), 'int32' (int32
+      scatter-add, then clip) or 'auto' (saturate on CPU, int32 elsewhere)
+      (static). Both give identical results and never wrap.
+
+  Returns:
+    uint8 [2 * n_bins, H, W], channel `p * n_bins + bin`.
+  """
+  _check_static(height, width, n_bins, clip, binning)
+  if accumulate not in ACCUMULATE:
+    raise ValueError(f"accumulate must be one of {ACCUMULATE}, got "
+                     f"{accumulate!r}")
+  ts_us = _to_us(jnp.asarray(t_start))
+  te_us = _to_us(jnp.asarray(t_end))
+  dt = _to_us(t) - ts_us
+  x = x.astype(jnp.int32)
+  y = y.astype(jnp.int32)
+  p = p.astype(jnp.int32)
+  keep = (valid & (dt >= 0) & (dt < te_us - ts_us)
+          & (x >= 0) & (x < width) & (y >= 0) & (y < height)
+          & ((p == 0) | (p == 1)))
+
+  if binning == "window":
+    b = _floor_div_bins(dt, jnp.maximum(te_us - ts_us, 1), n_bins)
+  else:
+    # RVT normalises by the first and last event of the window (it assumes
+    # sorted times, so min/max are the same thing); at least 1 us.
+    # The reductions run on float seconds (rounding to us is monotone, so
+    # this is the same min/max), stacked into one [2, N] max: XLA's CPU
+    # reductions are 2x faster on float32 than on int32 and than two
+    # separate (or one variadic) reductions.
+    tf = t.astype(jnp.float32)
+    ends = jnp.max(jnp.where(keep, jnp.stack([-tf, tf]), -jnp.inf), axis=1)
+    any_kept = jnp.isfinite(ends[1])
+    t0 = jnp.where(any_kept, _to_us(-ends[0]) - ts_us, 0)
+    t1 = jnp.where(any_kept, _to_us(ends[1]) - ts_us, 0)
+    b = _floor_div_bins(dt - t0, jnp.maximum(t1 - t0, 1), n_bins)
+  b = jnp.clip(b, 0, n_bins - 1)
+
+  size = 2 * n_bins * height * width
+  # One flat 1-D scatter is ~2x faster than a 3-D one on CPU (stack.md §9);
+  # dropped events get an out-of-range index and `mode='drop'`.
+  idx = ((p * n_bins + b) * height + y) * width + x
+  idx = jnp.where(keep, idx, size)
+  if accumulate == "auto":
+    accumulate = "saturate" if jax.default_backend() == "cpu" else "int32"
+  if accumulate == "saturate":
+    # `.at[].apply` applies the update once per occurrence of an index (like
+    # `np.ufunc.at`), so a saturating increment gives min(count, clip)
+    # exactly and cannot wrap. On CPU it is 3-5x faster than an int32
+    # scatter-add plus a clip pass: the buffer is 4x smaller.
+    hist = jnp.zeros((size,), jnp.uint8).at[idx].apply(
+        lambda c: c + (c < clip).astype(jnp.uint8),
+        mode="drop")
+  else:
+    # Plain int32 counts (atomic adds on accelerators), clipped afterwards.
+    counts = jnp.zeros((size,), jnp.int32).at[idx].add(1, mode="drop")
+    hist = jnp.minimum(counts, clip).astype(jnp.uint8)
+  return hist.reshape(2 * n_bins, height, width)
+
+
+def _check_static(height, width, n_bins, clip, binning):
+  if not (isinstance(height, (int, np.integer)) and height >= 1 and
+          isinstance(width, (int, np.integer)) and width >= 1):
+    raise ValueError(f"height and width must be positive ints, got "
+                     f"{height!r}, {width!r}")
+  if not isinstance(n_bins, (int, np.integer)) or n_bins < 1:
+    raise ValueError(f"n_bins must be an int >= 1, got {n_bins!r}")
+  if not isinstance(clip, (int, np.integer)) or not 1 <= clip <= 255:
+    raise ValueError(f"clip must be an int in [1, 255], got {clip!r}")
+  if binning not in BINNINGS:
+    raise ValueError(f"binning must be one of {BINNINGS}, got {binning!r}")
+  if 2 * n_bins * height * width >= 1 << 31:
+    raise ValueError("histogram too large for int32 flat indices: "
+                     f"{2 * n_bins}x{height}x{width}")
+
+
+_stacked_histogram_jit = jax.jit(
+    stacked_histogram_jax,
+    static_argnames=("height", "width", "n_bins", "clip", "binning",
+                     "accumulate"))
+
+
+def bucket_size(n: int) -> int:
+  """The padded length for `n` events: the next power of two, >= 1024."""
+  return max(_MIN_BUCKET, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def _check_events(events: np.ndarray) -> None:
+  if not isinstance(events, np.ndarray) or events.dtype != EVENT_DTYPE:
+    got = getattr(events, "dtype", type(events))
+    raise ValueError(f"events must be a NumPy array of EVENT_DTYPE "
+                     f"{EVENT_DTYPE}, got {got}")
+  if events.ndim != 1:
+    raise ValueError(f"events must be 1-D, got shape {events.shape}")
+
+
+def pad_events(events: np.ndarray, n: int,
+               t_start_us: int) -> dict[str, np.ndarray]:
+  """Pads an event array to a fixed length with a validity mask.
+
+  Args:
+    events: `EVENT_DTYPE` [K], K <= n; times int64 us, within +-2^22 us
+      (4.19 s) of `t_start_us`.
+    n: padded length.
+    t_start_us: int, the origin of the relative times (the window start).
+
+  Returns:
+    A dict of NumPy arrays of length n: 't' float32 seconds relative to
+    `t_start_us`, 'x', 'y' uint16, 'p' uint8, 'valid' bool (True for the
+    first K entries). Padded entries are zero.
+
+  Raises:
+    ValueError: on a wrong dtype, K > n, or times too far from the origin to
+      be exact in float32 seconds.
+  """
+  _check_events(events)
+  k = events.shape[0]
+  if k > n:
+    raise ValueError(f"{k} events do not fit in a padded length of {n}")
+  rel = events["t"] - np.int64(t_start_us)
+  if k and np.abs(rel).max() >= MAX_ABS_REL_US:
+    raise ValueError(
+        f"event times must lie within {MAX_ABS_REL_US} us of t_start_us "
+        f"(float32 seconds are exact only there), got offsets in "
+        f"[{rel.min()}, {rel.max()}] us")
+  out = {
+      "t": np.zeros((n,), np.float32),
+      "x": np.zeros((n,), np.uint16),
+      "y": np.zeros((n,), np.uint16),
+      "p": np.zeros((n,), np.uint8),
+      "valid": np.zeros((n,), bool),
+  }
+  # int64 -> float64 seconds is exact to ~1e-16; one rounding to float32.
+  out["t"][:k] = (rel * 1e-6).astype(np.float32)
+  out["x"][:k] = events["x"]
+  out["y"][:k] = events["y"]
+  out["p"][:k] = events["p"]
+  out["valid"][:k] = True
+  return out
+
+
+def stacked_histogram(events: np.ndarray, height: int, width: int,
+                      t_start_us: int, t_end_us: int, n_bins: int = 10,
+                      clip: int = 10, binning: str = "window") -> np.ndarray:
+  """Stacked histogram of the events in [t_start_us, t_end_us).
+
+  Args:
+    events: `EVENT_DTYPE` [N] (any order); x < width, y < height, p in {0, 1}.
+    height: image height H in pixels.
+    width: image width W in pixels.
+    t_start_us: window start, int microseconds (inclusive).
+    t_end_us: window end, int microseconds (exclusive), > t_start_us.
+    n_bins: time bins per polarity, >= 1.
+    clip: counts are clipped to [0, clip], 1..255.
+    binning: 'window' or 'rvt' (see the module docstring). Note RVT's own
+      window slicing includes both ends; pass t_end_us + 1 to reproduce it.
+
+  Returns:
+    np.uint8 [2 * n_bins, H, W]; all zeros for an empty window.
+
+  Raises:
+    ValueError: on a wrong dtype, coordinates outside the image, a polarity
+      other than 0/1, bad n_bins/clip/binning, t_end_us <= t_start_us, or a
+      window too long for exact binning.
+  """
+  _check_events(events)
+  _check_static(height, width, n_bins, clip, binning)
+  t_start_us, t_end_us = int(t_start_us), int(t_end_us)
+  span = t_end_us - t_start_us
+  if span <= 0:
+    raise ValueError(f"t_end_us ({t_end_us}) must be > t_start_us "
+                     f"({t_start_us})")
+  if span >= MAX_ABS_REL_US or span * n_bins > _MAX_SPAN_TIMES_BINS:
+    raise ValueError(f"window of {span} us is too long for exact binning "
+                     f"(at most {MAX_ABS_REL_US - 1} us)")
+  if events.shape[0]:
+    if events["x"].max() >= width or events["y"].max() >= height:
+      raise ValueError(
+          f"event coordinates outside the {height}x{width} image: max x "
+          f"{events['x'].max()}, max y {events['y'].max()}")
+    if events["p"].max() > 1:
+      raise ValueError(f"polarity must be 0 or 1, got {events['p'].max()}")
+  # Only the window's events travel to the device; this also keeps every
+  # relative time inside the exact float32 range.
+  t = events["t"]
+  sel = events[(t >= t_start_us) & (t < t_end_us)]
+  padded = pad_events(sel, bucket_size(sel.shape[0]), t_start_us)
+  hist = _stacked_histogram_jit(
+      padded["t"], padded["x"], padded["y"], padded["p"], padded["valid"],
+      np.float32(span * 1e-6), np.float32(0.0), height=int(height),
+      width=int(width), n_bins=int(n_bins), clip=int(clip), binning=binning)
+  return np.asarray(hist)
+
+
+def stacked_histogram_batch(batch: Mapping[str, jax.Array], t_end: jax.Array,
+                            *, height: int, width: int, n_bins: int = 10,
+                            clip: int = 10,
+                            binning: str = "window") -> jax.Array:
+  """`stacked_histogram_jax` over leading batch axes (e.g. [B, L, N]).
+
+  Args:
+    batch: dict with 't', 'x', 'y', 'p', 'valid', each [..., N] (as from
+      `pad_events`, stacked); times relative to each window's start.
+    t_end: float32 [...] (or scalar) window lengths in seconds.
+    height, width, n_bins, clip, binning: as in `stacked_histogram_jax`.
+
+  Returns:
+    uint8 [..., 2 * n_bins, H, W].
+  """
+  lead = batch["t"].shape[:-1]
+  t_end = jnp.broadcast_to(jnp.asarray(t_end, jnp.float32), lead)
+  fn = functools.partial(stacked_histogram_jax, height=height, width=width,
+                         n_bins=n_bins, clip=clip, binning=binning)
+  for _ in lead:
+    fn = jax.vmap(fn)
+  return fn(batch["t"], batch["x"], batch["y"], batch["p"], batch["valid"],
+            t_end)
