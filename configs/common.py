@@ -8,6 +8,8 @@ e.g. `backbone=ssms,smoke`. `parse_arg` turns it into typed choices.
 
 from __future__ import annotations
 
+import math
+
 import ml_collections
 
 from evdg import sensors
@@ -73,3 +75,109 @@ def mixture(name: str) -> ml_collections.ConfigDict:
   if name not in MIXTURES:
     raise ValueError(f"unknown mixture {name!r}; known: {', '.join(MIXTURES)}")
   return sensors.mixture_config_dict(MIXTURES[name])
+
+
+def base_config(arg: str | None, mixture_name: str,
+                name: str) -> ml_collections.ConfigDict:
+  """The full training/evaluation config shared by joint.py and static.py.
+
+  Args (in `arg`, comma-separated): backbone=rvt|ssms, size=cpu|t|s|b
+  (default cpu), smoke (tiny everything, seconds), paper (the paper's
+  recipe, for GPUs), steps=N, preset=NAME (dataset preset).
+  """
+  # Imported here: configs stay importable without loading the models.
+  from evdg.models import presets as model_presets  # pylint: disable=g-import-not-at-top
+
+  a = parse_arg(arg, backbone="rvt", size="", smoke=False, paper=False,
+                steps=0, preset="")
+  if a.backbone not in ("rvt", "ssms"):
+    raise ValueError(f"backbone must be rvt or ssms, got {a.backbone!r}")
+  if a.smoke and a.paper:
+    raise ValueError("choose at most one of smoke / paper")
+  mode = "smoke" if a.smoke else "paper" if a.paper else "cpu"
+
+  c = ml_collections.ConfigDict()
+  c.name = f"{a.backbone}_{mixture_name}" + ("" if mode == "cpu" else
+                                             f"_{mode}")
+  c.seed = 0
+  c.num_devices = 0  # 0 = all of jax.devices()
+  c.progress = True
+
+  c.data = ml_collections.ConfigDict()
+  c.data.preset = a.preset or {"smoke": "smoke", "cpu": "small",
+                               "paper": "paper"}[mode]
+  c.data.data_dir = ""  # "" = $EVDG_DATA_DIR or <repo>/data
+  c.data.build_if_missing = True
+  c.data.n_bins = 10
+  c.data.clip = 10
+  c.data.binning = "window"  # or "rvt" (first/last event normalisation)
+  c.data.max_boxes = 32 if mode != "smoke" else 8
+  c.data.min_events = 4096 if mode != "smoke" else 1024
+
+  c.mixture = mixture(mixture_name)
+
+  size = a.size or {"smoke": "tiny", "cpu": "cpu", "paper": "b"}[mode]
+  preset_size = "tiny" if size == "cpu" else size
+  if a.backbone == "ssms" and preset_size == "t":
+    raise ValueError("SSMS has no T size; use size=s or b")
+  c.model = model_presets.get(f"{a.backbone}_{preset_size}", num_classes=1)
+  if size == "cpu":
+    # Between the tiny test model (E = 8) and RVT-T (E = 32): what 2 CPU
+    # cores train in the default run's time budget.
+    c.model.backbone.embed_dim = 16
+    c.model.backbone.dim_head = 16
+  c.model.name = f"{a.backbone}_{size}"
+  if mode == "paper":
+    # 768x1280 padded input: partition split 2 as RVT's 1 Mpx setting.
+    c.model.backbone.partition_split = 2
+    # Long streams on accelerators: the parallel scan.
+    c.model.backbone.s5.scan = "associative"
+
+  c.train = ml_collections.ConfigDict()
+  c.train.batch_size = {"smoke": 2, "cpu": 8, "paper": 8}[mode]
+  c.train.seq_len = {"smoke": 2, "cpu": 5, "paper": 5}[mode]
+  c.train.sampling = "mixed"
+  c.train.steps = a.steps or {"smoke": 3, "cpu": 1500, "paper": 400_000}[mode]
+  c.train.log_every = {"smoke": 1, "cpu": 25, "paper": 100}[mode]
+  c.train.eval_every = {"smoke": 3, "cpu": 500, "paper": 10_000}[mode]
+  c.train.checkpoint_every = {"smoke": 2, "cpu": 250, "paper": 5_000}[mode]
+  c.train.keep_checkpoints = 2
+
+  c.optim = ml_collections.ConfigDict()
+  c.optim.lr = {"smoke": 1e-3, "cpu": 2e-3, "paper": 2e-4}[mode]
+  c.optim.warmup_steps = {"smoke": 1, "cpu": 100, "paper": 1999}[mode]
+  c.optim.div_factor = 20.0
+  c.optim.final_div_factor = 1e4
+  c.optim.clip_value = 1.0
+  c.optim.b1 = 0.9
+  c.optim.b2 = 0.999
+  c.optim.eps = 1e-8
+
+  c.augment = ml_collections.ConfigDict()
+  c.augment.random = ml_collections.ConfigDict(dict(
+      enabled=True, prob_hflip=0.5, prob_zoom=0.8, zoom_in_weight=8.0,
+      zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
+      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+  c.augment.stream = ml_collections.ConfigDict(dict(
+      enabled=True, prob_hflip=0.5, prob_zoom=0.5, zoom_in_weight=0.0,
+      zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
+      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+
+  c.loss = ml_collections.ConfigDict()
+  # The H2 regulariser of the S5 layers (used when the backbone is SSMS):
+  # weight lambda_H2 and the penalised band [lo, hi] in rad/step.
+  c.loss.h2_weight = 1e-3 if a.backbone == "ssms" else 0.0
+  c.loss.h2_band = (math.pi / 2, math.pi)
+
+  c.eval = ml_collections.ConfigDict()
+  c.eval.checkpoint = "best"  # best (validation AP) | last | a step
+  c.eval.configs = "all" if mode != "smoke" else "base,e3,e9"
+  c.eval.conf_threshold = 0.001  # the papers' evaluation setting
+  c.eval.nms_threshold = 0.45
+  c.eval.max_detections = 100
+  c.eval.seq_len = 10 if mode != "smoke" else 4
+  c.eval.batch_size = 4 if mode != "smoke" else 2
+  c.eval.protocol = "paper"  # box filter 60/20 px at 720x1280, scaled
+  c.eval.skip_empty_frames = True
+  c.eval.engine = "pycocotools"  # or "faster" (identical numbers)
+  return c

@@ -46,11 +46,15 @@ class FrameSource(Protocol):
 @dataclasses.dataclass(frozen=True)
 class Slot:
   """Where one batch row is: configuration, sequence, first frame of the
-  chunk, and whether the recurrent state must be reset at the chunk start."""
+  chunk, whether the recurrent state must be reset at the chunk start,
+  whether the row streams, and the seed of its augmentation (constant over
+  a streamed sequence, so all its chunks get the same transform)."""
   config: str
   sequence_id: str
   start: int
   reset: bool
+  stream: bool = False
+  aug_seed: int = 0
 
 
 class MixtureSampler:
@@ -104,18 +108,23 @@ class MixtureSampler:
         s = self.streams[b]
         if s is None or s["pos"] + L > self.source.num_frames(
             s["config"], s["seq"]):
-          name, seq = self._draw_sequence(self._rng(step, b, 1))
-          s = {"config": name, "seq": seq, "pos": 0}
+          rng = self._rng(step, b, 1)
+          name, seq = self._draw_sequence(rng)
+          s = {"config": name, "seq": seq, "pos": 0,
+               "aug_seed": int(rng.integers(2**31 - 1))}
           reset = True
         else:
           reset = False
-        slots.append(Slot(s["config"], s["seq"], s["pos"], reset))
+        slots.append(Slot(s["config"], s["seq"], s["pos"], reset, True,
+                          s["aug_seed"]))
         self.streams[b] = dict(s, pos=s["pos"] + L)
       else:
         rng = self._rng(step, b, 0)
         name, seq = self._draw_sequence(rng)
         n = self.source.num_frames(name, seq)
-        slots.append(Slot(name, seq, int(rng.integers(n - L + 1)), True))
+        start = int(rng.integers(n - L + 1))
+        slots.append(Slot(name, seq, start, True, False,
+                          int(rng.integers(2**31 - 1))))
     self.step += 1
     return slots
 
@@ -225,6 +234,8 @@ class BatchIterator:
     batch = collate(frames, self.max_boxes, self.config_index,
                     self.min_events, self.max_events)
     batch["reset"] = np.asarray([s.reset for s in slots], bool)
+    batch["stream_row"] = np.asarray([s.stream for s in slots], bool)
+    batch["aug_seed"] = np.asarray([s.aug_seed for s in slots], np.int32)
     return slots, batch
 
 

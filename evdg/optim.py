@@ -37,12 +37,12 @@ def onecycle_schedule(peak_lr: float, total_steps: int, warmup_steps: int,
   return optax.join_schedules([up, down], boundaries=[warmup_steps])
 
 
-def make_optimizer(config) -> tuple[optax.GradientTransformation,
-                                     optax.Schedule]:
+def make_optimizer(config, total_steps: int
+                   ) -> tuple[optax.GradientTransformation, optax.Schedule]:
   """`chain(clip(clip_value), adam(onecycle))` from a config block with
-  fields lr, total_steps, warmup_steps, div_factor, final_div_factor,
-  clip_value, b1, b2, eps."""
-  sched = onecycle_schedule(config.lr, config.total_steps,
+  fields lr, warmup_steps, div_factor, final_div_factor, clip_value, b1, b2,
+  eps; `total_steps` is the length of the run."""
+  sched = onecycle_schedule(config.lr, total_steps,
                             config.warmup_steps, config.div_factor,
                             config.final_div_factor)
   parts = []

@@ -24,9 +24,9 @@ def test_onecycle_matches_rvt():
 
 def test_clip_is_by_value():
   cfg = ml_collections.ConfigDict(dict(
-      lr=1.0, total_steps=10, warmup_steps=1, div_factor=1.0,
+      lr=1.0, warmup_steps=1, div_factor=1.0,
       final_div_factor=1.0, clip_value=1.0, b1=0.9, b2=0.999, eps=1e-8))
-  tx, _ = optim.make_optimizer(cfg)
+  tx, _ = optim.make_optimizer(cfg, total_steps=10)
   params = {"w": jnp.zeros(3)}
   st = tx.init(params)
   # clip(1.0) clamps each element; first Adam step moves by ~lr*sign(g).

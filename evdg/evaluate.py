@@ -1,0 +1,353 @@
+"""Streaming recurrent evaluation and the paper's tables.
+
+For every sensor configuration, each test sequence is streamed whole in
+chunks of L frames with the recurrent state carried (reset at the sequence
+start), predictions are made at every label frame, and COCO metrics are
+computed over all frames of the configuration (`evdg.coco`). The per-test-set
+score is the paper's Score_k: mean and sample standard deviation (ddof = 1)
+over the set's configurations.
+
+  python -m evdg.evaluate --workdir=DIR [--checkpoint=best|last|STEP]
+      [--configs=all|base,e3,...] [--split=test]
+  python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
+
+writes `DIR/results.json` and `DIR/results.md`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evdg import coco
+from evdg import eval_protocol
+from evdg import input_pipeline
+from evdg import sensors
+from evdg.models import postprocess as post_lib
+from evdg.models import yolox_head
+
+SCORE_METRICS = ("AP", "AP50", "AP75", "AP_L", "AP_M")
+
+
+def make_eval_step(model, *, height, width, n_bins, clip, binning,
+                   conf_thre, nms_thre, max_det, pre_nms_topk=1000):
+  """The jitted streaming step `(variables, rnn, batch) -> (dets, valid,
+  rnn)`: histograms, the detector over the chunk, decoding, NMS.
+
+  dets: float32 [L, B, max_det, 7] rows (x1, y1, x2, y2, obj, cls_conf,
+  cls) in input pixels; valid bool [L, B, max_det].
+  """
+  # Imported here: evdg.train imports this module's users, not vice versa.
+  from evdg import train as train_lib  # pylint: disable=g-import-not-at-top
+  grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
+                                                               width))
+
+  def step(variables, rnn, batch):
+    x = train_lib.event_histograms(batch, height=height, width=width,
+                                   n_bins=n_bins, clip=clip, binning=binning)
+    x = jnp.swapaxes(x, 0, 1)
+    seq_len, b = x.shape[:2]
+    reset = train_lib.reset_mask(batch["reset"], seq_len)
+    raw, new_rnn = model.apply(variables, x, rnn, reset, train=False)
+    dec = yolox_head.decode_outputs(raw.reshape((-1,) + raw.shape[2:]),
+                                    grids, strides)
+    dets, valid = post_lib.postprocess(dec, conf_thre, nms_thre,
+                                       pre_nms_topk, max_det)
+    shape = (seq_len, b) + dets.shape[1:]
+    return dets.reshape(shape), valid.reshape(shape[:3]), new_rnn
+
+  return jax.jit(step)
+
+
+def predict_split(model, variables, source, config_name: str, *, eval_cfg,
+                  data_cfg, height: int, width: int, eval_step=None):
+  """Streams every sequence of one configuration; returns per-frame GT and
+  detections in a stable order (sequence id, frame index).
+
+  Returns:
+    (frames, eval_step): frames is a list of dicts with `sequence_id`,
+    `frame_index`, `t_end_us`, `gt_boxes` [M, 4] xywh, `gt_labels` [M],
+    `det_boxes` [K, 4] xywh, `det_scores` [K] (class confidence),
+    `det_labels` [K].
+  """
+  if eval_step is None:
+    eval_step = make_eval_step(
+        model, height=height, width=width, n_bins=data_cfg.n_bins,
+        clip=data_cfg.clip, binning=data_cfg.binning,
+        conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold,
+        max_det=eval_cfg.max_detections)
+  seq_len, slots = eval_cfg.seq_len, eval_cfg.batch_size
+  seqs = list(source.sequences(config_name))
+  out = []
+  for g in range(0, len(seqs), slots):
+    group = seqs[g:g + slots]
+    lengths = [source.num_frames(config_name, s) for s in group]
+    rnn = model.initial_state(slots, height, width)
+    n_chunks = math.ceil(max(lengths) / seq_len)
+    for c in range(n_chunks):
+      frames = []
+      for b in range(slots):
+        row = []
+        for l in range(seq_len):
+          s = group[b] if b < len(group) else group[0]
+          i = min(c * seq_len + l, source.num_frames(config_name, s) - 1)
+          row.append(source.frame(config_name, s, i))
+        frames.append(row)
+      batch = input_pipeline.collate(frames, max_boxes=1, config_index={
+          config_name: 0}, min_events=data_cfg.min_events)
+      batch["reset"] = np.full((slots,), c == 0)
+      batch = {k: v for k, v in batch.items()
+               if k.startswith("ev_") or k in ("window_s", "reset")}
+      dets, valid, rnn = eval_step(variables, rnn, batch)
+      dets, valid = np.asarray(dets), np.asarray(valid)
+      for b, s in enumerate(group):
+        for l in range(seq_len):
+          i = c * seq_len + l
+          if i >= lengths[b]:
+            continue  # padding past the end of a shorter sequence
+          f = source.frame(config_name, s, i)
+          d = dets[l, b][valid[l, b]]
+          out.append({
+              "sequence_id": s, "frame_index": i, "t_end_us": f["t_end_us"],
+              "gt_boxes": f["boxes"], "gt_labels": f["labels"],
+              "det_boxes": np.stack([d[:, 0], d[:, 1], d[:, 2] - d[:, 0],
+                                     d[:, 3] - d[:, 1]], 1),
+              "det_scores": d[:, 5], "det_labels": d[:, 6].astype(np.int32)})
+  return out, eval_step
+
+
+def frame_metrics(frames, *, height, width, num_classes, protocol,
+                  skip_empty_frames=True, engine="pycocotools"):
+  """COCO metrics of predicted frames under an evaluation protocol.
+
+  The protocol's box filter (and initial skip) applies to GT and
+  detections alike. With `skip_empty_frames`, frames whose filtered GT is
+  empty are not evaluated (RVT/Prophesee: timestamps without GT are not
+  COCO images).
+  """
+  gt, det = [], []
+  for f in frames:
+    gk = eval_protocol.filter_boxes(f["gt_boxes"], f["t_end_us"], protocol)
+    if skip_empty_frames and not gk.any():
+      continue
+    dk = eval_protocol.filter_boxes(f["det_boxes"], f["t_end_us"], protocol)
+    gt.append((f["gt_boxes"][gk], f["gt_labels"][gk]))
+    det.append((f["det_boxes"][dk], f["det_scores"][dk], f["det_labels"][dk]))
+  return coco.coco_metrics(gt, det, height, width, num_classes,
+                           engine=engine)
+
+
+def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
+                     data_cfg, height, width, num_classes,
+                     log=print) -> dict[str, dict[str, float | None]]:
+  """Metrics per configuration (streamed prediction + COCO)."""
+  protocol = eval_protocol.get_protocol(eval_cfg.protocol, height=height,
+                                        width=width)
+  results, step = {}, None
+  for name in config_names:
+    frames, step = predict_split(model, variables, source, name,
+                                 eval_cfg=eval_cfg, data_cfg=data_cfg,
+                                 height=height, width=width, eval_step=step)
+    results[name] = frame_metrics(
+        frames, height=height, width=width, num_classes=num_classes,
+        protocol=protocol, skip_empty_frames=eval_cfg.skip_empty_frames,
+        engine=eval_cfg.engine)
+    ap = results[name]["AP"]
+    log(f"  {sensors.DISPLAY_NAMES.get(name, name):>7}: AP "
+        f"{'n/a' if ap is None else f'{ap:.4f}'}")
+  return results
+
+
+# ---------------------------------------------------------------------------
+# Score_k and the tables.
+
+
+def mean_std(values: Sequence[float | None]) -> dict[str, float | None]:
+  """Mean and sample std (ddof = 1, as the paper's ±); None-safe."""
+  v = [x for x in values if x is not None]
+  if not v:
+    return {"mean": None, "std": None, "n": 0}
+  std = float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+  return {"mean": float(np.mean(v)), "std": std, "n": len(v)}
+
+
+def test_set_scores(per_config: dict[str, dict]) -> dict[str, dict]:
+  """Score_k per test set k = 1..4 over the configurations present."""
+  scores = {}
+  for k, names in sensors.TEST_SETS.items():
+    present = [n for n in names if n in per_config]
+    if not present:
+      continue
+    metrics = per_config[present[0]].keys()
+    scores[str(k)] = {m: mean_std([per_config[n][m] for n in present])
+                      for m in metrics}
+  return scores
+
+
+def _pct(v):
+  return "–" if v is None else f"{100 * v:.2f}"
+
+
+def table2(columns: dict[str, dict[str, dict]]) -> str:
+  """Table-2 layout: AP (%) per configuration grouped by test set, with the
+  set average; one column per model, bold for the best of each row."""
+  names = list(columns)
+  lines = ["| test set | config | " + " | ".join(names) + " |",
+           "|---|---|" + "---|" * len(names)]
+  for k, cfgs in sensors.TEST_SETS.items():
+    rows = [(sensors.DISPLAY_NAMES[c], [columns[n]["per_config"].get(c, {})
+                                        .get("AP") for n in names])
+            for c in cfgs]
+    avg = [mean_std([columns[n]["per_config"].get(c, {}).get("AP")
+                     for c in cfgs])["mean"] for n in names]
+    rows.append(("Avg.", avg))
+    for i, (label, vals) in enumerate(rows):
+      if all(v is None for v in vals):
+        continue
+      best = max((v for v in vals if v is not None), default=None)
+      cells = [(f"**{_pct(v)}**" if len(vals) > 1 and v == best else _pct(v))
+               for v in vals]
+      lines.append(f"| {'S_test^' + str(k) if i == 0 else ''} | {label} | "
+                   + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def table3(columns: dict[str, dict[str, dict]]) -> str:
+  """Table-3 layout: Score_k (mean ± sample std, %) per metric and model."""
+  names = list(columns)
+  head = " | ".join(f"{m} {n}" for m in SCORE_METRICS for n in names)
+  lines = [f"| Score_k | {head} |",
+           "|---|" + "---|" * (len(SCORE_METRICS) * len(names))]
+  for k in ("1", "2", "3", "4"):
+    cells = []
+    for m in SCORE_METRICS:
+      vals = [columns[n]["test_sets"].get(k, {}).get(m, {}) for n in names]
+      means = [v.get("mean") for v in vals]
+      best = max((x for x in means if x is not None), default=None)
+      for v, mu in zip(vals, means):
+        if mu is None:
+          cells.append("–")
+          continue
+        s = f"{100 * mu:.1f} ± {100 * v['std']:.1f}"
+        cells.append(f"**{s}**" if len(names) > 1 and mu == best else s)
+    if any(c != "–" for c in cells):
+      lines.append(f"| Score_{k} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def results_markdown(columns: dict[str, dict], title: str) -> str:
+  return (f"# {title}\n\n## AP (%) per configuration (Table 2 layout)\n\n"
+          f"{table2(columns)}\n\n## Score_k, mean ± sample std over the "
+          f"test set's configurations (Table 3 layout)\n\n{table3(columns)}\n")
+
+
+def write_results(workdir, per_config: dict, meta: dict) -> dict:
+  """Writes results.json and results.md into `workdir`."""
+  workdir = pathlib.Path(workdir)
+  res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
+         "meta": meta}
+  (workdir / "results.json").write_text(json.dumps(res, indent=2))
+  (workdir / "results.md").write_text(results_markdown(
+      {meta.get("name", workdir.name): res},
+      f"Results: {meta.get('name', workdir.name)}"))
+  return res
+
+
+def load_results(workdir) -> dict[str, Any]:
+  path = pathlib.Path(workdir) / "results.json"
+  if not path.exists():
+    raise FileNotFoundError(f"{path} not found: run python -m evdg.evaluate "
+                            f"--workdir={workdir} first")
+  return json.loads(path.read_text())
+
+
+# ---------------------------------------------------------------------------
+# CLI.
+
+
+def evaluate_workdir(workdir, checkpoint="best", configs="all",
+                     split="test", log=print) -> dict:
+  """Restores `checkpoint` of a training workdir and evaluates it on every
+  configuration in `configs` (names or 'all'); writes results.json/.md."""
+  from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+  from data_pipeline import reader  # pylint: disable=g-import-not-at-top
+  from evdg import train as train_lib  # pylint: disable=g-import-not-at-top
+  config, model, variables, step, (h, w) = train_lib.load_trained(
+      workdir, checkpoint)
+  names = (list(sensors.ALL_CONFIGS) if configs == "all" else
+           [sensors.get(n.strip()).name for n in configs.split(",")
+            if n.strip()])
+  data_dir = config.data.data_dir or generate.default_data_dir()
+  with config.unlocked():
+    config.eval.configs = ",".join(names)
+  train_lib.ensure_dataset(config, names, log)
+  source = reader.FrameSource(config.data.preset, split, names, data_dir)
+  log(f"Evaluating {workdir} (step {step}, {checkpoint}) on the {split} "
+      f"split:")
+  per_config = evaluate_configs(
+      model, variables, source, names, eval_cfg=config.eval,
+      data_cfg=config.data, height=h, width=w,
+      num_classes=config.model.num_classes, log=log)
+  return write_results(workdir, per_config, {
+      "name": config.name, "checkpoint": checkpoint, "step": int(step),
+      "split": split, "preset": config.data.preset, "height": h, "width": w,
+      "train_mixture": sensors.parse_mixture(config.mixture)[0]})
+
+
+def compare(workdirs: Sequence[str]) -> str:
+  """Tables 2 and 3 side by side for several evaluated workdirs."""
+  loaded = [(pathlib.Path(wd), load_results(wd)) for wd in workdirs]
+  names = [r.get("meta", {}).get("name", p.name) for p, r in loaded]
+  if len(set(names)) < len(names):  # e.g. sweep runs of one config
+    names = [p.name for p, _ in loaded]
+  columns = dict(zip(names, (r for _, r in loaded)))
+  return results_markdown(columns, "Comparison: " + ", ".join(columns))
+
+
+_FLAGS = None
+
+
+def _define_flags():
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  flags.DEFINE_string("workdir", None, "A training workdir to evaluate.")
+  flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
+  flags.DEFINE_string("configs", "all",
+                      "all, or comma-separated names (base,e1,...)")
+  flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
+                    "Dataset split to evaluate on.")
+  flags.DEFINE_bool("compare", False, "Render the tables of the evaluated "
+                    "workdirs given as arguments side by side.")
+  flags.DEFINE_string("out", None, "With --compare: also write the markdown "
+                      "to this file.")
+  return flags.FLAGS
+
+
+def main(argv) -> None:
+  flags = _FLAGS
+  if flags.compare:
+    if len(argv) < 2:
+      raise SystemExit("--compare needs at least one workdir")
+    md = compare(argv[1:])
+    if flags.out:
+      pathlib.Path(flags.out).write_text(md)
+    print(md)
+    return
+  if len(argv) > 1:
+    raise SystemExit(f"unexpected arguments: {argv[1:]}")
+  if not flags.workdir:
+    raise SystemExit("--workdir (or --compare DIR ...) is required")
+  res = evaluate_workdir(flags.workdir, flags.checkpoint, flags.configs,
+                         flags.split)
+  print(results_markdown({res["meta"]["name"]: res}, res["meta"]["name"]))
+
+
+if __name__ == "__main__":
+  from absl import app  # pylint: disable=g-import-not-at-top
+  _FLAGS = _define_flags()
+  app.run(main)
