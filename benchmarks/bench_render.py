@@ -1,0 +1,82 @@
+"""Renderer throughput: frames/s and simulated seconds per wall second.
+
+For each resolution (180x320, 360x640, 720x1280) renders consecutive frames
+at a 200 Hz render rate with `render_many` (the batched path the dataset
+uses) and with per-frame `render`, and reports medians over repeats, plus
+"simulated seconds per wall-clock second" = (frames/s) / 200 and the cost of
+one label-frame `ground_truth`. Scene: town 0, route 0, clear weather,
+FoV 90 degrees (and 160 degrees, where near objects cover more pixels).
+
+  ./run.sh bench render            # full
+  ./run.sh bench render --quick    # a few frames, to check it runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from data_pipeline import world
+
+RESOLUTIONS = ((180, 320), (360, 640), (720, 1280))
+RENDER_HZ = 200.0
+
+
+def _time(fn, repeats: int) -> float:
+  out = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    fn()
+    out.append(time.perf_counter() - t0)
+  return statistics.median(out)
+
+
+def main():
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("--quick", action="store_true", help="few frames only")
+  ap.add_argument("--town", type=int, default=0)
+  ap.add_argument("--weather", type=int, default=0)
+  args = ap.parse_args()
+  n_frames = 8 if args.quick else 40
+  repeats = 1 if args.quick else 3
+  resolutions = RESOLUTIONS[:2] if args.quick else RESOLUTIONS
+  # Machine calibration: the cost of one float32 multiply per element on a
+  # frame-sized array, so figures from different (or loaded) machines can be
+  # compared; the renderer costs roughly a few dozen such operations per
+  # pixel.
+  a = np.random.default_rng(0).random(320 * 180, np.float32)
+  b = a.copy()
+  calib = _time(lambda: [np.multiply(a, b, out=b) for _ in range(200)],
+                repeats) / (200 * a.size)
+  print(f"calibration: {1e9 * calib:.2f} ns per float32 multiply "
+        f"(well under 1 ns on an idle x86 core)")
+  t0 = time.perf_counter()
+  scene = world.Scene.create(args.town, 0, weather=args.weather)
+  print(f"scene create: {1e3 * (time.perf_counter() - t0):.1f} ms "
+        f"({len(scene.traffic)} vehicles, {len(scene.town.static)} scenery "
+        f"cuboids, weather {scene.weather.kind})")
+  print(f"{'HxW':>10} {'fov':>5} {'many ms/f':>10} {'single ms/f':>12} "
+        f"{'frames/s':>9} {'sim s/wall s @200Hz':>20} {'gt ms':>7}")
+  for h, w in resolutions:
+    for fov in (90.0, 160.0):
+      cam = world.Camera(w, h, fov)
+      times = 5.0 + np.arange(n_frames) / RENDER_HZ
+      world.render(scene, cam, 5.0)  # build the per-camera caches
+      many = _time(lambda: world.render_many(scene, cam, times), repeats)
+      single = _time(lambda: [world.render(scene, cam, t)
+                              for t in times[: max(2, n_frames // 4)]],
+                     repeats) / max(2, n_frames // 4)
+      fr = world.render(scene, cam, 5.0)
+      gt = _time(lambda: world.ground_truth(scene, cam, 5.0, fr.instance),
+                 repeats)
+      ms = 1e3 * many / n_frames
+      fps = n_frames / many
+      print(f"{h:>4}x{w:<5} {fov:>5.0f} {ms:>10.2f} {1e3 * single:>12.2f} "
+            f"{fps:>9.1f} {fps / RENDER_HZ:>20.3f} {1e3 * gt:>7.2f}")
+
+
+if __name__ == "__main__":
+  main()

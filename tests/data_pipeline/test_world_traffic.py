@@ -1,0 +1,70 @@
+"""Traffic and routes: kinds, oncoming traffic, lane changes, no collisions."""
+
+import numpy as np
+
+from data_pipeline import world
+from data_pipeline.world import traffic
+
+
+def _footprints_overlap(traj_a, traj_b, times):
+  xa, za, _ = traj_a.pose(times)
+  xb, zb, _ = traj_b.pose(times)
+  near_x = (np.abs(xa[:, :, None] - xb[:, None, :])
+            < (traj_a.width[:, None] + traj_b.width[None, :]) / 2)
+  near_z = (np.abs(za[:, :, None] - zb[:, None, :])
+            < (traj_a.length[:, None] + traj_b.length[None, :]) / 2)
+  return (near_x & near_z).any(0)
+
+
+def test_traffic_is_varied_and_never_collides():
+  kinds, oncoming, changes, ego_changes = set(), 0, 0, 0
+  for town in range(6):
+    s = world.Scene.create(town=town, route=0, duration_s=20.0)
+    tr = s.traffic
+    assert len(tr) > 0
+    np.testing.assert_array_equal(tr.track, np.arange(1, len(tr) + 1))
+    kinds |= set(tr.kind.tolist())
+    oncoming += int(np.sum(tr.traj.direction < 0))
+    changes += int(np.sum(tr.traj.x_to != tr.traj.x_from))
+    ego_changes += int(s.ego.x_to[0] != s.ego.x_from[0])
+    times = np.linspace(0, s.duration_s, 101)
+    clash = _footprints_overlap(tr.traj, tr.traj, times)
+    np.fill_diagonal(clash, False)
+    assert not clash.any()
+    assert not _footprints_overlap(tr.traj, s.ego, times).any()
+    # Vehicles drive at their own speeds along their lanes.
+    assert np.unique(np.round(tr.traj.speed, 3)).size > 1
+  assert kinds == {traffic.CAR, traffic.BUS, traffic.TRUCK}
+  assert oncoming > 0 and changes > 0 and ego_changes > 0
+
+
+def test_kinds_have_different_sizes():
+  s = world.Scene.create(town=3, route=2, duration_s=20.0)
+  length = s.traffic.traj.length
+  k = s.traffic.kind
+  for big in (traffic.BUS, traffic.TRUCK):
+    if np.any(k == big) and np.any(k == traffic.CAR):
+      assert length[k == big].min() > length[k == traffic.CAR].max()
+
+
+def test_poses_are_analytic_and_smooth():
+  s = world.Scene.create(town=1, route=3, duration_s=10.0)
+  tr = s.traffic.traj
+  t = np.array([2.0, 2.0 + 1e-4])
+  x, z, yaw = tr.pose(t)
+  # Z advances at the vehicle's own speed in its direction.
+  np.testing.assert_allclose((z[1] - z[0]) / 1e-4, tr.direction * tr.speed,
+                             rtol=1e-6)
+  # The heading follows the velocity (lane changes yaw the vehicle).
+  vx = (x[1] - x[0]) / 1e-4
+  np.testing.assert_allclose(np.tan(yaw[0]) * tr.direction * tr.speed, vx,
+                             atol=1e-3)
+
+
+def test_weather_drawn_from_seeds_is_deterministic():
+  a = world.Scene.create(town=4, route=1, duration_s=3.0)
+  b = world.Scene.create(town=4, route=1, duration_s=3.0)
+  assert a.weather == b.weather and a.weather_id == b.weather_id
+  kinds = {world.Scene.create(town=4, route=r, duration_s=3.0).weather.kind
+           for r in range(12)}
+  assert len(kinds) >= 3
