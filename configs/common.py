@@ -112,7 +112,9 @@ def base_config(arg: str | None, mixture_name: str,
   c.data.clip = 10
   c.data.binning = "window"  # or "rvt" (first/last event normalisation)
   c.data.max_boxes = 32 if mode != "smoke" else 8
-  c.data.min_events = 4096 if mode != "smoke" else 1024
+  # Smallest padded event count per window; the bucket grows (powers of
+  # two) when a window holds more, each growth costs one recompile.
+  c.data.min_events = {"smoke": 16384, "cpu": 65536, "paper": 1 << 20}[mode]
 
   c.mixture = mixture(mixture_name)
 

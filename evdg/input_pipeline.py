@@ -222,6 +222,10 @@ class BatchIterator:
     self.max_boxes, self.min_events = max_boxes, min_events
     self.max_events = max_events
     self.config_index = {n: i for i, n in enumerate(sampler.names)}
+    # High-water mark of the event bucket: it only grows, so the jitted
+    # step recompiles at most a few times early in a run, never back and
+    # forth between bucket sizes.
+    self.bucket = min_events
 
   def __iter__(self):
     return self
@@ -232,7 +236,8 @@ class BatchIterator:
     frames = [[self.source.frame(s.config, s.sequence_id, s.start + l)
                for l in range(L)] for s in slots]
     batch = collate(frames, self.max_boxes, self.config_index,
-                    self.min_events, self.max_events)
+                    self.bucket, self.max_events)
+    self.bucket = batch["ev_t"].shape[-1]
     batch["reset"] = np.asarray([s.reset for s in slots], bool)
     batch["stream_row"] = np.asarray([s.stream for s in slots], bool)
     batch["aug_seed"] = np.asarray([s.aug_seed for s in slots], np.int32)

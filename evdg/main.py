@@ -28,6 +28,10 @@ flags.DEFINE_string("compilation_cache", ".cache/jax",
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if not FLAGS["verbosity"].present:
+    # TFDS and orbax log every file they touch at INFO; keep the console to
+    # the progress bar and the results unless -v is given.
+    logging.set_verbosity(logging.WARNING)
   # Set up JAX before any computation happens.
   import jax  # pylint: disable=g-import-not-at-top
   if FLAGS.platform:

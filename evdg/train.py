@@ -106,7 +106,10 @@ def create_train_state(config, model, tx, rng, height, width) -> TrainState:
       step=jnp.int32(0), params=params,
       batch_stats=variables.get("batch_stats", {}),
       opt_state=tx.init(params), rng=run_rng,
-      rnn=model.initial_state(b, height, width))
+      # Distinct buffers per leaf: the state is donated to the step, and an
+      # initial state may share one zeros array between leaves (LSTM h, c).
+      rnn=jax.tree.map(lambda a: jnp.array(a, copy=True),
+                       model.initial_state(b, height, width)))
 
 
 def make_train_step(config, model, tx, schedule, height, width):

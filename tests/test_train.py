@@ -1,0 +1,187 @@
+"""End-to-end training tests on the `smoke` dataset preset.
+
+One session-scoped smoke dataset (built with the real world + simulator)
+serves every test. Each run is a few steps of the tiny model.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import joint, static
+from data_pipeline import generate
+from evdg import metrics_log
+from evdg import train
+
+SMOKE_CONFIGS = ("base", "e1", "e3", "e4", "e6", "e7", "e9")
+TRAIN_KEYS = {
+    "train/loss", "train/iou_loss", "train/conf_loss", "train/cls_loss",
+    "train/num_fg", "train/total_loss", "train/lr", "train/l2_grads",
+    "train/l2_params", "perf/data_fraction", "perf/frames_per_s"}
+METRICS = {"AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L"}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fast_compiles():
+  # A few steps of a tiny model: compile time dominates, so trade run speed
+  # for compile speed (as flax's imagenet train test does).
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield
+  jax.config.update("jax_disable_most_optimizations", False)
+
+
+@pytest.fixture(scope="session")
+def smoke_data(tmp_path_factory):
+  d = tmp_path_factory.mktemp("smoke_data")
+  generate.run("smoke", list(SMOKE_CONFIGS), str(d), progress=False)
+  return str(d)
+
+
+def _config(module, arg, data_dir, **overrides):
+  c = module.get_config(arg)
+  c.data.data_dir = data_dir
+  c.data.build_if_missing = False
+  c.progress = False
+  for k, v in overrides.items():
+    node = c
+    *path, leaf = k.split(".")
+    for p in path:
+      node = node[p]
+    node[leaf] = v
+  return c
+
+
+def _check_run(workdir, out, expect_keys):
+  rows = metrics_log.read_metrics(pathlib.Path(workdir) / "metrics.jsonl")
+  train_rows = [r for r in rows if "train/loss" in r]
+  assert [r["step"] for r in train_rows] == [1, 2, 3]
+  for r in train_rows[1:]:
+    assert set(r) - {"step"} == expect_keys
+    assert all(np.isfinite(v) for k, v in r.items())
+  val_rows = [r for r in rows if "val/AP" in r]
+  assert val_rows and 0 <= val_rows[-1]["val/AP"] <= 1
+  res = json.loads((pathlib.Path(workdir) / "results.json").read_text())
+  assert set(res["per_config"]) == {"base", "e3", "e9"}
+  for m in res["per_config"].values():
+    assert set(m) == METRICS
+    assert all(v is None or 0 <= v <= 1 for v in m.values())
+  assert set(res["test_sets"]) == {"1"}
+  assert set(res["test_sets"]["1"]["AP"]) == {"mean", "std", "n"}
+  assert (pathlib.Path(workdir) / "results.md").read_text().startswith("# ")
+  assert (pathlib.Path(workdir) / "config.json").exists()
+  assert out["final_step"] == 3
+  assert (pathlib.Path(workdir) / "checkpoints" / "3").is_dir()
+
+
+def test_smoke_rvt_joint(smoke_data, tmp_path):
+  out = train.train_and_evaluate(_config(joint, "smoke", smoke_data),
+                                 str(tmp_path))
+  _check_run(tmp_path, out, TRAIN_KEYS)
+
+
+def test_smoke_ssms_static_with_h2(smoke_data, tmp_path):
+  cfg = _config(static, "smoke,backbone=ssms", smoke_data)
+  assert cfg.mixture.names == "base" and cfg.loss.h2_weight > 0
+  out = train.train_and_evaluate(cfg, str(tmp_path))
+  _check_run(tmp_path, out, TRAIN_KEYS | {"train/h2"})
+
+
+def test_killed_run_resumes_to_the_same_numbers(smoke_data, tmp_path,
+                                                 monkeypatch):
+  cfg = lambda: _config(joint, "smoke", smoke_data,
+                        **{"train.eval_every": 0})
+  ref = train.train_and_evaluate(cfg(), str(tmp_path / "ref"))
+  # Kill the second run in the middle of step 3 (after the step-2 save).
+  calls = {"n": 0}
+  orig = train.input_pipeline.BatchIterator.__next__
+
+  def dying_next(self):
+    calls["n"] += 1
+    if calls["n"] == 3:
+      raise KeyboardInterrupt("killed")
+    return orig(self)
+
+  monkeypatch.setattr(train.input_pipeline.BatchIterator, "__next__",
+                      dying_next)
+  with pytest.raises(KeyboardInterrupt):
+    train.train_and_evaluate(cfg(), str(tmp_path / "run"))
+  monkeypatch.setattr(train.input_pipeline.BatchIterator, "__next__", orig)
+  assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints")
+                .iterdir() if p.name.isdigit()) == [2]
+  resumed = train.train_and_evaluate(cfg(), str(tmp_path / "run"))
+  # Same numbers exactly (timing figures aside).
+  strip = lambda d: {k: v for k, v in d.items() if not k.startswith("perf")}
+  assert strip(resumed["train"]) == strip(ref["train"])
+  assert resumed["results"]["per_config"] == ref["results"]["per_config"]
+  rows = metrics_log.read_metrics(tmp_path / "run" / "metrics.jsonl")
+  assert [r["step"] for r in rows] == [1, 2, 3]
+
+
+def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
+                                                   monkeypatch):
+  orig = train.make_train_step
+
+  def poisoned(*a, **k):
+    step_fn = orig(*a, **k)
+
+    def fn(state, batch):
+      new, m = step_fn(state, batch)
+      m = dict(m)
+      m["train/total_loss"] = jnp.where(state.step >= 2, jnp.nan,
+                                        m["train/total_loss"])
+      return new, m
+    return fn
+
+  monkeypatch.setattr(train, "make_train_step", poisoned)
+  cfg = _config(joint, "smoke", smoke_data,
+                **{"train.eval_every": 0})
+  with pytest.raises(train.NonFiniteLossError, match="step 2"):
+    train.train_and_evaluate(cfg, str(tmp_path))
+  ck = sorted(p.name for p in (tmp_path / "checkpoints").iterdir()
+              if p.name.isdigit())
+  assert ck == ["2"]
+
+
+_TWO_DEVICES = r"""
+import os, sys, json
+sys.path.insert(0, os.getcwd())
+import jax
+jax.config.update("jax_platforms", "cpu")
+jax.config.update("jax_disable_most_optimizations", True)
+from configs import joint
+from evdg import train
+import numpy as np
+assert len(jax.devices()) == 2, jax.devices()
+out = {}
+for n in (1, 2):
+  c = joint.get_config("smoke")
+  c.data.data_dir = sys.argv[1]
+  c.data.build_if_missing = False
+  c.progress = False
+  c.num_devices = n
+  c.train.steps = 2
+  c.train.eval_every = 0
+  c.eval.configs = "base"
+  r = train.train_and_evaluate(c, os.path.join(sys.argv[2], str(n)))
+  out[n] = r["train"]["train/total_loss"]
+print(json.dumps(out))
+"""
+
+
+def test_two_fake_devices_give_the_same_loss(smoke_data, tmp_path):
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+             JAX_PLATFORMS="cpu")
+  repo = pathlib.Path(__file__).resolve().parents[1]
+  p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, smoke_data,
+                      str(tmp_path)], cwd=repo, env=env, capture_output=True,
+                     text=True, timeout=900)
+  assert p.returncode == 0, p.stderr[-3000:]
+  out = json.loads(p.stdout.strip().splitlines()[-1])
+  assert out["1"] == pytest.approx(out["2"], rel=1e-4)
