@@ -1,0 +1,163 @@
+"""The TFDS builder: one builder config per (size preset, sensor config).
+
+Layout decision: a builder config is named `<preset>_<sensor>` (e.g.
+`small_e3`, 3 presets x 14 sensors = 42 configs), each with the splits
+`train`, `validation` and `test`. Reading one configuration's split therefore
+opens exactly one array_record file; building one configuration never touches
+another's files, so `generate --configs=e3` can add a configuration to a preset
+later, and a configuration is complete exactly when TFDS has finalised its
+directory (TFDS writes into an `.incomplete` directory and renames it).
+
+The builder does no rendering itself: `data_pipeline.generate` renders and
+simulates each sequence into per-sequence raw shards (resumable, atomic), then
+calls `download_and_prepare` here, which packs the finished shards of one
+configuration into array_record, in sequence order (shuffling disabled).
+The record index of each sequence (first record, length) is stored in the
+dataset metadata, so readers get ordered access without scanning.
+
+On disk: `<data_dir>/evdg_dataset/<preset>_<sensor>/<version>/
+evdg_dataset-<split>.array_record-0000X-of-0000N`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import tensorflow_datasets as tfds
+
+from data_pipeline import presets as presets_lib
+from data_pipeline import schema
+from evdg import sensors as sensors_lib
+
+BUILDER_NAME = "evdg_dataset"
+_VERSION = "1.0.0"
+
+
+def builder_config_name(preset: str, sensor: str) -> str:
+  """The TFDS config name of (preset, sensor), e.g. "small_e3"."""
+  presets_lib.get(preset)
+  return f"{preset}_{sensors_lib.get(sensor).name}"
+
+
+@dataclasses.dataclass(kw_only=True)
+class EvdgConfig(tfds.core.BuilderConfig):
+  """A builder config: a size preset and one sensor configuration."""
+  preset: str = "small"
+  sensor: str = "base"
+
+
+def _all_configs() -> list[EvdgConfig]:
+  out = []
+  for p in presets_lib.PRESETS.values():
+    for s in sensors_lib.ALL_CONFIGS:
+      sc = sensors_lib.get(s)
+      out.append(EvdgConfig(
+          name=builder_config_name(p.name, s), preset=p.name, sensor=s,
+          description=(
+              f"preset {p.name} ({p.height}x{p.width}, "
+              f"{p.num_sequences()} sequences x {p.duration_s} s), sensor "
+              f"{s}: C+={sc.pos_threshold} C-={sc.neg_threshold} "
+              f"T_r={sc.refractory_us} us FoV={sc.fov_deg} deg")))
+  return out
+
+
+def features() -> tfds.features.FeaturesDict:
+  """The on-disk features: `schema.to_record`'s flat record.
+
+  Event columns are raw little-endian bytes (`Encoding.BYTES`): decoding is a
+  `np.frombuffer`, where a protobuf int list would be parsed value by value.
+  """
+  enc = tfds.features.Encoding.BYTES
+  t = tfds.features.Tensor
+  s = tfds.features.Scalar
+  return tfds.features.FeaturesDict({
+      "events_t": t(shape=(None,), dtype=np.int64, encoding=enc),
+      "events_x": t(shape=(None,), dtype=np.uint16, encoding=enc),
+      "events_y": t(shape=(None,), dtype=np.uint16, encoding=enc),
+      "events_p": t(shape=(None,), dtype=np.uint8, encoding=enc),
+      "boxes": t(shape=(None, 4), dtype=np.float32),
+      "labels": t(shape=(None,), dtype=np.int32),
+      "track_ids": t(shape=(None,), dtype=np.int32),
+      "config": tfds.features.Text(),
+      "town": s(dtype=np.int32),
+      "route": s(dtype=np.int32),
+      "sequence_id": tfds.features.Text(),
+      "frame_index": s(dtype=np.int32),
+      "t_start_us": s(dtype=np.int64),
+      "t_end_us": s(dtype=np.int64),
+      "height": s(dtype=np.int32),
+      "width": s(dtype=np.int32),
+  })
+
+
+class EvdgDataset(tfds.core.GeneratorBasedBuilder):
+  """Procedural driving sequences seen by 14 DVS configurations."""
+
+  VERSION = tfds.core.Version(_VERSION)
+  RELEASE_NOTES = {_VERSION: "Procedural world, CARLA-semantics DVS."}
+  BUILDER_CONFIGS = _all_configs()
+  DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,
+                                            "base")
+
+  def __init__(self, *, raw_dir: str | os.PathLike | None = None, **kwargs):
+    """Args:
+      raw_dir: root of the raw per-sequence shards written by
+        `data_pipeline.generate` (needed to build, not to read).
+      **kwargs: `tfds.core.GeneratorBasedBuilder` arguments (`config`,
+        `data_dir`, `file_format`, ...).
+    """
+    self._raw_dir = raw_dir
+    super().__init__(**kwargs)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    return self.dataset_info_from_configs(
+        features=features(),
+        disable_shuffling=True,  # keep sequences contiguous and in order
+        metadata=tfds.core.MetadataDict(),
+        homepage="https://github.com/evdg",
+    )
+
+  def _split_generators(self, dl_manager):
+    del dl_manager  # nothing to download: the raw shards are local
+    # Imported here: generate imports this package (for building).
+    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+    if self._raw_dir is None:
+      raise ValueError("EvdgDataset needs raw_dir to build; build with "
+                       "`python -m data_pipeline.generate`")
+    preset = presets_lib.get(self.builder_config.preset)
+    sensor = self.builder_config.sensor
+    shards, index = {}, {}
+    for split in presets_lib.SPLITS:
+      paths = []
+      start = 0
+      index[split] = []
+      for town, route in preset.sequences(split):
+        path = generate.shard_path(self._raw_dir, preset.name, sensor, split,
+                                   town, route)
+        if not os.path.exists(path):
+          raise FileNotFoundError(
+              f"raw shard {path} is missing: run `python -m "
+              f"data_pipeline.generate --preset={preset.name} "
+              f"--configs={sensor}` first")
+        paths.append(path)
+        n = preset.frames_per_sequence
+        index[split].append(
+            [generate.sequence_id(preset.name, sensor, town, route), start,
+             n])
+        start += n
+      shards[split] = paths
+    # Saved to metadata.json with the dataset info once the build succeeds.
+    self.info.metadata["sequences"] = index
+    self.info.metadata["preset"] = preset.name
+    self.info.metadata["sensor"] = sensors_lib.get(sensor).to_dict()
+    return {split: self._generate_examples(paths)
+            for split, paths in shards.items()}
+
+  def _generate_examples(self, paths):
+    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+    for si, path in enumerate(paths):
+      for ex in generate.read_shard(path):
+        # Zero-padded keys sort in generation order (shuffling is disabled).
+        yield f"{si:06d}_{ex['frame_index']:06d}", schema.to_record(ex)

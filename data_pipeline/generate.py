@@ -1,0 +1,584 @@
+"""Generates the 14-configuration event dataset (resumable, with an ETA).
+
+  python -m data_pipeline.generate --preset=small --configs=all
+  python -m data_pipeline.generate --preset=smoke --configs=base,e3 \\
+      --data_dir=/tmp/evdg
+
+Per sequence (town, route) and per distinct field of view, the world is
+rendered ONCE at `render_hz` and the frames feed one streaming DVS simulator
+per sensor configuration with that FoV: threshold and refractory changes only
+re-run the simulator on the same frames (8 configurations share the 90 deg
+render, E10 shares E7's 45 deg). Rendering is chunked by label period, so
+memory stays at one label period of frames whatever the sequence length.
+Events are cut into windows [t_end - 50 ms, t_end) ending at each 20 Hz label
+frame; boxes come from `world.ground_truth` at the label frame, filtered by
+`world.filter_boxes`, with the fine class merged by `schema.FINE_TO_MERGED`.
+
+Resumability. Work happens in two stages with atomic completion markers:
+  1. raw shards, one file per (config, split, sequence) under
+     `<data_dir>/evdg_raw/<preset>/<config>/<split>/`, written to a temporary
+     name and renamed (`os.replace`) when complete: a file with its final name
+     is a finished sequence; stale temporary files are ignored and removed;
+  2. once all shards of a configuration exist, TFDS packs them into
+     array_record (`data_pipeline/evdg_dataset`); TFDS writes into an
+     `.incomplete` directory and renames it when done, so a configuration
+     reads as built only when it is whole. The raw shards are then deleted
+     (unless --keep_raw).
+A killed run, started again with the same arguments, skips finished
+configurations and sequences and redoes only the unfinished ones; because
+every sequence is generated from its seeds alone, the result equals an
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import glob
+import importlib
+import json
+import os
+import shutil
+import sys
+import time
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from data_pipeline import presets as presets_lib
+from data_pipeline import schema
+from evdg import sensors as sensors_lib
+from evdg.events.types import EVENT_DTYPE, empty_events
+
+RAW_DIRNAME = "evdg_raw"
+SHARD_FORMAT = 1  # bump when the raw shard layout changes
+
+
+def default_data_dir() -> str:
+  """`$EVDG_DATA_DIR`, else `<repo>/data` (git-ignored)."""
+  env = os.environ.get("EVDG_DATA_DIR")
+  if env:
+    return env
+  return os.path.join(os.path.dirname(os.path.dirname(
+      os.path.abspath(__file__))), "data")
+
+
+def sequence_id(preset: str, config: str, town: int, route: int) -> str:
+  """Unique id of a sequence: e.g. "evdg-small-e3-t00r01"."""
+  return f"evdg-{preset}-{config}-t{town:02d}r{route:02d}"
+
+
+def shard_path(raw_dir: str, preset: str, config: str, split: str, town: int,
+               route: int) -> str:
+  """Final path of the raw shard of one (config, split, sequence)."""
+  return os.path.join(raw_dir, preset, config, split,
+                      f"t{town:02d}r{route:02d}.npz")
+
+
+def build_command(preset: str, configs: Sequence[str] | str = "all",
+                  data_dir: str | None = None) -> str:
+  """The shell command that builds (preset, configs) into data_dir."""
+  cfg = configs if isinstance(configs, str) else ",".join(configs)
+  cmd = f"python -m data_pipeline.generate --preset={preset} --configs={cfg}"
+  if data_dir is not None and os.path.abspath(data_dir) != os.path.abspath(
+      default_data_dir()):
+    cmd += f" --data_dir={data_dir}"
+  return cmd
+
+
+def parse_configs(spec: str | Sequence[str]) -> list[str]:
+  """"all" or a comma-separated list of names -> canonical config names.
+
+  Raises:
+    ValueError: on an empty list, an unknown or a repeated name.
+  """
+  if isinstance(spec, str):
+    if spec.strip().lower() == "all":
+      return list(sensors_lib.ALL_CONFIGS)
+    names = [s.strip() for s in spec.split(",")]
+  else:
+    names = list(spec)
+  if not names or any(not n for n in names):
+    raise ValueError(f"--configs must be 'all' or a comma-separated list of "
+                     f"configuration names, got {spec!r}")
+  out = [sensors_lib.get(n).name for n in names]  # raises on unknown names
+  dup = sorted({n for n in out if out.count(n) > 1})
+  if dup:
+    raise ValueError(f"--configs names {dup} more than once")
+  return out
+
+
+# ---------------------------------------------------------------------------
+# Producing the examples of one sequence for the configurations of one FoV.
+
+
+def _default_world():
+  return importlib.import_module("data_pipeline.world")
+
+
+def _default_simulator():
+  return importlib.import_module("evdg.events.simulator")
+
+
+def _render_times_us(preset: presets_lib.Preset) -> np.ndarray:
+  """Times of all rendered frames: 0, dt, ..., duration (int64 us)."""
+  if 1_000_000 % preset.render_hz:
+    raise ValueError(f"render_hz={preset.render_hz} must divide 1e6")
+  dt = 1_000_000 // preset.render_hz
+  n = preset.frames_per_sequence * preset.substeps
+  return np.arange(n + 1, dtype=np.int64) * dt
+
+
+def produce_group(preset: presets_lib.Preset, town: int, route: int,
+                  sensors: Sequence[sensors_lib.SensorConfig], *,
+                  world=None, simulator=None,
+                  on_frame: Callable[[], None] | None = None,
+                  timings: dict[str, float] | None = None
+                  ) -> dict[str, list[dict[str, Any]]]:
+  """Renders one sequence at one FoV and simulates each sensor on it.
+
+  Args:
+    preset: the size preset (resolution, duration, rates, window).
+    town: town index (seed of layout, textures and traffic).
+    route: route index within the town.
+    sensors: sensor configurations, all with the same `fov_deg`.
+    world: the world module (default `data_pipeline.world`): `Scene`,
+      `Camera`, `render` (and `render_many` if it has one), `ground_truth`,
+      `filter_boxes`.
+    simulator: the simulator module (default `evdg.events.simulator`):
+      `DVSSimulator`, `log_intensity`.
+    on_frame: called after each label frame (progress).
+    timings: if given, wall seconds are added under "render",
+      "ground_truth" and "simulate/<config>" (benchmarks).
+
+  Returns:
+    config name -> the sequence's schema examples, in frame order.
+  """
+  if not sensors:
+    raise ValueError("produce_group needs at least one sensor")
+  fovs = {s.fov_deg for s in sensors}
+  if len(fovs) != 1:
+    raise ValueError(f"sensors of one group must share the FoV, got {fovs}")
+  world = world or _default_world()
+  simulator = simulator or _default_simulator()
+  h, w = preset.height, preset.width
+  scene = world.Scene.create(town, route, duration_s=preset.duration_s)
+  camera = world.Camera(w, h, fovs.pop())
+  times = _render_times_us(preset)
+  sims = {s.name: simulator.DVSSimulator(s, h, w) for s in sensors}
+  eps = {s.name: s.log_eps for s in sensors}
+  pending = {s.name: empty_events() for s in sensors}
+  out = {s.name: [] for s in sensors}
+
+  def logs_of(gray):  # one log per distinct eps (all 1e-3 in the paper)
+    cache = {}
+    return {n: cache.setdefault(e, simulator.log_intensity(gray, e))
+            for n, e in eps.items()}
+
+  timings = {} if timings is None else timings
+  clock = time.perf_counter
+
+  def tick(key, t0):
+    timings[key] = timings.get(key, 0.0) + clock() - t0
+
+  t0 = clock()
+  if hasattr(world, "render_many"):  # batched: same frames, faster
+    render_many = lambda t_s: world.render_many(scene, camera, t_s.tolist())
+  else:
+    render_many = lambda t_s: [world.render(scene, camera, float(t))
+                               for t in t_s]
+  frame0 = world.render(scene, camera, 0.0)
+  tick("render", t0)
+  t0 = clock()
+  for n, lg in logs_of(frame0.gray).items():
+    sims[n].reset(lg, int(times[0]))
+  tick("simulate", t0)
+  k_sub = preset.substeps
+  for k in range(preset.frames_per_sequence):
+    ts = times[k * k_sub + 1:(k + 1) * k_sub + 1]
+    t0 = clock()
+    frames = render_many(ts / 1e6)
+    gray = np.stack([f.gray for f in frames])
+    tick("render", t0)
+    t0 = clock()
+    logs = logs_of(gray)
+    tick("simulate", t0)
+    for n, lg in logs.items():
+      t0 = clock()
+      ev = sims[n].step(lg, ts)
+      pending[n] = np.concatenate([pending[n], ev]) if pending[n].size else ev
+      tick(f"simulate/{n}", t0)
+    t_end = int(ts[-1])
+    t_start = t_end - preset.window_us
+    t0 = clock()
+    gt = world.ground_truth(scene, camera, float(t_end) / 1e6,
+                            instance=frames[-1].instance)
+    boxes, labels, tids = _filter_gt(world, gt, h, w)
+    tick("ground_truth", t0)
+    for s in sensors:
+      ev = pending[s.name]
+      i0, i1 = np.searchsorted(ev["t"], [t_start, t_end], side="left")
+      window, pending[s.name] = ev[i0:i1], ev[i1:]
+      out[s.name].append(schema.make_example(
+          events=np.ascontiguousarray(window), boxes=boxes, labels=labels,
+          track_ids=tids, config=s.name, town=int(town), route=int(route),
+          sequence_id=sequence_id(preset.name, s.name, town, route),
+          frame_index=k, t_start_us=t_start, t_end_us=t_end, height=h,
+          width=w))
+    if on_frame is not None:
+      on_frame()
+  return out
+
+
+def _filter_gt(world, gt: dict, height: int, width: int):
+  """World ground truth -> (boxes, merged labels, track ids), filtered.
+
+  Keeps boxes that pass the paper's size filter and are at least partly
+  visible in the instance buffer (a fully occluded vehicle leaves no events).
+  """
+  boxes = np.asarray(gt["boxes"], np.float32).reshape(-1, 4)
+  fine = np.asarray(gt["labels"], np.int32).reshape(-1)
+  tids = np.asarray(gt["track_ids"], np.int32).reshape(-1)
+  keep = np.asarray(world.filter_boxes(boxes, height, width), bool)
+  if "visible_fraction" in gt:
+    keep &= np.asarray(gt["visible_fraction"]).reshape(-1) > 0
+  merged = np.array([schema.FINE_TO_MERGED[int(c)] for c in fine[keep]],
+                    np.int32)
+  return boxes[keep], merged, tids[keep]
+
+
+# ---------------------------------------------------------------------------
+# Raw shards: one sequence of one configuration, written atomically.
+
+
+def write_shard(path: str, examples: Sequence[dict[str, Any]],
+                meta: dict[str, Any]) -> None:
+  """Writes one sequence's examples to `path` atomically (temp + rename).
+
+  Args:
+    path: final `.npz` path; exists only once the write is complete.
+    examples: schema examples of one sequence, frame order.
+    meta: JSON-able metadata stored alongside (preset, split, sensor, ...).
+  """
+  ev = [e["events"] for e in examples]
+  ev_off = np.cumsum([0] + [len(e) for e in ev]).astype(np.int64)
+  nb = [len(e["labels"]) for e in examples]
+  box_off = np.cumsum([0] + nb).astype(np.int64)
+  cat = np.concatenate(ev) if ev else empty_events()
+  first = examples[0]
+  meta = dict(meta, shard_format=SHARD_FORMAT,
+              **{k: first[k] for k in ("config", "town", "route",
+                                       "sequence_id", "height", "width")})
+  arrays = dict(
+      events_t=cat["t"], events_x=cat["x"], events_y=cat["y"],
+      events_p=cat["p"], event_offsets=ev_off,
+      boxes=np.concatenate([e["boxes"] for e in examples]).reshape(-1, 4),
+      labels=np.concatenate([e["labels"] for e in examples]),
+      track_ids=np.concatenate([e["track_ids"] for e in examples]),
+      box_offsets=box_off,
+      frame_index=np.array([e["frame_index"] for e in examples], np.int64),
+      t_start_us=np.array([e["t_start_us"] for e in examples], np.int64),
+      t_end_us=np.array([e["t_end_us"] for e in examples], np.int64),
+      meta=np.array(json.dumps(meta, sort_keys=True)))
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  tmp = f"{path}.tmp-{os.getpid()}.npz"
+  with open(tmp, "wb") as f:
+    np.savez(f, **arrays)
+    f.flush()
+    os.fsync(f.fileno())
+  os.replace(tmp, path)
+
+
+def read_shard(path: str) -> list[dict[str, Any]]:
+  """Reads a raw shard back into validated schema examples (frame order)."""
+  with np.load(path, allow_pickle=False) as z:
+    meta = json.loads(str(z["meta"]))
+    if meta.get("shard_format") != SHARD_FORMAT:
+      raise ValueError(f"{path}: shard format {meta.get('shard_format')} != "
+                       f"{SHARD_FORMAT}; delete it and regenerate")
+    cols = {c: z[f"events_{c}"] for c in "txyp"}
+    eo, bo = z["event_offsets"], z["box_offsets"]
+    boxes, labels, tids = z["boxes"], z["labels"], z["track_ids"]
+    fi, ts, te = z["frame_index"], z["t_start_us"], z["t_end_us"]
+  out = []
+  for i in range(len(fi)):
+    ev = np.empty((eo[i + 1] - eo[i],), EVENT_DTYPE)
+    for c in "txyp":
+      ev[c] = cols[c][eo[i]:eo[i + 1]]
+    sl = slice(bo[i], bo[i + 1])
+    out.append(schema.make_example(
+        events=ev, boxes=boxes[sl], labels=labels[sl], track_ids=tids[sl],
+        config=meta["config"], town=int(meta["town"]),
+        route=int(meta["route"]), sequence_id=meta["sequence_id"],
+        frame_index=int(fi[i]), t_start_us=int(ts[i]), t_end_us=int(te[i]),
+        height=int(meta["height"]), width=int(meta["width"])))
+  return out
+
+
+# ---------------------------------------------------------------------------
+# The resumable driver.
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkUnit:
+  """One rendering pass: a sequence at one FoV, for the listed configs."""
+  split: str
+  town: int
+  route: int
+  fov_deg: float
+  configs: tuple[str, ...]
+
+
+def is_built(preset: str, config: str, data_dir: str) -> bool:
+  """Whether TFDS has finalised (preset, config) under data_dir."""
+  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
+  root = os.path.join(data_dir, evdg_dataset.BUILDER_NAME,
+                      evdg_dataset.builder_config_name(preset, config),
+                      str(evdg_dataset.EvdgDataset.VERSION))
+  return os.path.isfile(os.path.join(root, "dataset_info.json"))
+
+
+def plan(preset: presets_lib.Preset, configs: Sequence[str],
+         raw_dir: str, built: Iterable[str] = ()) -> list[WorkUnit]:
+  """The rendering passes still needed: (sequence, FoV) -> missing configs.
+
+  Ordered FoV group by group (largest group first), so whole configurations
+  finish, and can be packed, as early as possible.
+  """
+  built = set(built)
+  groups: dict[float, list[str]] = {}
+  for c in configs:
+    if c not in built:
+      groups.setdefault(sensors_lib.get(c).fov_deg, []).append(c)
+  units = []
+  for fov, names in sorted(groups.items(), key=lambda kv: (-len(kv[1]),
+                                                            kv[0])):
+    for split in presets_lib.SPLITS:
+      for town, route in preset.sequences(split):
+        missing = tuple(n for n in names if not os.path.exists(
+            shard_path(raw_dir, preset.name, n, split, town, route)))
+        if missing:
+          units.append(WorkUnit(split, town, route, fov, missing))
+  return units
+
+
+def _clean_stale(raw_dir: str, preset: str, data_dir: str) -> None:
+  """Removes temporary files a killed run left behind (never complete)."""
+  for p in glob.glob(os.path.join(raw_dir, preset, "*", "*", "*.tmp-*")):
+    with contextlib.suppress(FileNotFoundError):
+      os.remove(p)
+  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
+  for p in glob.glob(os.path.join(data_dir, evdg_dataset.BUILDER_NAME,
+                                  f"{preset}_*", "incomplete.*")):
+    shutil.rmtree(p, ignore_errors=True)
+
+
+def pack(preset: str, config: str, data_dir: str, raw_dir: str) -> None:
+  """Packs the finished raw shards of (preset, config) into TFDS."""
+  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
+  builder = evdg_dataset.EvdgDataset(
+      config=evdg_dataset.builder_config_name(preset, config),
+      data_dir=data_dir, file_format="array_record", raw_dir=raw_dir)
+  import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
+  tfds.disable_progress_bar()  # our own bar shows the progress
+  # Statistics would need TensorFlow; skipping them also saves a pass.
+  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
+      compute_stats=tfds.download.ComputeStatsMode.SKIP))
+  with contextlib.suppress(OSError):  # TFDS leaves an empty downloads/ tree
+    os.removedirs(os.path.join(data_dir, "downloads", "extracted"))
+
+
+def _do_unit(preset: str, u: WorkUnit, raw_dir: str, world=None,
+             simulator=None, on_frame=None) -> tuple[WorkUnit, float, dict]:
+  """Renders + simulates one work unit and writes its shards atomically.
+
+  Returns:
+    (unit, wall seconds, timings). A top-level function so that worker
+    processes can run it.
+  """
+  p = presets_lib.get(preset)
+  tu = time.perf_counter()
+  timings: dict[str, float] = {}
+  sens = [sensors_lib.get(n) for n in u.configs]
+  examples = produce_group(p, u.town, u.route, sens, world=world,
+                           simulator=simulator, on_frame=on_frame,
+                           timings=timings)
+  for n in u.configs:
+    write_shard(shard_path(raw_dir, p.name, n, u.split, u.town, u.route),
+                examples[n], {"preset": p.name, "split": u.split,
+                              "sensor": sensors_lib.get(n).to_dict()})
+  return u, time.perf_counter() - tu, timings
+
+
+def _units_in_process(p, units, raw_dir, world, simulator, bar):
+  for u in units:
+    step = 1 + len(u.configs)
+    yield _do_unit(p.name, u, raw_dir, world, simulator,
+                   on_frame=lambda s=step: bar.update(s))
+
+
+def _units_in_workers(p, units, raw_dir, workers, bar):
+  import concurrent.futures as cf  # pylint: disable=g-import-not-at-top
+  import multiprocessing  # pylint: disable=g-import-not-at-top
+  import queue as queue_lib  # pylint: disable=g-import-not-at-top
+  # spawn: JAX must not be forked; each worker imports and compiles once.
+  ctx = multiprocessing.get_context("spawn")
+  with ctx.Manager() as manager, cf.ProcessPoolExecutor(
+      workers, mp_context=ctx) as ex:
+    ticks = manager.Queue()  # per-label-frame progress from the workers
+    futures = {ex.submit(_do_unit, p.name, u, raw_dir, None, None,
+                         _Tick(ticks, 1 + len(u.configs))): u for u in units}
+    pending = set(futures)
+    try:
+      while pending:
+        done, pending = cf.wait(pending, timeout=0.5,
+                                return_when=cf.FIRST_COMPLETED)
+        with contextlib.suppress(queue_lib.Empty):
+          while True:
+            bar.update(ticks.get_nowait())
+        for fut in done:
+          yield fut.result()
+    finally:
+      for fut in futures:
+        fut.cancel()
+
+
+class _Tick:
+  """Picklable progress callback: puts `step` on a manager queue."""
+
+  def __init__(self, q, step):
+    self.q, self.step = q, step
+
+  def __call__(self):
+    self.q.put(self.step)
+
+
+def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
+        data_dir: str | None = None, *, keep_raw: bool = False,
+        progress: bool = True, workers: int = 1, world=None, simulator=None,
+        after_unit: Callable[[WorkUnit], None] | None = None
+        ) -> dict[str, Any]:
+  """Builds (preset, configs) into data_dir; resumes an interrupted build.
+
+  Args:
+    preset: preset name or `Preset`.
+    configs: "all", a comma-separated string or a list of config names.
+    data_dir: dataset root (default `default_data_dir()`).
+    keep_raw: keep the raw shards after packing.
+    progress: show a tqdm progress bar with an ETA (stderr).
+    workers: processes rendering/simulating work units in parallel (1 = in
+      this process, progress per label frame; > 1 = spawned workers,
+      progress per unit). Results do not depend on it.
+    world, simulator: modules to use instead of the real ones (tests; only
+      with workers=1).
+    after_unit: called after each finished work unit (tests use it to
+      simulate a kill).
+
+  Returns:
+    A summary: {"built": [...], "skipped": [...], "seconds": float,
+    "pack_seconds": {config: s}, "unit_seconds": [(unit, s), ...],
+    "timings": {"render" | "ground_truth" | "simulate/<config>": s}}.
+  """
+  p = presets_lib.get(preset)
+  names = parse_configs(configs)
+  if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+  if workers > 1 and (world is not None or simulator is not None):
+    raise ValueError("custom world/simulator modules need workers=1")
+  data_dir = os.path.abspath(data_dir or default_data_dir())
+  raw_dir = os.path.join(data_dir, RAW_DIRNAME)
+  t0 = time.perf_counter()
+  os.makedirs(data_dir, exist_ok=True)
+  _clean_stale(raw_dir, p.name, data_dir)
+  built = [n for n in names if is_built(p.name, n, data_dir)]
+  units = plan(p, names, raw_dir, built)
+  todo = [n for n in names if n not in built]
+  remaining = {n: sum(n in u.configs for u in units) for n in todo}
+  # Progress in cost units: a label frame costs one render + one simulation
+  # per configuration sharing it.
+  total = sum(p.frames_per_sequence * (1 + len(u.configs)) for u in units)
+  summary = {"built": [], "skipped": built, "pack_seconds": {},
+             "unit_seconds": [], "timings": {}}
+  bar = _progress_bar(total, progress, f"{p.name} x {len(todo)} configs")
+  try:
+    for n in todo:  # configurations whose shards all exist already
+      if remaining[n] == 0:
+        summary["pack_seconds"][n] = _pack_and_clean(p, n, data_dir, raw_dir,
+                                                     keep_raw)
+        summary["built"].append(n)
+    if workers == 1:
+      done = _units_in_process(p, units, raw_dir, world, simulator, bar)
+    else:
+      done = _units_in_workers(p, units, raw_dir, workers, bar)
+    for u, sec, tim in done:
+      summary["unit_seconds"].append((u, sec))
+      for k, v in tim.items():
+        summary["timings"][k] = summary["timings"].get(k, 0.0) + v
+      if after_unit is not None:
+        after_unit(u)
+      for n in u.configs:
+        remaining[n] -= 1
+        if remaining[n] == 0:
+          bar.set_postfix_str(f"packing {n}")
+          summary["pack_seconds"][n] = _pack_and_clean(
+              p, n, data_dir, raw_dir, keep_raw)
+          summary["built"].append(n)
+  finally:
+    bar.close()
+  summary["seconds"] = time.perf_counter() - t0
+  return summary
+
+
+def _pack_and_clean(p, name, data_dir, raw_dir, keep_raw) -> float:
+  t = time.perf_counter()
+  pack(p.name, name, data_dir, raw_dir)
+  if not keep_raw:
+    shutil.rmtree(os.path.join(raw_dir, p.name, name), ignore_errors=True)
+  return time.perf_counter() - t
+
+
+def _progress_bar(total, enabled, desc):
+  from tqdm import tqdm  # pylint: disable=g-import-not-at-top
+  return tqdm(total=total, disable=not enabled, desc=desc, unit="cost",
+              file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  """CLI entry point; returns the exit status."""
+  ap = argparse.ArgumentParser(
+      prog="python -m data_pipeline.generate", description=__doc__,
+      formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--preset", default=presets_lib.DEFAULT_PRESET,
+                  help=f"size preset: {', '.join(presets_lib.PRESETS)} "
+                       f"(default {presets_lib.DEFAULT_PRESET})")
+  ap.add_argument("--configs", default="all",
+                  help="'all' or a comma-separated list, e.g. base,e3,e7")
+  ap.add_argument("--data_dir", default=None,
+                  help="dataset root (default $EVDG_DATA_DIR or <repo>/data)")
+  ap.add_argument("--keep_raw", action="store_true",
+                  help="keep the raw per-sequence shards after packing")
+  ap.add_argument("--no_progress", action="store_true",
+                  help="no progress bar")
+  ap.add_argument("--workers", type=int, default=1,
+                  help="parallel worker processes (2 uses both cores of a "
+                       "2-core machine; results are identical)")
+  args = ap.parse_args(argv)
+  try:
+    presets_lib.get(args.preset)
+    parse_configs(args.configs)
+    if args.workers < 1:
+      raise ValueError(f"--workers must be >= 1, got {args.workers}")
+  except ValueError as e:
+    ap.error(str(e))  # exits with status 2 and the usage line
+  s = run(args.preset, args.configs, args.data_dir, keep_raw=args.keep_raw,
+          progress=not args.no_progress, workers=args.workers)
+  print(f"built {len(s['built'])} configuration(s) "
+        f"{','.join(s['built']) or '-'}; already built: "
+        f"{','.join(s['skipped']) or '-'}; {s['seconds']:.1f} s; data_dir="
+        f"{os.path.abspath(args.data_dir or default_data_dir())}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,219 @@
+"""Size presets of the procedural event dataset.
+
+A preset fixes everything about the dataset except the sensor configuration:
+resolution, which towns and routes form each split, how long a sequence is,
+and the rates (render, label) and the event window. Every preset keeps the
+paper's timing (20 Hz labels, 50 ms windows ending at each label frame) and
+splits by town: the paper's 13 towns are split 9/2/2 (towns 0-8 train, 9-10
+validation, 11-12 test); smaller presets take a subset of each split's towns,
+so train/validation/test towns stay disjoint in every preset.
+
+Presets:
+  smoke: seconds, for tests. 90x160, one 0.5 s sequence per split (10 label
+    frames each).
+  small: the built-in default of the main training job, sized so that ALL 14
+    configurations build in <= 10 minutes on 2 CPU cores (see `SMALL_NOTE`).
+  paper: the paper's dataset, 720x1280, 13 towns x 12 routes x 500 frames
+    (25 s at 20 Hz). Documented; far beyond a CPU budget (~15 h of sensor
+    time), not built here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+# The paper's town split (paper.md §3): 13 towns, 70/15/15 % -> 9/2/2.
+PAPER_TOWNS: dict[str, tuple[int, ...]] = {
+    "train": tuple(range(0, 9)),
+    "validation": (9, 10),
+    "test": (11, 12),
+}
+SPLITS: tuple[str, ...] = ("train", "validation", "test")
+
+# The paper's box filter at 720x1280 (side >= 20 px, diagonal >= 60 px) is
+# applied by `world.filter_boxes`, scaled by resolution.
+PAPER_HEIGHT, PAPER_WIDTH = 720, 1280
+
+SMALL_NOTE = """\
+small = 180x320 (the paper's 720x1280 scaled by 1/4; the focal length scales
+with the width, so every FoV keeps its geometry). A car 4.5 m long, 1.8 m wide
+at 20 m spans about 0.09*f px wide: at 90 deg f = 160 px -> ~14 px, at 160 deg
+f = 28 px -> ~3 px, at 45 deg ~35 px. The box filter scaled by 1/4 keeps boxes
+with side >= 5 px and diagonal >= 15 px, so near and mid-range vehicles are
+labelled at every FoV and the detector's stride-8/16 feature maps still see
+them (a 14 px box covers ~2 cells at stride 8). Size: train = 3 towns x 1
+route, validation 1, test 1 sequence, each 4 s (80 label frames) at 200 Hz
+rendering: 5 sequences x 4 s = 20 s of sensor time per configuration. The
+routes are picked so that no sequence is fog-bound (the world's fog leaves
+almost no contrast above C = 0.5, i.e. no events): train = town 0 route 2
+(sunset), town 1 route 1 (dusk), town 2 route 0 (night); validation = town 9
+route 1 (sunset); test = town 11 route 0 (clear) -- weather as the world
+derived it from the seeds when the preset was set.
+Cost: 6 distinct FoVs x 20 s x 200 Hz = 24 000 rendered frames plus 14
+simulator runs over 4 000 frames each. Measured (2-core machine, shared with
+other jobs at load ~7-8): 434 CPU-seconds in all (user + sys), 717 s wall
+with --workers=2 under that load; on an idle 2-core machine that is ~7 min
+with one worker and ~4 min with --workers=2, inside the 10-minute budget.
+`benchmarks/bench_dataset.py` re-measures it."""
+
+SMOKE_NOTE = """\
+smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split
+(10 label frames), rendered at 100 Hz (not 200) to halve the render cost of
+the tests. The towns are picked within each split so that the sequences are
+not fog-bound (town 2 route 0 is a night scene with lamps: plenty of events at
+every threshold), so the premise checks have events and boxes to compare."""
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+  """A dataset size preset.
+
+  Attributes:
+    name: preset name ("smoke", "small", "paper").
+    height: sensor height in pixels.
+    width: sensor width in pixels.
+    towns: split name -> town indices of that split (disjoint across splits).
+    routes: town -> the route indices used in that town (every town of
+      `towns` must appear; routes are 0..11 as in the paper).
+    duration_s: sequence length in seconds (label frames = duration * label).
+    render_hz: rendering rate feeding the event simulator (frames per second);
+      must be a multiple of label_hz.
+    label_hz: label rate (Hz); each label frame ends one event window.
+    window_ms: event window length in milliseconds (windows are half-open
+      [t_end - window, t_end) and end at each label frame).
+    note: why the preset has this size.
+  """
+
+  name: str
+  height: int
+  width: int
+  towns: dict
+  routes: dict
+  duration_s: float
+  render_hz: int = 200
+  label_hz: int = 20
+  window_ms: int = 50
+  note: str = ""
+
+  def __post_init__(self):
+    if self.height <= 0 or self.width <= 0:
+      raise ValueError(f"preset {self.name!r}: resolution must be positive, "
+                       f"got {self.height}x{self.width}")
+    if set(self.towns) != set(SPLITS):
+      raise ValueError(f"preset {self.name!r}: towns must name the splits "
+                       f"{SPLITS}, got {sorted(self.towns)}")
+    seen = set()
+    for split in SPLITS:
+      towns = set(self.towns[split])
+      if not towns:
+        raise ValueError(f"preset {self.name!r}: split {split!r} has no town")
+      if not towns <= set(PAPER_TOWNS[split]):
+        raise ValueError(
+            f"preset {self.name!r}: {split} towns {sorted(towns)} must be a "
+            f"subset of the paper's {split} towns {PAPER_TOWNS[split]}")
+      if towns & seen:
+        raise ValueError(f"preset {self.name!r}: towns shared across splits")
+      seen |= towns
+    if set(self.routes) != seen:
+      raise ValueError(f"preset {self.name!r}: routes must name exactly the "
+                       f"towns {sorted(seen)}, got {sorted(self.routes)}")
+    for town, routes in self.routes.items():
+      if (not routes or len(set(routes)) != len(routes)
+          or any(not 0 <= r < 12 for r in routes)):
+        raise ValueError(f"preset {self.name!r}: routes of town {town} must "
+                         f"be distinct indices in 0..11, got {routes}")
+    if self.label_hz <= 0 or self.render_hz % self.label_hz:
+      raise ValueError(
+          f"preset {self.name!r}: render_hz={self.render_hz} must be a "
+          f"positive multiple of label_hz={self.label_hz}")
+    n = self.duration_s * self.label_hz
+    if n < 1 or abs(n - round(n)) > 1e-9:
+      raise ValueError(f"preset {self.name!r}: duration_s * label_hz must be "
+                       f"a positive integer, got {n}")
+    if 1_000_000 % self.label_hz:
+      raise ValueError(f"preset {self.name!r}: label_hz={self.label_hz} must "
+                       "divide 1e6 (a whole number of microseconds)")
+    if not 0 < self.window_ms * 1000 <= self.label_period_us:
+      raise ValueError(f"preset {self.name!r}: window_ms={self.window_ms} "
+                       "must be in (0, label period]")
+
+  @property
+  def frames_per_sequence(self) -> int:
+    """Label frames per sequence."""
+    return int(round(self.duration_s * self.label_hz))
+
+  @property
+  def label_period_us(self) -> int:
+    """Time between label frames, microseconds (50 000 at 20 Hz)."""
+    return 1_000_000 // self.label_hz
+
+  @property
+  def window_us(self) -> int:
+    """Event window length, microseconds."""
+    return int(self.window_ms * 1000)
+
+  @property
+  def substeps(self) -> int:
+    """Rendered frames per label period (10 at 200 Hz / 20 Hz)."""
+    return self.render_hz // self.label_hz
+
+  @property
+  def scale(self) -> float:
+    """Resolution relative to the paper's 720x1280 (by width)."""
+    return self.width / PAPER_WIDTH
+
+  def label_times_us(self) -> list[int]:
+    """Label-frame times of a sequence, int64 us: (k + 1) * period, k < N.
+
+    The sequence starts at t = 0 (first rendered frame, no events), so the
+    first window is [0, 50 ms) when the window equals the label period.
+    """
+    p = self.label_period_us
+    return [(k + 1) * p for k in range(self.frames_per_sequence)]
+
+  def sequences(self, split: str) -> list[tuple[int, int]]:
+    """The (town, route) pairs of `split`, in a fixed order."""
+    if split not in SPLITS:
+      raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
+    return [(t, r) for t in self.towns[split] for r in self.routes[t]]
+
+  def num_sequences(self) -> int:
+    return sum(len(self.sequences(s)) for s in SPLITS)
+
+  def sensor_seconds(self) -> float:
+    """Simulated sensor time per configuration, seconds."""
+    return self.num_sequences() * self.duration_s
+
+
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p for p in [
+        Preset(name="smoke", height=90, width=160,
+               towns={"train": (2,), "validation": (9,), "test": (11,)},
+               routes={2: (0,), 9: (0,), 11: (0,)}, duration_s=0.5,
+               render_hz=100, note=SMOKE_NOTE),
+        Preset(name="small", height=180, width=320,
+               towns={"train": (0, 1, 2), "validation": (9,),
+                      "test": (11,)},
+               routes={0: (2,), 1: (1,), 2: (0,), 9: (1,), 11: (0,)},
+               duration_s=4.0, note=SMALL_NOTE),
+        Preset(name="paper", height=PAPER_HEIGHT, width=PAPER_WIDTH,
+               towns=dict(PAPER_TOWNS),
+               routes={t: tuple(range(12)) for t in range(13)},
+               duration_s=25.0,
+               note="The paper's dataset: 13 towns x 12 routes x 500 frames "
+                    "at 20 Hz, 720x1280 (~65 min per configuration)."),
+    ]
+}
+
+DEFAULT_PRESET = "small"
+
+
+def get(name: str | Preset) -> Preset:
+  """Resolves a preset name into a `Preset`; raises `ValueError` if unknown."""
+  if isinstance(name, Preset):
+    return name
+  if name not in PRESETS:
+    raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+  return PRESETS[name]
+

@@ -1,0 +1,194 @@
+"""Dataset statistics: events per window, boxes per frame, box sizes per FoV.
+
+  python -m data_pipeline.stats --preset=small --configs=all --split=train
+  python -m data_pipeline.stats --preset=smoke --json=/tmp/stats.json
+
+These are the quantities behind the paper's premise: a lower contrast
+threshold gives more events, a longer refractory period fewer, and a wider
+field of view smaller objects (f = W / (2 tan(FoV/2)) shrinks).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from data_pipeline import generate
+from data_pipeline import reader as reader_lib
+from evdg import sensors as sensors_lib
+
+_QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
+
+
+def _summary(x: np.ndarray) -> dict[str, float]:
+  x = np.asarray(x, np.float64)
+  if x.size == 0:
+    return {"n": 0}
+  q = np.quantile(x, _QUANTILES)
+  return {"n": int(x.size), "mean": float(x.mean()),
+          **{f"p{int(100 * a)}": float(v) for a, v in zip(_QUANTILES, q)}}
+
+
+def example_stats(examples: Iterable[dict[str, Any]]) -> dict[str, Any]:
+  """Statistics of a stream of schema examples (one configuration).
+
+  Args:
+    examples: schema example dicts.
+
+  Returns:
+    dict with `events_per_window` and `boxes_per_frame` summaries (n, mean,
+    p10..p90), `on_fraction` (float, ON events / all events), and
+    `box_size_px` (summary of sqrt(w*h) in pixels), `box_height_px`.
+  """
+  n_ev, n_on, n_box, size, height = [], 0, [], [], []
+  for ex in examples:
+    ev = ex["events"]
+    n_ev.append(len(ev))
+    n_on += int(np.count_nonzero(ev["p"]))
+    b = ex["boxes"]
+    n_box.append(len(b))
+    size.append(np.sqrt(b[:, 2] * b[:, 3]))
+    height.append(b[:, 3])
+  total = int(np.sum(n_ev))
+  cat = lambda xs: np.concatenate(xs) if xs else np.zeros((0,))
+  return {"events_per_window": _summary(n_ev),
+          "on_fraction": (n_on / total) if total else float("nan"),
+          "boxes_per_frame": _summary(n_box),
+          "box_size_px": _summary(cat(size)),
+          "box_height_px": _summary(cat(height))}
+
+
+def matched_box_scale(examples_a: Iterable[dict[str, Any]],
+                      examples_b: Iterable[dict[str, Any]],
+                      margin_px: float = 1.0) -> np.ndarray:
+  """Size ratios of the same vehicles seen through two configurations.
+
+  Both cameras share the optical centre and orientation, so a pinhole's
+  image at focal length f_b is the one at f_a scaled by f_b / f_a about the
+  principal point: a vehicle's box width (and height) scales by exactly that
+  ratio, unless the box is cut by the image border.
+
+  Args:
+    examples_a, examples_b: schema examples of the same sequences (matched by
+      town, route and frame index) under two configurations.
+    margin_px: boxes closer than this to the border are left out (clipped).
+
+  Returns:
+    float64 [K]: w_b / w_a for every (frame, track id) labelled in both.
+  """
+  def key_boxes(exs):
+    out = {}
+    for ex in exs:
+      h, w = ex["height"], ex["width"]
+      for (x, y, bw, bh), tid in zip(ex["boxes"], ex["track_ids"]):
+        inside = (x >= margin_px and y >= margin_px
+                  and x + bw <= w - margin_px and y + bh <= h - margin_px)
+        if inside and tid >= 0:
+          out[(ex["town"], ex["route"], ex["frame_index"], int(tid))] = bw
+    return out
+
+  a, b = key_boxes(examples_a), key_boxes(examples_b)
+  common = sorted(set(a) & set(b))
+  return np.array([b[k] / a[k] for k in common], np.float64)
+
+
+def dataset_stats(preset: str, configs: Sequence[str], split: str,
+                  data_dir: str | None = None) -> dict[str, Any]:
+  """Statistics of built (preset, config, split)s.
+
+  Returns:
+    {"configs": {name: example_stats + sensor parameters},
+     "fov": {fov_deg: box statistics of the first configuration at that FoV
+             (boxes depend on the FoV only)}}.
+  """
+  out = {"preset": preset, "split": split, "configs": {}, "fov": {}}
+  for name in generate.parse_configs(configs):
+    ds = reader_lib.open_split(preset, name, split, data_dir)
+    st = example_stats(ds[i] for i in range(len(ds)))
+    sc = sensors_lib.get(name)
+    st["sensor"] = {"pos_threshold": sc.pos_threshold,
+                    "neg_threshold": sc.neg_threshold,
+                    "refractory_us": sc.refractory_us, "fov_deg": sc.fov_deg}
+    out["configs"][name] = st
+    key = f"{sc.fov_deg:g}"
+    if key not in out["fov"]:
+      out["fov"][key] = {k: st[k] for k in ("boxes_per_frame", "box_size_px",
+                                            "box_height_px")}
+      out["fov"][key]["config"] = name
+  # Same vehicles, other FoV: measured box scale vs the pinhole's f ratio,
+  # relative to the first configuration's FoV.
+  fovs = list(out["fov"].items())
+  if fovs:
+    ref_key, ref = fovs[0]
+    ref_ds = reader_lib.open_split(preset, ref["config"], split, data_dir)
+    ref_ex = [ref_ds[i] for i in range(len(ref_ds))]
+    for key, st in fovs[1:]:
+      ds = reader_lib.open_split(preset, st["config"], split, data_dir)
+      r = matched_box_scale(ref_ex, (ds[i] for i in range(len(ds))))
+      w = ref_ex[0]["width"] if ref_ex else 1
+      f = lambda deg: sensors_lib.get(  # focal length of that FoV
+          st["config"]).replace(fov_deg=float(deg)).focal_px(w)
+      st["scale_vs_" + ref_key] = {
+          "matched": int(r.size),
+          "median": float(np.median(r)) if r.size else float("nan"),
+          "pinhole": f(key) / f(ref_key)}
+  return out
+
+
+def format_table(stats: dict[str, Any]) -> str:
+  """Human-readable tables of `dataset_stats`' output."""
+  lines = [f"preset {stats['preset']}, split {stats['split']}",
+           f"{'config':>6} {'C+':>5} {'C-':>5} {'T_r ms':>7} {'FoV':>5} "
+           f"{'ev/win mean':>12} {'p50':>9} {'p90':>9} {'ON %':>6} "
+           f"{'box/frame':>9}"]
+  for name, st in stats["configs"].items():
+    s, e = st["sensor"], st["events_per_window"]
+    lines.append(
+        f"{name:>6} {s['pos_threshold']:5.2f} {s['neg_threshold']:5.2f} "
+        f"{s['refractory_us'] / 1000:7.2f} {s['fov_deg']:5.0f} "
+        f"{e.get('mean', 0):12.1f} {e.get('p50', 0):9.0f} "
+        f"{e.get('p90', 0):9.0f} {100 * st['on_fraction']:6.1f} "
+        f"{st['boxes_per_frame'].get('mean', 0):9.2f}")
+  lines.append("")
+  lines.append(f"{'FoV':>5} {'boxes':>6} {'sqrt(wh) p10':>13} {'p50':>7} "
+               f"{'p90':>7} {'height p50':>11}")
+  for fov, st in sorted(stats["fov"].items(), key=lambda kv: float(kv[0])):
+    b, hh = st["box_size_px"], st["box_height_px"]
+    line = (f"{float(fov):5.0f} {b['n']:6d} {b.get('p10', 0):13.1f} "
+            f"{b.get('p50', 0):7.1f} {b.get('p90', 0):7.1f} "
+            f"{hh.get('p50', 0):11.1f}")
+    for k, v in st.items():
+      if k.startswith("scale_vs_"):
+        line += (f"   same vehicles vs FoV {k[9:]}: x{v['median']:.3f} "
+                 f"(pinhole x{v['pinhole']:.3f}, {v['matched']} matched)")
+    lines.append(line)
+  return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  ap = argparse.ArgumentParser(
+      prog="python -m data_pipeline.stats", description=__doc__,
+      formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--preset", default="small")
+  ap.add_argument("--configs", default="all")
+  ap.add_argument("--split", default="train")
+  ap.add_argument("--data_dir", default=None)
+  ap.add_argument("--json", default=None, help="also write the stats here")
+  args = ap.parse_args(argv)
+  try:
+    st = dataset_stats(args.preset, args.configs, args.split, args.data_dir)
+  except (ValueError, reader_lib.DatasetNotBuiltError) as e:
+    ap.error(str(e))
+  print(format_table(st))
+  if args.json:
+    with open(args.json, "w") as f:
+      json.dump(st, f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
