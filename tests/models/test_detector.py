@@ -1,0 +1,201 @@
+"""Tests of the recurrent detector (tiny presets; few compiles)."""
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evdg.models import detector as det
+from evdg.models import presets
+from evdg.models import summary
+
+# Tiny programs: XLA's optimisation passes cost more than they save here
+# (compile 3x faster; the same options as jax_disable_most_optimizations).
+FAST = dict(compiler_options={"xla_backend_optimization_level": 0,
+                              "xla_llvm_disable_expensive_passes": True})
+jit = functools.partial(jax.jit, **FAST)
+
+# A non-multiple of 32 (padded to 64 x 64 inside): A = 64 + 16 + 4 anchors.
+H, W, B = 40, 60, 2
+ANCHORS = 8 * 8 + 4 * 4 + 2 * 2
+
+
+def _inputs(key, steps):
+  return jax.random.randint(key, (steps, B, H, W, 20), 0, 11).astype(
+      jnp.float32)
+
+
+def _scan_config(name):
+  # The time loops as lax.scan keep the programs' size independent of L, so
+  # L = 10 compiles as fast as L = 1; lax.scan == Python loop is tested in
+  # test_backbone.py (LSTM) and test_s5.py (S5).
+  cfg = presets.get(name, num_classes=2)
+  cfg.backbone.lstm_scan = True
+  cfg.backbone.s5.scan = "sequential"
+  return det.from_config(cfg)
+
+
+@functools.lru_cache(maxsize=None)
+def _setup(name):
+  """Model, init, variables and a jitted eval-mode apply, per preset."""
+  model = _scan_config(name)
+
+  def init(key, x):
+    state = model.initial_state(B, H, W)
+    return model.init(key, x, state, jnp.ones(x.shape[:2], bool))
+
+  def apply(variables, x, state, reset):
+    return model.apply(variables, x, state, reset, train=False)
+
+  # chex counts traces per function name: one counter per preset, at most
+  # one trace per chunk length used below (5 and 10).
+  apply.__name__ = f"apply_{name}"
+  init = jit(init)
+  apply = jit(chex.assert_max_traces(apply, n=2))
+  # Init from the 5-step chunk: the same shapes as `apply` below, so the
+  # compiled forward is shared and init adds little.
+  variables = init(jax.random.key(0), _inputs(jax.random.key(1), 5))
+  return model, init, variables, apply
+
+
+@pytest.mark.parametrize("name", ["rvt_tiny", "ssms_tiny"])
+def test_chunking_equals_one_pass(name):
+  """L = 10 at once == two chunks of 5 with the state carried."""
+  model, _, variables, apply = _setup(name)
+  x = _inputs(jax.random.key(2), 10)
+  # Sequence 1 starts fresh at t = 7, inside the second chunk.
+  reset = jnp.zeros((10, B), bool).at[0].set(True).at[7, 1].set(True)
+  s0 = model.initial_state(B, H, W)
+  raw10, s10 = apply(variables, x, s0, reset)
+  raw_a, s_a = apply(variables, x[:5], s0, reset[:5])
+  raw_b, s_b = apply(variables, x[5:], s_a, reset[5:])
+  assert raw10.shape == (10, B, ANCHORS, 5 + 2)
+  np.testing.assert_allclose(raw10, jnp.concatenate([raw_a, raw_b]),
+                             atol=1e-5, rtol=0)
+  chex.assert_trees_all_close(s10, s_b, atol=1e-5, rtol=0)
+  # The carried state matters: dropping it changes the second chunk's state
+  # (S5's small initial steps make its effect on the outputs small).
+  _, s_fresh = apply(variables, x[5:], s0, reset[5:])
+  for a, b in zip(jax.tree.leaves(s_fresh), jax.tree.leaves(s_b)):
+    assert np.abs(np.asarray(a - b)).max() > 1e-3 * np.abs(np.asarray(b)).max()
+
+
+@pytest.mark.parametrize("name", ["rvt_tiny", "ssms_tiny"])
+def test_reset_zeroes_state_and_single_trace(name):
+  model, _, variables, apply = _setup(name)
+  x = _inputs(jax.random.key(3), 5)
+  s0 = model.initial_state(B, H, W)
+  junk = jax.tree.map(lambda a: jnp.full_like(a, 3.0), s0)
+  reset = jnp.zeros((5, B), bool).at[0].set(True)
+  # Same shapes as the chunking test: no new trace (assert_max_traces).
+  raw_junk, _ = apply(variables, x, junk, reset)
+  raw_zero, _ = apply(variables, x, s0, reset)
+  np.testing.assert_array_equal(raw_junk, raw_zero)
+
+
+def test_initial_state_shapes():
+  rvt = presets.build("rvt_t")
+  s = rvt.initial_state(3, 240, 304)  # padded to 256 x 320
+  for (h, c), (hh, ww), d in zip(s, [(64, 80), (32, 40), (16, 20), (8, 10)],
+                                 (32, 64, 128, 256)):
+    assert h.shape == c.shape == (3, hh, ww, d) and h.dtype == jnp.float32
+  ssms = presets.build("ssms_s")
+  s = ssms.initial_state(1, 256, 320)
+  assert [x.shape for x in s] == [(1, 64, 80, 48), (1, 32, 40, 96),
+                                  (1, 16, 20, 192), (1, 8, 10, 384)]
+  assert all(x.dtype == jnp.complex64 for x in s)
+  grids, strides = rvt.anchor_grids(240, 304)
+  assert grids.shape == (1680, 2) and strides.shape == (1680,)
+
+
+def test_determinism_and_seed():
+  _, init, variables, _ = _setup("rvt_tiny")
+  x = _inputs(jax.random.key(1), 5)
+  again = init(jax.random.key(0), x)
+  chex.assert_trees_all_equal(again, variables)
+  other = init(jax.random.key(5), x)
+  k0 = variables["params"]["backbone"]["stage1"]["downsample"]["conv"]
+  k1 = other["params"]["backbone"]["stage1"]["downsample"]["conv"]
+  assert not np.allclose(k0["kernel"], k1["kernel"])
+
+
+def test_train_step_gradients_finite_and_batch_stats():
+  """Gradients through all L steps; BatchNorm stats update in train mode.
+
+  Runs the default (Python-unrolled) time loop, as the training step does.
+  """
+  _, _, variables, _ = _setup("rvt_tiny")
+  model = presets.build("rvt_tiny", num_classes=2)
+  x = _inputs(jax.random.key(4), 2)
+  s0 = model.initial_state(B, H, W)
+  reset = jnp.zeros((2, B), bool).at[0].set(True)
+
+  @jit
+  def loss_grad(params, batch_stats):
+    def loss(p):
+      # Neck and head on the last (labelled) step only, as in training.
+      (raw, _), upd = model.apply(
+          {"params": p, "batch_stats": batch_stats}, x, s0, reset,
+          train=True, head_steps=(1,), mutable=["batch_stats"])
+      assert raw.shape == (1, B, ANCHORS, 7)
+      return jnp.mean(raw[0] ** 2), upd
+    return jax.value_and_grad(loss, has_aux=True)(params)
+
+  (value, upd), grads = loss_grad(variables["params"],
+                                  variables["batch_stats"])
+  assert np.isfinite(float(value))
+  leaves = jax.tree.leaves(grads)
+  assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+  # The recurrent half of each LSTM kernel multiplies h_{t-1}, which is zero
+  # at step 0 (reset): its gradient is nonzero only if the loss on the last
+  # step reaches back through the state to step 0.
+  for i in range(1, 5):
+    temporal = grads["backbone"][f"stage{i}"]["temporal"]["kernel"]
+    dim = temporal.shape[0] // 2
+    assert np.abs(np.asarray(temporal[dim:])).max() > 0
+  old = jax.tree.leaves(variables["batch_stats"])
+  new = jax.tree.leaves(upd["batch_stats"])
+  assert any(not np.allclose(a, b) for a, b in zip(old, new))
+
+
+@pytest.mark.parametrize("name,want", [
+    ("rvt_t", 4.41e6), ("rvt_s", 9.87e6), ("rvt_b", 18.54e6),
+    ("ssms_s", 9.68e6), ("ssms_b", 18.19e6)])
+def test_param_counts(name, want):
+  """models.md §5 at 256 x 320 with 2 classes, via eval_shape."""
+  model = presets.build(name, num_classes=2)
+  n = det.param_count(det.abstract_variables(model, 256, 320))
+  assert abs(n / want - 1) < 0.01, (name, n)
+
+
+def test_param_counts_exact_one_class():
+  for name, want in (("rvt_b", 18536082), ("ssms_b", 18191762)):
+    model = presets.build(name, num_classes=1)
+    assert det.param_count(det.abstract_variables(model, 256, 320)) == want
+
+
+def test_presets_reject_unknown():
+  with pytest.raises(ValueError, match="unknown model preset"):
+    presets.get("rvt_xl")
+  cfg = presets.get("rvt_t")
+  cfg.backbone.temporal = "gru"
+  with pytest.raises(ValueError, match="temporal"):
+    det.from_config(cfg)
+
+
+def test_summary_table_sums_to_total():
+  s = summary.summarise("rvt_t", 240, 304, 2, depth=2)
+  assert s["params"] == 4405141 and s["anchors"] == 1680
+  assert sum(s["table"].values()) == s["params"]
+  assert s["table"]["backbone/stage1"] == 65216
+
+
+def test_head_steps_rejects_bad_steps():
+  model, _, variables, _ = _setup("rvt_tiny")
+  x = _inputs(jax.random.key(6), 5)
+  s0 = model.initial_state(B, H, W)
+  with pytest.raises(ValueError, match="head_steps"):
+    model.apply(variables, x, s0, jnp.zeros((5, B), bool), head_steps=(5,))
