@@ -172,6 +172,7 @@ def base_config(arg: str | None, mixture_name: str,
   c.loss.h2_band = (math.pi / 2, math.pi)
 
   c.eval = ml_collections.ConfigDict()
+  c.eval.at_end = True  # evaluate on the test split after training
   c.eval.checkpoint = "best"  # best (validation AP) | last | a step
   c.eval.configs = "all" if mode != "smoke" else "base,e3,e9"
   c.eval.conf_threshold = 0.001  # the papers' evaluation setting

@@ -365,6 +365,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
         done == tc.steps):
       ckpt.save(done, state, _meta(sampler, names), metrics=val)
   bar.close()
+  if not config.eval.at_end:
+    ckpt.close()
+    return {"final_step": tc.steps, "train": last, "results": None}
 
   variables = _eval_variables(config, ckpt, state)
   test_src = reader.FrameSource(config.data.preset, "test", eval_names,

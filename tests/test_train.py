@@ -168,7 +168,7 @@ for n in (1, 2):
   c.num_devices = n
   c.train.steps = 2
   c.train.eval_every = 0
-  c.eval.configs = "base"
+  c.eval.at_end = False
   r = train.train_and_evaluate(c, os.path.join(sys.argv[2], str(n)))
   out[n] = r["train"]["train/total_loss"]
 print(json.dumps(out))
