@@ -5,8 +5,14 @@
 #   ./run.sh setup              install only
 #   ./run.sh test [pytest args] the default (fast) test suite
 #   ./run.sh test-slow          the slow tests too
-#   ./run.sh bench NAME         a benchmark: sim | histogram | all
-#   ./run.sh train [CONFIG]     python -m evdg.main --config=CONFIG (default configs/joint.py)
+#   ./run.sh bench NAME         a benchmark: sim | histogram | models | render |
+#                               dataset | io | all
+#   ./run.sh train [CONFIG] [FLAGS]  python -m evdg.main --config=CONFIG
+#                               (default configs/joint.py: the CPU joint run)
+#   ./run.sh evaluate FLAGS     python -m evdg.evaluate (--workdir=DIR | --compare DIR ...)
+#   ./run.sh generate FLAGS     python -m data_pipeline.generate (--preset=small --configs=all)
+#   ./run.sh sweep FLAGS        python -m experiments.sweep (--config=configs/joint.py)
+#   ./run.sh study FLAGS        python -m experiments.paper_study (the four models)
 #   ./run.sh py ARGS...         python inside the venv
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -47,7 +53,11 @@ case "$cmd" in
   train)
     config=${1:-configs/joint.py}; shift || true
     exec "$PYBIN" -m evdg.main --config="$config" "$@" ;;
+  evaluate) exec "$PYBIN" -m evdg.evaluate "$@" ;;
+  generate) exec "$PYBIN" -m data_pipeline.generate "$@" ;;
+  sweep) exec "$PYBIN" -m experiments.sweep "$@" ;;
+  study) exec "$PYBIN" -m experiments.paper_study "$@" ;;
   py) exec "$PYBIN" "$@" ;;
-  help|-h|--help) sed -n '2,11p' "$0" ;;
-  *) echo "run.sh: unknown command '$cmd'" >&2; sed -n '2,11p' "$0" >&2; exit 2 ;;
+  help|-h|--help) sed -n '2,16p' "$0" ;;
+  *) echo "run.sh: unknown command '$cmd'" >&2; sed -n '2,16p' "$0" >&2; exit 2 ;;
 esac
