@@ -104,6 +104,11 @@ def base_config(arg: str | None, mixture_name: str,
   c.progress = True
 
   c.data = ml_collections.ConfigDict()
+  # "synthetic": the procedural dataset of `preset`; "npz": converted real
+  # recordings in npz_dir/<split>/*.npz (data_pipeline.prophesee), with the
+  # mixture naming the sources (e.g. mixture.names=gen1).
+  c.data.source = "synthetic"
+  c.data.npz_dir = ""
   c.data.preset = a.preset or {"smoke": "smoke", "cpu": "small",
                                "paper": "paper"}[mode]
   c.data.data_dir = ""  # "" = $EVDG_DATA_DIR or <repo>/data

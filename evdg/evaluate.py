@@ -276,18 +276,20 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   """Restores `checkpoint` of a training workdir and evaluates it on every
   configuration in `configs` (names or 'all'); writes results.json/.md."""
   from data_pipeline import generate  # pylint: disable=g-import-not-at-top
-  from data_pipeline import reader  # pylint: disable=g-import-not-at-top
   from evdg import train as train_lib  # pylint: disable=g-import-not-at-top
   config, model, variables, step, (h, w) = train_lib.load_trained(
       workdir, checkpoint)
-  names = (list(sensors.ALL_CONFIGS) if configs == "all" else
-           [sensors.get(n.strip()).name for n in configs.split(",")
-            if n.strip()])
+  if train_lib.is_real_data(config):
+    names = train_lib.eval_config_names(config)
+  else:
+    names = (list(sensors.ALL_CONFIGS) if configs == "all" else
+             [sensors.get(n.strip()).name for n in configs.split(",")
+              if n.strip()])
   data_dir = config.data.data_dir or generate.default_data_dir()
   with config.unlocked():
     config.eval.configs = ",".join(names)
   train_lib.ensure_dataset(config, names, log)
-  source = reader.FrameSource(config.data.preset, split, names, data_dir)
+  source = train_lib.open_source(config, split, names, data_dir)
   log(f"Evaluating {workdir} (step {step}, {checkpoint}) on the {split} "
       f"split:")
   per_config = evaluate_configs(
@@ -297,16 +299,33 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   return write_results(workdir, per_config, {
       "name": config.name, "checkpoint": checkpoint, "step": int(step),
       "split": split, "preset": config.data.preset, "height": h, "width": w,
-      "train_mixture": sensors.parse_mixture(config.mixture)[0]})
+      "train_mixture": list(train_lib.mixture_of(config)[0])})
 
 
-def compare(workdirs: Sequence[str]) -> str:
-  """Tables 2 and 3 side by side for several evaluated workdirs."""
+def load_columns(workdirs: Sequence[str]) -> dict[str, dict[str, Any]]:
+  """The results.json of several workdirs, keyed by a unique column name.
+
+  Args:
+    workdirs: evaluated workdirs (each holds results.json).
+
+  Returns:
+    {name: results dict}, in the order given. The name is the run's config
+    name (`meta.name`), or the workdir's folder name when config names
+    repeat (e.g. the runs of one sweep).
+  """
   loaded = [(pathlib.Path(wd), load_results(wd)) for wd in workdirs]
   names = [r.get("meta", {}).get("name", p.name) for p, r in loaded]
   if len(set(names)) < len(names):  # e.g. sweep runs of one config
     names = [p.name for p, _ in loaded]
-  columns = dict(zip(names, (r for _, r in loaded)))
+  if len(set(names)) < len(names):
+    raise ValueError(f"workdirs with the same name cannot be compared: "
+                     f"{[str(p) for p, _ in loaded]}")
+  return dict(zip(names, (r for _, r in loaded)))
+
+
+def compare(workdirs: Sequence[str]) -> str:
+  """Tables 2 and 3 side by side for several evaluated workdirs."""
+  columns = load_columns(workdirs)
   return results_markdown(columns, "Comparison: " + ", ".join(columns))
 
 
@@ -329,7 +348,12 @@ def _define_flags():
 
 
 def main(argv) -> None:
+  from absl import logging  # pylint: disable=g-import-not-at-top
   flags = _FLAGS
+  if not flags["verbosity"].present:
+    # orbax and TFDS log every file they touch at INFO; keep the console to
+    # the results unless -v is given (as evdg.main does).
+    logging.set_verbosity(logging.WARNING)
   if flags.compare:
     if len(argv) < 2:
       raise SystemExit("--compare needs at least one workdir")

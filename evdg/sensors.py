@@ -184,14 +184,20 @@ def sensor_config_dict(name: str) -> ml_collections.ConfigDict:
 
 def mixture_config_dict(
     names: Sequence[str] = TRAIN_SET,
-    weights: Sequence[float] | None = None) -> ml_collections.ConfigDict:
+    weights: Sequence[float] | None = None,
+    validate_names: bool = True) -> ml_collections.ConfigDict:
   """A sensor mixture: configuration names and their sampling weights.
 
-  Uniform weights by default. The weights need not be normalised.
+  Uniform weights by default. The weights need not be normalised. With
+  `validate_names=False` any non-empty names are accepted (real datasets,
+  whose "configuration" is the recording source, e.g. "gen1").
   """
   names = tuple(names)
+  if not names or not all(names):
+    raise ValueError(f"a mixture needs non-empty names, got {names}")
   for n in names:
-    get(n)
+    if validate_names:
+      get(n)
   if weights is None:
     weights = [1.0] * len(names)
   weights = tuple(float(w) for w in weights)
@@ -207,13 +213,14 @@ def mixture_config_dict(
   return cd
 
 
-def parse_mixture(cd: ml_collections.ConfigDict | Mapping
+def parse_mixture(cd: ml_collections.ConfigDict | Mapping,
+                  validate_names: bool = True
                   ) -> tuple[tuple[str, ...], tuple[float, ...]]:
   """Inverse of `mixture_config_dict`: (names, normalised weights)."""
   names = tuple(s.strip() for s in str(cd["names"]).split(",") if s.strip())
   raw = str(cd["weights"]).strip()
   weights = (tuple(float(s) for s in raw.split(",")) if raw
              else (1.0,) * len(names))
-  mixture_config_dict(names, weights)  # validates
+  mixture_config_dict(names, weights, validate_names)  # validates
   total = sum(weights)
   return names, tuple(w / total for w in weights)

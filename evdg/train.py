@@ -218,12 +218,42 @@ class NonFiniteLossError(RuntimeError):
 # Data.
 
 
+def is_real_data(config) -> bool:
+  return config.data.source == "npz"
+
+
 def eval_config_names(config) -> list[str]:
-  """Configurations evaluated at the end: `eval.configs` ('all' or a list)."""
+  """Configurations evaluated at the end: `eval.configs` ('all' or a list).
+
+  For real data (`data.source='npz'`) these are the recording sources of
+  the mixture (e.g. ['gen1']).
+  """
+  if is_real_data(config):
+    return list(mixture_of(config)[0])
   spec = config.eval.configs
   if spec == "all":
     return list(sensors.ALL_CONFIGS)
   return [sensors.get(n.strip()).name for n in spec.split(",") if n.strip()]
+
+
+def open_source(config, split: str, names: Sequence[str], data_dir: str):
+  """A FrameSource of one split: the built synthetic dataset, or converted
+  real recordings (`data.source='npz'`: `<data.npz_dir>/<split>/*.npz` as
+  written by `python -m data_pipeline.prophesee`)."""
+  if not is_real_data(config):
+    return reader.FrameSource(config.data.preset, split, names, data_dir)
+  from data_pipeline import prophesee  # pylint: disable=g-import-not-at-top
+  root = pathlib.Path(config.data.npz_dir)
+  sub = {"validation": ("validation", "val")}.get(split, (split,))
+  files = sorted(f for s in sub for f in (root / s).glob("*.npz"))
+  if not files:
+    raise FileNotFoundError(
+        f"no converted sequences in {root}/{'|'.join(sub)}/*.npz; convert "
+        "recordings with python -m data_pipeline.prophesee --src ... "
+        f"--out {root} --dataset gen1|gen4")
+  examples = [ex for f in files for ex in prophesee.read_sequence_npz(f)[0]]
+  examples = [ex for ex in examples if ex["config"] in names]
+  return input_pipeline.InMemorySource(examples)
 
 
 def ensure_dataset(config, names: Sequence[str], log=print) -> str:
@@ -233,6 +263,8 @@ def ensure_dataset(config, names: Sequence[str], log=print) -> str:
   first if needed (a killed build resumes where it stopped).
   """
   data_dir = config.data.data_dir or generate.default_data_dir()
+  if is_real_data(config):
+    return data_dir
   missing = [n for n in dict.fromkeys(names)
              if not generate.is_built(config.data.preset, n, data_dir)]
   if missing:
@@ -248,7 +280,8 @@ def ensure_dataset(config, names: Sequence[str], log=print) -> str:
 
 
 def mixture_of(config) -> tuple[tuple[str, ...], tuple[float, ...]]:
-  return sensors.parse_mixture(config.mixture)
+  return sensors.parse_mixture(config.mixture,
+                               validate_names=not is_real_data(config))
 
 
 # ---------------------------------------------------------------------------
@@ -287,7 +320,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
   names, weights = mixture_of(config)
   eval_names = eval_config_names(config)
   data_dir = ensure_dataset(config, list(names) + eval_names, log)
-  train_src = reader.FrameSource(config.data.preset, "train", names, data_dir)
+  train_src = open_source(config, "train", names, data_dir)
   first = train_src.frame(names[0], train_src.sequences(names[0])[0], 0)
   height, width = first["height"], first["width"]
 
@@ -317,8 +350,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
   def validate(st):
     nonlocal val_src
     if val_src is None:
-      val_src = reader.FrameSource(config.data.preset, "validation", names,
-                                   data_dir)
+      val_src = open_source(config, "validation", names, data_dir)
     res = evaluate.evaluate_configs(
         model, {"params": st.params, "batch_stats": st.batch_stats}, val_src,
         names, eval_cfg=config.eval, data_cfg=config.data, height=height,
@@ -370,8 +402,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
     return {"final_step": tc.steps, "train": last, "results": None}
 
   variables = _eval_variables(config, ckpt, state)
-  test_src = reader.FrameSource(config.data.preset, "test", eval_names,
-                                data_dir)
+  test_src = open_source(config, "test", eval_names, data_dir)
   log(f"Evaluating ({config.eval.checkpoint} checkpoint) on the test split "
       f"of {len(eval_names)} configurations:")
   per_config = evaluate.evaluate_configs(
@@ -418,7 +449,7 @@ def load_trained(workdir, which: str = "best"):
   config = load_config(workdir)
   names, _ = mixture_of(config)
   data_dir = config.data.data_dir or generate.default_data_dir()
-  src = reader.FrameSource(config.data.preset, "train", names[:1], data_dir)
+  src = open_source(config, "train", names[:1], data_dir)
   f = src.frame(names[0], src.sequences(names[0])[0], 0)
   height, width = f["height"], f["width"]
   model = build_model(config.model)
