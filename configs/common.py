@@ -141,18 +141,21 @@ def base_config(arg: str | None, mixture_name: str,
     c.model.backbone.s5.scan = "associative"
 
   c.train = ml_collections.ConfigDict()
-  c.train.batch_size = {"smoke": 2, "cpu": 8, "paper": 8}[mode]
+  # The CPU run: 2.3 s per step of B 4 x L 5 at 180x320 on 2 cores (E = 16),
+  # so 400 steps fit the default run's 30-minute budget with the dataset
+  # build and the evaluation.
+  c.train.batch_size = {"smoke": 2, "cpu": 4, "paper": 8}[mode]
   c.train.seq_len = {"smoke": 2, "cpu": 5, "paper": 5}[mode]
   c.train.sampling = "mixed"
-  c.train.steps = a.steps or {"smoke": 3, "cpu": 1500, "paper": 400_000}[mode]
-  c.train.log_every = {"smoke": 1, "cpu": 25, "paper": 100}[mode]
-  c.train.eval_every = {"smoke": 3, "cpu": 500, "paper": 10_000}[mode]
-  c.train.checkpoint_every = {"smoke": 2, "cpu": 250, "paper": 5_000}[mode]
+  c.train.steps = a.steps or {"smoke": 3, "cpu": 400, "paper": 400_000}[mode]
+  c.train.log_every = {"smoke": 1, "cpu": 10, "paper": 100}[mode]
+  c.train.eval_every = {"smoke": 3, "cpu": 200, "paper": 10_000}[mode]
+  c.train.checkpoint_every = {"smoke": 2, "cpu": 100, "paper": 5_000}[mode]
   c.train.keep_checkpoints = 2
 
   c.optim = ml_collections.ConfigDict()
   c.optim.lr = {"smoke": 1e-3, "cpu": 2e-3, "paper": 2e-4}[mode]
-  c.optim.warmup_steps = {"smoke": 1, "cpu": 100, "paper": 1999}[mode]
+  c.optim.warmup_steps = {"smoke": 1, "cpu": 40, "paper": 1999}[mode]
   c.optim.div_factor = 20.0
   c.optim.final_div_factor = 1e4
   c.optim.clip_value = 1.0

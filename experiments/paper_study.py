@@ -1,0 +1,302 @@
+"""The paper's study: four models trained, evaluated and compared.
+
+Trains RVT and SSMS, each static (E_base only, configs/static.py) and joint
+(S_train, configs/joint.py), by running `python -m evdg.main` once per model
+(one workdir each under --base, sequentially; a finished run -- one with
+results.json -- is skipped, a killed one resumes from its last checkpoint).
+Then renders Tables 2 and 3 of the four side by side with a findings
+section into <base>/study.md, and the figures into <base>/figures/.
+
+  python -m experiments.paper_study                       # --preset=cpu
+  python -m experiments.paper_study --preset=smoke --base=/tmp/study
+  python -m experiments.paper_study --preset=paper --dry_run
+
+Presets (the config argument after the colon, plus field overrides):
+  cpu    The CPU-sized default configs (`small` dataset at 180x320, E = 16,
+         batch 8 x L 5) with train.steps = CPU_STEPS = 1000 per model.
+         Expected ~2-2.5 h on 2 CPU cores (an estimate; budget <= 4 h; see
+         CPU_BUDGET_NOTE).
+  smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
+         tests.
+  paper  `:paper`, the paper's recipe (RVT-B / SSMS-B, 720x1280, batch 8,
+         L 5, lr 2e-4, 400k steps): documented for GPU users, far beyond a
+         CPU. Build the `paper` dataset first (python -m
+         data_pipeline.generate --preset=paper, ~65 min of sensor time per
+         configuration; or convert real recordings).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+from typing import Any, Sequence
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+# (name, config file, config argument) of the paper's four models.
+MODELS: tuple[tuple[str, str, str], ...] = (
+    ("rvt_static", "configs/static.py", "backbone=rvt"),
+    ("rvt_joint", "configs/joint.py", "backbone=rvt"),
+    ("ssms_static", "configs/static.py", "backbone=ssms"),
+    ("ssms_joint", "configs/joint.py", "backbone=ssms"),
+)
+
+# Steps per model of the cpu preset (the configs' own default is 400, sized
+# for the 30-minute default run).
+CPU_STEPS = 800
+
+CPU_BUDGET_NOTE = """\
+cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
+CPU_STEPS = 800 steps of batch 4 x L 5 at 180x320 (the configs' cpu model,
+E = 16), validation every 200 steps, the final streaming evaluation of all
+14 configurations per model (14 x 80 test frames), plus building the
+`small` dataset once (7.3 min measured). Measured on 2 cores (2026-12-13):
+an RVT train step of batch 8 x L 5 took 4.5 s, so batch 4 ~2.3 s: 800 steps
+~31 min per RVT model; SSMS (S5 + H2) is assumed up to 1.5x slower, ~46 min.
+With ~3 min of evaluation per model the study comes to ~2.8 h. The study
+prints each run's wall time and records it in <base>/study.json, and
+metrics.jsonl has `perf/frames_per_s`: if a step is slower, pass --steps."""
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS}},
+    "smoke": {"arg": "smoke", "overrides": {}},
+    "paper": {"arg": "paper", "overrides": {}},
+}
+
+
+def study_runs(preset: str, models: Sequence[str] | None = None,
+               steps: int = 0, overrides: dict[str, Any] | None = None
+               ) -> list[dict[str, Any]]:
+  """The runs of the study.
+
+  Args:
+    preset: "cpu", "smoke" or "paper".
+    models: names from MODELS to keep (None = all four, in MODELS' order).
+    steps: train.steps for every run (0 = the preset's).
+    overrides: extra dotted config fields for every run (e.g.
+      {"data.data_dir": "/data"}).
+
+  Returns:
+    One dict per run: name, config (file, relative to the repo), arg (the
+    config argument) and overrides (dotted field -> value).
+  """
+  if preset not in PRESETS:
+    raise ValueError(f"unknown preset {preset!r}; known: "
+                     f"{', '.join(PRESETS)}")
+  known = [m[0] for m in MODELS]
+  models = known if models is None else list(models)
+  unknown = [m for m in models if m not in known]
+  if unknown or not models:
+    raise ValueError(f"unknown or no models {unknown or models}; known: "
+                     f"{', '.join(known)}")
+  if steps < 0:
+    raise ValueError(f"steps must be >= 0, got {steps}")
+  p = PRESETS[preset]
+  runs = []
+  for name, config, arg in MODELS:
+    if name not in models:
+      continue
+    ov = dict(p["overrides"])
+    if steps:
+      ov["train.steps"] = int(steps)
+    ov.update(overrides or {})
+    runs.append({"name": name, "config": config,
+                 "arg": ",".join(a for a in (arg, p["arg"]) if a),
+                 "overrides": ov})
+  return runs
+
+
+def command(run: dict[str, Any], base) -> list[str]:
+  """The `python -m evdg.main` command line of one run (argv list)."""
+  cmd = [sys.executable, "-m", "evdg.main",
+         f"--config={run['config']}" + (f":{run['arg']}" if run["arg"]
+                                        else ""),
+         f"--workdir={pathlib.Path(base) / run['name']}"]
+  return cmd + [f"--config.{k}={v}" for k, v in run["overrides"].items()]
+
+
+def is_finished(workdir) -> bool:
+  """A run is finished once its evaluation wrote results.json."""
+  return (pathlib.Path(workdir) / "results.json").exists()
+
+
+def run_all(runs: Sequence[dict[str, Any]], base, log=print
+            ) -> dict[str, float | None]:
+  """Runs every unfinished run (sequentially, in a subprocess each).
+
+  Returns:
+    {run name: wall seconds of this invocation's run, or None if skipped}.
+
+  Raises:
+    subprocess.CalledProcessError: a run failed (the finished ones stay;
+      re-running the study resumes the failed one).
+  """
+  base = pathlib.Path(base)
+  base.mkdir(parents=True, exist_ok=True)
+  env = dict(os.environ)
+  env["PYTHONPATH"] = os.pathsep.join(
+      [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
+                     if p])
+  times = {}
+  for r in runs:
+    wd = base / r["name"]
+    if is_finished(wd):
+      log(f"[study] {r['name']}: finished, skipped ({wd}/results.json)")
+      times[r["name"]] = None
+      continue
+    cmd = command(r, base.resolve())
+    log("[study] " + " ".join(cmd))
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=REPO, env=env)
+    times[r["name"]] = time.perf_counter() - t0
+    log(f"[study] {r['name']}: {times[r['name']] / 60:.1f} min")
+  return times
+
+
+# ---------------------------------------------------------------------------
+# Findings: the paper's two questions answered from the numbers.
+
+
+def _avg_ap(res: dict[str, Any], k: str) -> float | None:
+  return res.get("test_sets", {}).get(k, {}).get("AP", {}).get("mean")
+
+
+def findings(columns: dict[str, dict[str, Any]]) -> str:
+  """Does joint beat static on each test set's average AP, per backbone?
+  Does SSMS beat RVT, per training set? (markdown bullet lines).
+
+  Args:
+    columns: {model name: results dict} with keys among MODELS' names.
+
+  Returns:
+    Markdown; a comparison whose models are missing is left out, one with
+    a missing number says so.
+  """
+  lines = []
+
+  def cmp(a, b, label_a, label_b):
+    out = []
+    for k in ("1", "2", "3", "4"):
+      va, vb = _avg_ap(columns[a], k), _avg_ap(columns[b], k)
+      if va is None or vb is None:
+        out.append(f"S_test^{k}: n/a")
+        continue
+      verdict = "yes" if va > vb else "no" if va < vb else "tie"
+      out.append(f"S_test^{k}: {verdict} ({100 * va:.2f} vs "
+                 f"{100 * vb:.2f}, {100 * (va - vb):+.2f})")
+    wins = sum(o.split(": ")[1].startswith("yes") for o in out)
+    return (f"- {label_a} > {label_b} on the set average AP in {wins} of 4 "
+            "test sets: " + "; ".join(out))
+
+  for bb in ("rvt", "ssms"):
+    a, b = f"{bb}_joint", f"{bb}_static"
+    if a in columns and b in columns:
+      lines.append(cmp(a, b, f"{bb.upper()} joint", f"{bb.upper()} static"))
+  for tr in ("static", "joint"):
+    a, b = f"ssms_{tr}", f"rvt_{tr}"
+    if a in columns and b in columns:
+      lines.append(cmp(a, b, f"SSMS {tr}", f"RVT {tr}"))
+  if not lines:
+    return ("- (no static/joint pair of one backbone, nor RVT/SSMS pair of "
+            "one training set, among the models)")
+  return "\n".join(lines)
+
+
+def write_study(workdirs: Sequence[str], base, preset: str,
+                times: dict[str, float | None] | None = None,
+                figures: bool = True, fig4: bool = True, log=print) -> str:
+  """Writes <base>/study.md (tables + findings), study.json and figures.
+
+  Args:
+    workdirs: the evaluated run workdirs (results.json in each).
+    base: the study folder.
+    preset: the preset name (printed as the scale the study ran at).
+    times: wall seconds per run of this invocation (None = skipped).
+    figures: also write the PNG figures into <base>/figures/.
+    fig4: include the predictions figure (restores the trained models).
+
+  Returns:
+    The markdown written.
+  """
+  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  base = pathlib.Path(base)
+  columns = evaluate.load_columns(workdirs)
+  meta = next(iter(columns.values())).get("meta", {})
+  steps = meta.get("steps", meta.get("step"))
+  scale = f"preset `{preset}`"
+  if meta.get("preset"):
+    scale += (f": dataset `{meta['preset']}` at {meta.get('height')}x"
+              f"{meta.get('width')}")
+  if steps is not None:
+    scale += f", {steps} training steps per model"
+  md = evaluate.results_markdown(columns, f"The paper's study ({preset} "
+                                 "scale)")
+  md += (f"\n## Findings (computed from the numbers above)\n\nScale: "
+         f"{scale}.\n\n{findings(columns)}\n")
+  pngs = []
+  if figures:
+    from experiments import figures as fig_lib  # pylint: disable=g-import-not-at-top
+    pngs = fig_lib.make_all(workdirs, base / "figures", fig4=fig4, log=log)
+    md += "\n## Figures\n\n" + "\n".join(
+        f"![{pathlib.Path(p).stem}](figures/{pathlib.Path(p).name})"
+        for p in pngs) + "\n"
+  (base / "study.md").write_text(md)
+  (base / "study.json").write_text(json.dumps({
+      "preset": preset, "workdirs": [str(w) for w in workdirs],
+      "run_seconds": times or {}, "figures": [str(p) for p in pngs]},
+                                              indent=2))
+  return md
+
+
+def main(argv):
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  if len(argv) > 1:
+    raise SystemExit(f"unexpected arguments: {argv[1:]}")
+  f = flags.FLAGS
+  overrides = {}
+  if f.data_dir:
+    overrides["data.data_dir"] = f.data_dir
+  for item in f.override:
+    k, sep, v = item.partition("=")
+    if not sep or not k:
+      raise SystemExit(f"--override wants field=value, got {item!r}")
+    overrides[k] = v
+  models = [m.strip() for m in f.models.split(",") if m.strip()] or None
+  try:
+    runs = study_runs(f.preset, models, f.steps, overrides)
+  except ValueError as e:
+    raise SystemExit(str(e)) from e
+  base = pathlib.Path(f.base or f"workdirs/study_{f.preset}")
+  if f.dry_run:
+    for r in runs:
+      print(" ".join(command(r, base)))
+    return
+  times = run_all(runs, base)
+  md = write_study([str(base / r["name"]) for r in runs], base, f.preset,
+                   times, figures=f.figures)
+  print(md)
+
+
+def _define_flags():
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  flags.DEFINE_enum("preset", "cpu", list(PRESETS), "Study scale.")
+  flags.DEFINE_string("base", "", "Parent of the four run workdirs "
+                      "(default workdirs/study_<preset>).")
+  flags.DEFINE_string("models", "", "Comma-separated subset of "
+                      + ", ".join(m[0] for m in MODELS) + " (default all).")
+  flags.DEFINE_integer("steps", 0, "train.steps per model (0 = preset's).")
+  flags.DEFINE_string("data_dir", "", "Dataset root passed to every run.")
+  flags.DEFINE_multi_string("override", [], "Extra field=value config "
+                            "override for every run (repeatable).")
+  flags.DEFINE_bool("figures", True, "Also write the PNG figures.")
+  flags.DEFINE_bool("dry_run", False, "Print the commands only.")
+
+
+if __name__ == "__main__":
+  from absl import app  # pylint: disable=g-import-not-at-top
+  _define_flags()
+  app.run(main)

@@ -1,0 +1,231 @@
+"""Score_k, the paper's tables, results.json and the evaluation CLI.
+
+The table checks use the paper's own numbers (paper.md §8): Score_k over its
+Table 2 AP values must reproduce its Table 3 AP cells. The CLI runs on a
+smoke-trained workdir made once per module (2 steps of the tiny model).
+"""
+
+import json
+import os
+import pathlib
+import re
+import subprocess
+import sys
+
+import jax
+import pytest
+
+from configs import static
+from data_pipeline import generate
+from evdg import evaluate
+from evdg import sensors
+from evdg import train
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+METRICS = {"AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L"}
+
+# Table 2 of the paper (AP %): RVT-B / SSMS-B trained on E_base / S_train.
+TABLE2 = {
+    "base": (45.63, 44.12, 49.10, 50.58), "e1": (44.49, 45.94, 51.99, 53.90),
+    "e3": (23.74, 30.23, 26.72, 33.01), "e4": (45.13, 44.72, 48.97, 50.55),
+    "e6": (44.61, 44.13, 48.73, 50.05), "e7": (31.49, 35.61, 34.68, 41.31),
+    "e9": (7.32, 17.10, 7.08, 17.58), "e2": (35.69, 37.69, 38.69, 42.03),
+    "e5": (45.56, 44.48, 48.97, 50.98), "e8": (31.21, 35.95, 32.09, 41.27),
+    "e10": (33.92, 40.00, 40.68, 48.14), "e11": (34.22, 37.70, 40.54, 43.13),
+    "e12": (34.08, 37.30, 35.79, 40.86), "e13": (27.09, 31.03, 30.88, 37.26),
+}
+MODELS = ("RVT-B/E_base", "RVT-B/S_train", "SSMS-B/E_base", "SSMS-B/S_train")
+
+
+def _paper_columns():
+  cols = {}
+  for j, m in enumerate(MODELS):
+    per_config = {c: {"AP": v[j] / 100} for c, v in TABLE2.items()}
+    cols[m] = {"per_config": per_config,
+               "test_sets": evaluate.test_set_scores(per_config)}
+  return cols
+
+
+def _table_rows(md):
+  return [[c.strip() for c in line.strip("|").split("|")]
+          for line in md.splitlines()[2:]]
+
+
+def test_mean_std_is_the_sample_std():
+  s = evaluate.mean_std([0.3392, 0.3422])
+  assert s["n"] == 2
+  assert round(100 * s["mean"], 2) == 34.07
+  assert round(100 * s["std"], 2) == 0.21
+  assert evaluate.mean_std([None, 0.5]) == {"mean": 0.5, "std": 0.0, "n": 1}
+  assert evaluate.mean_std([None]) == {"mean": None, "std": None, "n": 0}
+
+
+def test_score_k_reproduces_the_papers_table3_ap_cells():
+  cols = _paper_columns()
+  s = cols["RVT-B/E_base"]["test_sets"]
+  assert set(s) == {"1", "2", "3", "4"}
+  assert s["1"]["AP"]["n"] == 7  # S_test^1 includes E_base
+  assert 100 * s["1"]["AP"]["mean"] == pytest.approx(34.63, abs=0.01)
+  assert 100 * s["1"]["AP"]["std"] == pytest.approx(14.73, abs=0.01)
+  rows = {r[0]: r[1:] for r in _table_rows(evaluate.table3(cols))}
+  assert list(rows) == ["Score_1", "Score_2", "Score_3", "Score_4"]
+  ap = {k: v[:4] for k, v in rows.items()}  # the AP block, one per model
+  # Table 3 of the paper (AP columns), the best of the four in bold.
+  assert ap["Score_1"] == ["34.6 ± 14.7", "37.4 ± 10.7", "38.2 ± 16.6",
+                           "**42.4 ± 13.1**"]
+  assert ap["Score_2"] == ["37.5 ± 7.3", "39.4 ± 4.5", "39.9 ± 8.5",
+                           "**44.8 ± 5.4**"]
+  assert ap["Score_3"] == ["34.1 ± 0.2", "38.9 ± 1.6", "40.6 ± 0.1",
+                           "**45.6 ± 3.5**"]
+  assert ap["Score_4"] == ["30.6 ± 4.9", "34.2 ± 4.4", "33.3 ± 3.5",
+                           "**39.1 ± 2.5**"]
+  # Only AP was given: the other metrics' cells are empty.
+  assert set(rows["Score_1"][4:]) == {"–"}
+
+
+def test_table2_groups_by_test_set_with_bold_best_of_two():
+  cols = _paper_columns()
+  two = {m: cols[m] for m in ("RVT-B/E_base", "RVT-B/S_train")}
+  rows = _table_rows(evaluate.table2(two))
+  assert len(rows) == 14 + 4  # every configuration plus 4 averages
+  by = {}
+  current = None
+  for r in rows:
+    current = r[0] or current
+    by[(current, r[1])] = r[2:]
+  assert by[("S_test^1", "E_base")] == ["**45.63**", "44.12"]
+  assert by[("S_test^1", "E3")] == ["23.74", "**30.23**"]
+  assert by[("S_test^1", "Avg.")] == ["34.63", "**37.41**"]
+  assert by[("S_test^3", "Avg.")] == ["34.07", "**38.85**"]
+  assert by[("S_test^4", "E13")] == ["27.09", "**31.03**"]
+  # A single model: no bold anywhere.
+  one = evaluate.table2({"RVT-B/E_base": cols["RVT-B/E_base"]})
+  assert "**" not in one and "| S_test^2 | E2 | 35.69 |" in one
+
+
+def test_tables_skip_missing_rows_and_render_none_as_dash():
+  per_config = {"base": {"AP": 0.5, "AP50": None},
+                "e3": {"AP": None, "AP50": None}}
+  res = {"per_config": per_config,
+         "test_sets": evaluate.test_set_scores(per_config)}
+  t2 = evaluate.table2({"a": res})
+  assert "| S_test^1 | E_base | 50.00 |" in t2
+  # A row without any value (E3 here) is left out.
+  assert "E3" not in t2 and "E1" not in t2 and "S_test^2" not in t2
+  t3 = evaluate.table3({"a": res})
+  assert len(_table_rows(t3)) == 1
+  assert _table_rows(t3)[0][:3] == ["Score_1", "50.0 ± 0.0", "–"]
+
+
+def test_write_results_schema(tmp_path):
+  per_config = {
+      "base": {"AP": 0.4, "AP50": 0.6, "AP75": 0.3, "AP_S": 0.1,
+               "AP_M": 0.45, "AP_L": None},
+      "e1": {"AP": 0.2, "AP50": 0.5, "AP75": 0.1, "AP_S": 0.0,
+             "AP_M": 0.25, "AP_L": None},
+      "e12": {"AP": 0.3, "AP50": 0.4, "AP75": 0.2, "AP_S": 0.1,
+              "AP_M": 0.35, "AP_L": 0.5},
+  }
+  evaluate.write_results(tmp_path, per_config, {"name": "m"})
+  res = json.loads((tmp_path / "results.json").read_text())
+  assert set(res) == {"per_config", "test_sets", "meta"}
+  assert res["per_config"] == per_config
+  assert set(res["test_sets"]) == {"1", "4"}
+  for scores in res["test_sets"].values():
+    assert set(scores) == METRICS
+    for v in scores.values():
+      assert set(v) == {"mean", "std", "n"}
+  one = res["test_sets"]["1"]
+  assert one["AP"]["mean"] == pytest.approx(0.3)
+  assert one["AP"]["std"] == pytest.approx(0.1 * 2 ** 0.5)
+  assert one["AP_L"] == {"mean": None, "std": None, "n": 0}
+  assert res["test_sets"]["4"]["AP_L"] == {"mean": 0.5, "std": 0.0, "n": 1}
+  md = (tmp_path / "results.md").read_text()
+  assert md.startswith("# Results: m") and "Score_4" in md
+  assert evaluate.load_results(tmp_path) == res
+  with pytest.raises(FileNotFoundError, match="evdg.evaluate"):
+    evaluate.load_results(tmp_path / "nothing")
+
+
+def test_load_columns_names_and_duplicates(tmp_path):
+  for d in ("a", "b"):
+    (tmp_path / d).mkdir()
+    evaluate.write_results(tmp_path / d, {"base": {"AP": 0.1}},
+                           {"name": "same"})
+  cols = evaluate.load_columns([tmp_path / "a", tmp_path / "b"])
+  assert list(cols) == ["a", "b"]  # repeated config names -> folder names
+  with pytest.raises(ValueError, match="same name"):
+    evaluate.load_columns([tmp_path / "a", tmp_path / "a"])
+
+
+# ---------------------------------------------------------------------------
+# The CLI on a smoke-trained workdir.
+
+
+@pytest.fixture(scope="module")
+def smoke_workdir(tmp_path_factory):
+  jax.config.update("jax_disable_most_optimizations", True)
+  try:
+    d = tmp_path_factory.mktemp("eval_smoke")
+    generate.run("smoke", ["base", "e3"], str(d / "data"), progress=False)
+    c = static.get_config("smoke")
+    c.data.data_dir = str(d / "data")
+    c.data.build_if_missing = False
+    c.progress = False
+    c.train.steps = 2
+    c.train.eval_every = 0
+    c.eval.configs = "base,e3"
+    c.eval.at_end = False  # the CLI evaluates
+    out = train.train_and_evaluate(c, str(d / "wd"))
+    assert out["final_step"] == 2 and out["results"] is None
+  finally:
+    jax.config.update("jax_disable_most_optimizations", False)
+  return d / "wd"
+
+
+def _cli(*args):
+  env = dict(os.environ, JAX_PLATFORMS="cpu",
+             JAX_DISABLE_MOST_OPTIMIZATIONS="true",
+             PYTHONPATH=str(REPO))
+  p = subprocess.run([sys.executable, "-m", "evdg.evaluate", *args],
+                     cwd=REPO, env=env, capture_output=True, text=True,
+                     timeout=600)
+  assert p.returncode == 0, p.stderr[-3000:]
+  return p.stdout
+
+
+def test_cli_evaluates_a_workdir_and_compares(smoke_workdir, tmp_path):
+  assert not (smoke_workdir / "results.json").exists()
+  out = _cli(f"--workdir={smoke_workdir}", "--checkpoint=last",
+             "--configs=base,E3")
+  res = json.loads((smoke_workdir / "results.json").read_text())
+  assert set(res["per_config"]) == {"base", "e3"}
+  for m in res["per_config"].values():
+    assert set(m) == METRICS
+    assert all(v is None or 0 <= v <= 1 for v in m.values())
+    assert m["AP"] is not None  # the smoke test towns have boxes
+  assert set(res["test_sets"]) == {"1"}
+  assert set(res["test_sets"]["1"]) == METRICS
+  ap = res["test_sets"]["1"]["AP"]
+  assert ap["n"] == 2 and 0 <= ap["mean"] <= 1 and ap["std"] >= 0
+  assert res["meta"]["step"] == 2 and res["meta"]["checkpoint"] == "last"
+  assert res["meta"]["train_mixture"] == ["base"]
+  md = (smoke_workdir / "results.md").read_text()
+  assert "Table 2 layout" in md and "Table 3 layout" in md
+  assert "| S_test^1 | E_base |" in md and "| Score_1 |" in md
+  assert "| S_test^1 | E_base |" in out
+
+  # A second model: the same numbers under another name, one AP changed.
+  other = tmp_path / "other"
+  other.mkdir()
+  res2 = json.loads(json.dumps(res))
+  res2["meta"]["name"] = "other_model"
+  res2["per_config"]["base"]["AP"] = 1.0
+  (other / "results.json").write_text(json.dumps(res2))
+  out_md = tmp_path / "cmp.md"
+  out = _cli("--compare", str(smoke_workdir), str(other), f"--out={out_md}")
+  assert out_md.read_text().strip() == out.strip()
+  name = res["meta"]["name"]
+  assert out.startswith(f"# Comparison: {name}, other_model")
+  row = re.search(r"^\| S_test\^1 \| E_base \| (.*) \|$", out, re.M)
+  assert row.group(1).split(" | ")[1] == "**100.00**"

@@ -1,0 +1,303 @@
+"""The experiment drivers: sweeps, the paper study's commands, the figures.
+
+The figure functions run on synthetic results.json files; one smoke sweep
+(2 runs of 2 steps) runs end to end and feeds the predictions figure.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import matplotlib
+import numpy as np
+import pytest
+
+from data_pipeline import generate
+from evdg import evaluate
+from evdg import sensors
+from experiments import figures
+from experiments import paper_study
+
+matplotlib.use("Agg")
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _run(module, *args, env=None, timeout=600):
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
+             **(env or {}))
+  p = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO,
+                     env=env, capture_output=True, text=True,
+                     timeout=timeout)
+  assert p.returncode == 0, p.stderr[-3000:]
+  return p.stdout
+
+
+def _png_ok(path, min_pixels=200 * 200):
+  import matplotlib.image as mpimg  # pylint: disable=g-import-not-at-top
+  data = pathlib.Path(path).read_bytes()
+  assert data[:8] == b"\x89PNG\r\n\x1a\n"
+  img = mpimg.imread(path)
+  assert img.shape[0] * img.shape[1] >= min_pixels
+  # Not a blank canvas: several distinct colours were drawn.
+  assert len(np.unique(img.reshape(-1, img.shape[-1]), axis=0)) > 10
+  return img
+
+
+# ---------------------------------------------------------------------------
+# Commands.
+
+
+def test_sweep_dry_run_lists_the_mixture_ablation_and_h2_runs(tmp_path):
+  out = _run("experiments.sweep", "--config=configs/joint.py", "--arg=smoke",
+             f"--base={tmp_path}", "--dry_run").strip().splitlines()
+  names = [line.split("--workdir=")[1].split()[0] for line in out]
+  assert [pathlib.Path(n).name for n in names] == [
+      "mixture_joint", "mixture_static", "mixture_joint_no_fov",
+      "mixture_joint_no_threshold", "h2_0", "h2_0.0001", "h2_0.001",
+      "h2_0.01"]
+  assert "--config.mixture.names=base " in out[1] + " "
+  assert "e7" not in out[2].split("mixture.names=")[1].split()[0]
+  assert "e1," not in out[3].split("mixture.names=")[1].split()[0]
+  for line in out[4:]:
+    assert "configs/joint.py:smoke,backbone=ssms" in line
+    assert "--config.loss.h2_weight=" in line
+  assert not list(tmp_path.iterdir())  # a dry run writes nothing
+
+
+def test_paper_study_dry_run_prints_four_commands(tmp_path):
+  out = _run("experiments.paper_study", "--dry_run",
+             f"--base={tmp_path}").strip().splitlines()
+  assert len(out) == 4
+  expect = [("configs/static.py:backbone=rvt", "rvt_static"),
+            ("configs/joint.py:backbone=rvt", "rvt_joint"),
+            ("configs/static.py:backbone=ssms", "ssms_static"),
+            ("configs/joint.py:backbone=ssms", "ssms_joint")]
+  for line, (cfg, name) in zip(out, expect):
+    assert line.split()[1:3] == ["-m", "evdg.main"]
+    assert f"--config={cfg} " in line
+    assert f"--workdir={tmp_path / name} " in line
+    assert f"--config.train.steps={paper_study.CPU_STEPS}" in line
+  paper = _run("experiments.paper_study", "--dry_run", "--preset=paper",
+               "--models=ssms_joint").strip().splitlines()
+  assert len(paper) == 1
+  assert "--config=configs/joint.py:backbone=ssms,paper " in paper[0] + " "
+  assert "workdirs/study_paper/ssms_joint" in paper[0]
+  assert "train.steps" not in paper[0]
+  assert not list(tmp_path.iterdir())
+
+
+def test_study_runs_and_bad_input():
+  runs = paper_study.study_runs("smoke", ["rvt_joint"], steps=5,
+                                overrides={"data.data_dir": "/d"})
+  assert runs == [{"name": "rvt_joint", "config": "configs/joint.py",
+                   "arg": "backbone=rvt,smoke",
+                   "overrides": {"train.steps": 5, "data.data_dir": "/d"}}]
+  with pytest.raises(ValueError, match="unknown preset"):
+    paper_study.study_runs("gpu")
+  with pytest.raises(ValueError, match="unknown or no models"):
+    paper_study.study_runs("cpu", ["rvt_b"])
+  with pytest.raises(ValueError, match="steps"):
+    paper_study.study_runs("cpu", steps=-1)
+
+
+# ---------------------------------------------------------------------------
+# Figures and findings on synthetic results.
+
+
+def _synthetic(tmp_path):
+  """Four evaluated 'models' with known AP per configuration."""
+  rng = np.random.default_rng(0)
+  models = {"rvt_static": ["base"], "rvt_joint": list(sensors.TRAIN_SET),
+            "ssms_static": ["base"], "ssms_joint": list(sensors.TRAIN_SET)}
+  wds = []
+  for i, (name, mix) in enumerate(models.items()):
+    per_config = {}
+    for c in sensors.ALL_CONFIGS:
+      ap = float(np.clip(0.2 + 0.05 * i + 0.1 * rng.random(), 0, 1))
+      per_config[c] = {"AP": ap, "AP50": min(1.0, 1.5 * ap),
+                       "AP75": ap / 2, "AP_S": None, "AP_M": ap,
+                       "AP_L": None if c == "e9" else ap}
+    wd = tmp_path / name
+    wd.mkdir()
+    evaluate.write_results(wd, per_config, {"name": name,
+                                            "train_mixture": mix})
+    wds.append(str(wd))
+  return wds
+
+
+def test_parameter_sweeps_are_the_single_parameter_configs():
+  assert figures.parameter_sweep("threshold") == [
+      ("e1", 0.25), ("base", 0.5), ("e2", 0.75), ("e3", 1.0)]
+  assert figures.parameter_sweep("refractory") == [
+      ("base", 0.01), ("e4", 10.0), ("e5", 25.0), ("e6", 50.0)]
+  assert figures.parameter_sweep("fov") == [
+      ("e7", 45.0), ("base", 90.0), ("e8", 135.0), ("e9", 160.0)]
+  with pytest.raises(ValueError, match="unknown parameter"):
+    figures.parameter_sweep("bias")
+
+
+def test_describe_backbone_and_training_set():
+  res = lambda n, mix: {"meta": {"name": n, "train_mixture": mix}}
+  assert figures.describe("x", res("ssms_static_smoke", ["base"])) == (
+      "ssms", "static")
+  assert figures.describe("x", res("rvt_joint", list(sensors.TRAIN_SET))) == (
+      "rvt", "joint")
+  assert figures.describe("run", res("custom", ["base", "e3"])) == (
+      "model", "E_base+E3")
+
+
+def test_figures_on_synthetic_results(tmp_path):
+  wds = _synthetic(tmp_path)
+  cols = evaluate.load_columns(wds)
+  bars = figures.ap_bars(cols, tmp_path / "out" / "bars.png",
+                         workdirs=dict(zip(cols, wds)))
+  _png_ok(bars)
+  # Only some configurations: still a figure, missing points left out.
+  for wd in wds[2:]:
+    res = evaluate.load_results(wd)
+    evaluate.write_results(wd, {c: res["per_config"][c] for c in
+                                ("base", "e3", "e8")}, res["meta"])
+  cols = evaluate.load_columns(wds)
+  _png_ok(figures.ap_vs_parameter(cols, tmp_path / "out" / "param.png"))
+  # The CLI without the model-restoring figure.
+  _run("experiments.figures", "--workdirs", *wds, "--out",
+       str(tmp_path / "cli"), "--no_fig4")
+  assert sorted(p.name for p in (tmp_path / "cli").iterdir()) == [
+      "ap_bars.png", "ap_vs_parameter.png"]
+  with pytest.raises(ValueError, match="no AP value"):
+    figures.ap_bars({"a": {"per_config": {}}}, tmp_path / "x.png")
+
+
+def test_findings_answer_the_papers_questions(tmp_path):
+  wds = _synthetic(tmp_path)
+  cols = evaluate.load_columns(wds)
+  text = paper_study.findings(cols).splitlines()
+  assert len(text) == 4
+  # joint vs static per backbone, then SSMS vs RVT per training set; each
+  # verdict must agree with the numbers it prints.
+  assert text[0].startswith("- RVT joint > RVT static")
+  assert text[3].startswith("- SSMS joint > RVT joint")
+  for line in text:
+    for part in line.split(": ", 1)[1].split("; "):
+      k = part.split(":")[0][-1]
+      verdict, nums = part.split(": ")[1].split(" (")
+      a, b = (float(x) for x in nums.split(",")[0].split(" vs "))
+      assert verdict == ("yes" if a > b else "no" if a < b else "tie")
+      assert k in "1234"
+  a = cols["rvt_joint"]["test_sets"]["3"]["AP"]["mean"]
+  b = cols["rvt_static"]["test_sets"]["3"]["AP"]["mean"]
+  assert f"({100 * a:.2f} vs {100 * b:.2f}" in text[0]
+
+
+def test_study_report_and_finished_runs_skipped(tmp_path):
+  wds = _synthetic(tmp_path)
+  runs = paper_study.study_runs("smoke")
+  logs = []
+  # Every run has results.json: nothing is started.
+  times = paper_study.run_all(runs, tmp_path, log=logs.append)
+  assert times == {n: None for n in ("rvt_static", "rvt_joint",
+                                     "ssms_static", "ssms_joint")}
+  assert all("skipped" in line for line in logs)
+  md = paper_study.write_study(wds, tmp_path, "smoke", times, fig4=False,
+                               log=logs.append)
+  assert (tmp_path / "study.md").read_text() == md
+  assert md.startswith("# The paper's study (smoke scale)")
+  assert "| S_test^4 | E12 |" in md and "| E13 |" in md and "| Score_4 |" in md
+  assert "- SSMS joint > RVT joint" in md
+  assert "![ap_bars](figures/ap_bars.png)" in md
+  meta = json.loads((tmp_path / "study.json").read_text())
+  assert meta["preset"] == "smoke" and len(meta["figures"]) == 2
+  for p in meta["figures"]:
+    _png_ok(p)
+
+
+# ---------------------------------------------------------------------------
+# A sweep end to end on the smoke preset (the one long default test).
+
+_SWEEP_FILE = '''
+from configs import common
+
+
+def get_config(arg=None):
+  c = common.base_config(arg, "static", "static")
+  c.train.steps = 2
+  c.train.eval_every = 0  # no validation pass: the test split only
+  c.eval.configs = "base,e3"
+  c.data.build_if_missing = False
+  c.progress = False
+  return c
+
+
+def sweep(add, arg=None):
+  del arg
+  # Only the seed differs: the second run reuses the compiled programs.
+  add(name="seed_0", **{"seed": 0})
+  add(name="seed_1", **{"seed": 1})
+'''
+
+
+def test_smoke_sweep_end_to_end_then_figures(tmp_path):
+  data = tmp_path / "data"
+  generate.run("smoke", ["base", "e3"], str(data), progress=False)
+  cfg = tmp_path / "tiny_sweep.py"
+  cfg.write_text(_SWEEP_FILE)
+  base = tmp_path / "sweep"
+  env = {"EVDG_DATA_DIR": str(data), "JAX_DISABLE_MOST_OPTIMIZATIONS": "true"}
+  out = _run("experiments.sweep", f"--config={cfg}", "--arg=smoke",
+             f"--base={base}", env=env)
+  for name in ("seed_0", "seed_1"):
+    res = json.loads((base / name / "results.json").read_text())
+    assert set(res["per_config"]) == {"base", "e3"}
+    assert all(v is None or 0 <= v <= 1
+               for m in res["per_config"].values() for v in m.values())
+  summary = (base / "summary.md").read_text()
+  assert summary.startswith("# Comparison: seed_0, seed_1")
+  assert "| S_test^1 | E_base |" in summary and "| E3 |" in summary
+  assert summary.strip() in out
+  # Finished runs are skipped: a second call only re-renders the summary.
+  mtime = (base / "seed_0" / "results.json").stat().st_mtime
+  _run("experiments.sweep", f"--config={cfg}", "--arg=smoke",
+       f"--base={base}", "--only=seed_0", env=env)
+  assert (base / "seed_0" / "results.json").stat().st_mtime == mtime
+  # One run: its column is named after its config.
+  assert (base / "summary.md").read_text().startswith(
+      "# Comparison: rvt_static_smoke\n")
+
+  # Figure 4 from the trained runs: E8 is not built and is skipped.
+  logs = []
+  os.environ["EVDG_DATA_DIR"] = str(data)
+  try:
+    png = figures.predictions_figure(
+        [str(base / "seed_0"), str(base / "seed_1")],
+        tmp_path / "fig" / "predictions.png", frames_per_config=2,
+        checkpoint="last", log=logs.append)
+  finally:
+    del os.environ["EVDG_DATA_DIR"]
+  assert any("E8" in line and "skipped" in line for line in logs)
+  img = _png_ok(png)
+  assert img.shape[1] > img.shape[0]  # 2 rows x 4 panels of 160x90 frames
+
+
+@pytest.mark.slow
+def test_smoke_study_end_to_end(tmp_path):
+  """The four models on the smoke preset (~4 min on 2 cores)."""
+  base = tmp_path / "study"
+  _run("experiments.paper_study", "--preset=smoke", f"--base={base}",
+       "--steps=2", f"--data_dir={tmp_path / 'data'}",
+       "--override=train.eval_every=0",
+       env={"JAX_DISABLE_MOST_OPTIMIZATIONS": "true"}, timeout=1800)
+  md = (base / "study.md").read_text()
+  for name in ("rvt_static", "rvt_joint", "ssms_static", "ssms_joint"):
+    res = json.loads((base / name / "results.json").read_text())
+    assert set(res["per_config"]) == {"base", "e3", "e9"}
+    assert f"{name}_smoke" in md
+  assert md.count("on the set average AP in") == 4
+  meta = json.loads((base / "study.json").read_text())
+  assert all(t is not None and t > 0 for t in meta["run_seconds"].values())
+  assert [pathlib.Path(p).name for p in meta["figures"]] == [
+      "ap_bars.png", "ap_vs_parameter.png", "predictions.png"]
+  for p in meta["figures"]:
+    _png_ok(p)
