@@ -12,7 +12,8 @@ render, E10 shares E7's 45 deg). Rendering is chunked by label period, so
 memory stays at one label period of frames whatever the sequence length.
 Events are cut into windows [t_end - 50 ms, t_end) ending at each 20 Hz label
 frame; boxes come from `world.ground_truth` at the label frame, filtered by
-`world.filter_boxes`, with the fine class merged by `schema.FINE_TO_MERGED`.
+`world.filter_boxes`, with the fine class merged by `schema.FINE_TO_MERGED`
+into `labels` and kept, unmerged, as `fine_labels`.
 
 Resumability. Work happens in two stages with atomic completion markers:
   1. raw shards, one file per (config, split, sequence) under
@@ -52,7 +53,10 @@ from evdg import sensors as sensors_lib
 from evdg.events.types import EVENT_DTYPE, empty_events
 
 RAW_DIRNAME = "evdg_raw"
-SHARD_FORMAT = 1  # bump when the raw shard layout changes
+SHARD_FORMAT = 2  # bump when the raw shard layout changes
+# Formats `read_shard` still reads: 1 lacks `fine_labels` (read back as -1),
+# so a build resumed across the change keeps its finished sequences.
+READABLE_SHARD_FORMATS = (1, 2)
 
 
 def default_data_dir() -> str:
@@ -214,7 +218,7 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
     t0 = clock()
     gt = world.ground_truth(scene, camera, float(t_end) / 1e6,
                             instance=frames[-1].instance)
-    boxes, labels, tids = _filter_gt(world, gt, h, w)
+    boxes, labels, tids, fine = _filter_gt(world, gt, h, w)
     tick("ground_truth", t0)
     for s in sensors:
       ev = pending[s.name]
@@ -222,7 +226,8 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
       window, pending[s.name] = ev[i0:i1], ev[i1:]
       out[s.name].append(schema.make_example(
           events=np.ascontiguousarray(window), boxes=boxes, labels=labels,
-          track_ids=tids, config=s.name, town=int(town), route=int(route),
+          track_ids=tids, fine_labels=fine, config=s.name, town=int(town),
+          route=int(route),
           sequence_id=sequence_id(preset.name, s.name, town, route),
           frame_index=k, t_start_us=t_start, t_end_us=t_end, height=h,
           width=w))
@@ -232,7 +237,10 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
 
 
 def _filter_gt(world, gt: dict, height: int, width: int):
-  """World ground truth -> (boxes, merged labels, track ids), filtered.
+  """World ground truth -> (boxes, merged labels, track ids, fine labels).
+
+  Returns float32 [M, 4] boxes and int32 [M] merged labels, track ids and
+  fine labels (index into `schema.FINE_CLASSES`), for the kept boxes only.
 
   Keeps boxes that pass the paper's size filter and are at least partly
   visible in the instance buffer (a fully occluded vehicle leaves no events).
@@ -243,9 +251,13 @@ def _filter_gt(world, gt: dict, height: int, width: int):
   keep = np.asarray(world.filter_boxes(boxes, height, width), bool)
   if "visible_fraction" in gt:
     keep &= np.asarray(gt["visible_fraction"]).reshape(-1) > 0
-  merged = np.array([schema.FINE_TO_MERGED[int(c)] for c in fine[keep]],
-                    np.int32)
-  return boxes[keep], merged, tids[keep]
+  fine = fine[keep]
+  unknown = sorted({int(c) for c in fine} - set(schema.FINE_TO_MERGED))
+  if unknown:
+    raise ValueError(f"world ground truth has fine classes {unknown}; "
+                     f"known: {dict(enumerate(schema.FINE_CLASSES))}")
+  merged = np.array([schema.FINE_TO_MERGED[int(c)] for c in fine], np.int32)
+  return boxes[keep], merged, tids[keep], fine
 
 
 # ---------------------------------------------------------------------------
@@ -276,6 +288,7 @@ def write_shard(path: str, examples: Sequence[dict[str, Any]],
       boxes=np.concatenate([e["boxes"] for e in examples]).reshape(-1, 4),
       labels=np.concatenate([e["labels"] for e in examples]),
       track_ids=np.concatenate([e["track_ids"] for e in examples]),
+      fine_labels=np.concatenate([e["fine_labels"] for e in examples]),
       box_offsets=box_off,
       frame_index=np.array([e["frame_index"] for e in examples], np.int64),
       t_start_us=np.array([e["t_start_us"] for e in examples], np.int64),
@@ -291,15 +304,21 @@ def write_shard(path: str, examples: Sequence[dict[str, Any]],
 
 
 def read_shard(path: str) -> list[dict[str, Any]]:
-  """Reads a raw shard back into validated schema examples (frame order)."""
+  """Reads a raw shard back into validated schema examples (frame order).
+
+  Shards of format 1 (before `fine_labels`) read with `fine_labels` -1.
+  """
   with np.load(path, allow_pickle=False) as z:
     meta = json.loads(str(z["meta"]))
-    if meta.get("shard_format") != SHARD_FORMAT:
-      raise ValueError(f"{path}: shard format {meta.get('shard_format')} != "
-                       f"{SHARD_FORMAT}; delete it and regenerate")
+    if meta.get("shard_format") not in READABLE_SHARD_FORMATS:
+      raise ValueError(f"{path}: shard format {meta.get('shard_format')} is "
+                       f"not one of {READABLE_SHARD_FORMATS}; delete it and "
+                       f"regenerate")
     cols = {c: z[f"events_{c}"] for c in "txyp"}
     eo, bo = z["event_offsets"], z["box_offsets"]
     boxes, labels, tids = z["boxes"], z["labels"], z["track_ids"]
+    fine = (z["fine_labels"] if "fine_labels" in z.files
+            else np.full(labels.shape, -1, np.int32))
     fi, ts, te = z["frame_index"], z["t_start_us"], z["t_end_us"]
   out = []
   for i in range(len(fi)):
@@ -309,7 +328,7 @@ def read_shard(path: str) -> list[dict[str, Any]]:
     sl = slice(bo[i], bo[i + 1])
     out.append(schema.make_example(
         events=ev, boxes=boxes[sl], labels=labels[sl], track_ids=tids[sl],
-        config=meta["config"], town=int(meta["town"]),
+        fine_labels=fine[sl], config=meta["config"], town=int(meta["town"]),
         route=int(meta["route"]), sequence_id=meta["sequence_id"],
         frame_index=int(fi[i]), t_start_us=int(ts[i]), t_end_us=int(te[i]),
         height=int(meta["height"]), width=int(meta["width"])))

@@ -15,6 +15,11 @@ In memory an example is a plain dict:
   labels        int32 [M]         class index into `class_names`.
   track_ids     int32 [M]         object identity (stable over the sequence),
                                   -1 where unknown.
+  fine_labels   int32 [M]         fine class index into `FINE_CLASSES` (car,
+                                  bus, truck) before the merge, -1 where
+                                  unknown (real data, records older than the
+                                  field). The procedural world stores both:
+                                  labels = FINE_TO_MERGED[fine_labels].
   config        str               sensor configuration name ("base", "e3", ...
                                   or a real-data source such as "gen1").
   town          int               town index (-1 for real data).
@@ -27,7 +32,8 @@ In memory an example is a plain dict:
 
 On disk (TFDS array_record) the event columns are stored as four 1-D tensors
 `events_t`, `events_x`, `events_y`, `events_p`; `to_record` / `from_record`
-convert between the two forms.
+convert between the two forms. Records written before `fine_labels` existed
+are read with `fine_labels` all -1.
 """
 
 from __future__ import annotations
@@ -52,8 +58,20 @@ SCALAR_FIELDS: dict[str, type] = {
 
 
 def make_example(*, events: np.ndarray, boxes, labels, track_ids=None,
-                 **meta) -> dict[str, Any]:
+                 fine_labels=None, **meta) -> dict[str, Any]:
   """Builds and validates an example dict (see the module docstring).
+
+  Args:
+    events: EVENT_DTYPE [N], sorted by t, inside [t_start_us, t_end_us).
+    boxes: float [M, 4] (x, y, w, h) pixels (anything reshapable to it).
+    labels: int [M] class index into `class_names`.
+    track_ids: int [M] object identity; None -> all -1 (unknown).
+    fine_labels: int [M] index into `FINE_CLASSES`; None -> all -1 (unknown,
+      e.g. real data whose classes are not car/bus/truck).
+    **meta: the scalar fields of `SCALAR_FIELDS`.
+
+  Returns:
+    The example dict, arrays converted to their schema dtypes.
 
   Raises:
     ValueError: on a missing field, a wrong shape or dtype, events outside the
@@ -63,8 +81,11 @@ def make_example(*, events: np.ndarray, boxes, labels, track_ids=None,
   labels = np.asarray(labels, np.int32).reshape(-1)
   if track_ids is None:
     track_ids = np.full(labels.shape, -1, np.int32)
+  if fine_labels is None:
+    fine_labels = np.full(labels.shape, -1, np.int32)
   ex = {"events": events, "boxes": boxes, "labels": labels,
-        "track_ids": np.asarray(track_ids, np.int32).reshape(-1), **meta}
+        "track_ids": np.asarray(track_ids, np.int32).reshape(-1),
+        "fine_labels": np.asarray(fine_labels, np.int32).reshape(-1), **meta}
   validate_example(ex)
   return ex
 
@@ -94,11 +115,20 @@ def validate_example(ex: Mapping[str, Any]) -> None:
       raise ValueError("event coordinates outside the image")
     if ev["p"].max() > 1:
       raise ValueError("event polarity must be 0 (OFF) or 1 (ON)")
+  if "fine_labels" not in ex:
+    raise ValueError("example is missing field 'fine_labels'")
   m = ex["labels"].shape[0]
-  if ex["boxes"].shape != (m, 4) or ex["track_ids"].shape != (m,):
+  if (ex["boxes"].shape != (m, 4) or ex["track_ids"].shape != (m,)
+      or ex["fine_labels"].shape != (m,)):
     raise ValueError(
-        f"boxes {ex['boxes'].shape}, labels {ex['labels'].shape} and "
-        f"track_ids {ex['track_ids'].shape} disagree")
+        f"boxes {ex['boxes'].shape}, labels {ex['labels'].shape}, "
+        f"track_ids {ex['track_ids'].shape} and fine_labels "
+        f"{ex['fine_labels'].shape} disagree")
+  fine = ex["fine_labels"]
+  if m and (fine.min() < -1 or fine.max() >= len(FINE_CLASSES)):
+    raise ValueError(
+        f"fine_labels must be -1 (unknown) or in [0, {len(FINE_CLASSES)}) "
+        f"({', '.join(FINE_CLASSES)}), got {sorted(set(fine.tolist()))}")
   if m and not np.all(np.isfinite(ex["boxes"])):
     raise ValueError("non-finite box coordinates")
 
@@ -112,12 +142,16 @@ def to_record(ex: Mapping[str, Any]) -> dict[str, Any]:
              events_y=np.ascontiguousarray(ev["y"]),
              events_p=np.ascontiguousarray(ev["p"]),
              boxes=ex["boxes"], labels=ex["labels"],
-             track_ids=ex["track_ids"])
+             track_ids=ex["track_ids"], fine_labels=ex["fine_labels"])
   return rec
 
 
 def from_record(rec: Mapping[str, Any]) -> dict[str, Any]:
-  """Flat record (as decoded by TFDS) -> example dict."""
+  """Flat record (as decoded by TFDS) -> example dict.
+
+  A record without `fine_labels` (written before the field existed) gets
+  `fine_labels` all -1 (unknown).
+  """
   n = len(rec["events_t"])
   ev = np.empty((n,), EVENT_DTYPE)
   for c in "txyp":
@@ -129,8 +163,15 @@ def from_record(rec: Mapping[str, Any]) -> dict[str, Any]:
   for k in SCALAR_FIELDS:
     if SCALAR_FIELDS[k] is int:
       ex[k] = int(ex[k])
+  labels = np.asarray(rec["labels"], np.int32).reshape(-1)
+  fine = rec.get("fine_labels")  # TFDS may decode a missing key as None
+  if fine is None:
+    fine = np.full(labels.shape, -1, np.int32)
+  else:
+    fine = np.asarray(fine, np.int32).reshape(-1)
   ex.update(events=ev,
             boxes=np.asarray(rec["boxes"], np.float32).reshape(-1, 4),
-            labels=np.asarray(rec["labels"], np.int32).reshape(-1),
-            track_ids=np.asarray(rec["track_ids"], np.int32).reshape(-1))
+            labels=labels,
+            track_ids=np.asarray(rec["track_ids"], np.int32).reshape(-1),
+            fine_labels=fine)
   return ex

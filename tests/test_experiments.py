@@ -239,6 +239,9 @@ def sweep(add, arg=None):
 '''
 
 
+# Two full `python -m evdg.main` subprocesses (~1.5-2.5 min on 2 cores):
+# kept out of the default run; `./run.sh test-slow` includes it.
+@pytest.mark.slow
 def test_smoke_sweep_end_to_end_then_figures(tmp_path):
   data = tmp_path / "data"
   generate.run("smoke", ["base", "e3"], str(data), progress=False)

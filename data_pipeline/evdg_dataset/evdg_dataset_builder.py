@@ -17,11 +17,20 @@ dataset metadata, so readers get ordered access without scanning.
 
 On disk: `<data_dir>/evdg_dataset/<preset>_<sensor>/<version>/
 evdg_dataset-<split>.array_record-0000X-of-0000N`.
+
+Versioning. `fine_labels` (the unmerged car/bus/truck class) was added to the
+features without a version bump: it is purely additive, and a bump would make
+every dataset built before it read as unbuilt (and be regenerated). A
+configuration built before the field keeps its own `features.json` without
+it; the builder then decodes with that older feature set, and
+`schema.from_record` fills `fine_labels` with -1 (unknown). New builds always
+store it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 
 import numpy as np
@@ -63,16 +72,20 @@ def _all_configs() -> list[EvdgConfig]:
   return out
 
 
-def features() -> tfds.features.FeaturesDict:
+def features(fine_labels: bool = True) -> tfds.features.FeaturesDict:
   """The on-disk features: `schema.to_record`'s flat record.
 
   Event columns are raw little-endian bytes (`Encoding.BYTES`): decoding is a
   `np.frombuffer`, where a protobuf int list would be parsed value by value.
+
+  Args:
+    fine_labels: include the int32 [M] `fine_labels` feature (False only to
+      read configurations built before it existed).
   """
   enc = tfds.features.Encoding.BYTES
   t = tfds.features.Tensor
   s = tfds.features.Scalar
-  return tfds.features.FeaturesDict({
+  spec = {
       "events_t": t(shape=(None,), dtype=np.int64, encoding=enc),
       "events_x": t(shape=(None,), dtype=np.uint16, encoding=enc),
       "events_y": t(shape=(None,), dtype=np.uint16, encoding=enc),
@@ -89,7 +102,20 @@ def features() -> tfds.features.FeaturesDict:
       "t_end_us": s(dtype=np.int64),
       "height": s(dtype=np.int32),
       "width": s(dtype=np.int32),
-  })
+  }
+  if fine_labels:
+    spec["fine_labels"] = t(shape=(None,), dtype=np.int32)
+  return tfds.features.FeaturesDict(spec)
+
+
+def _stored_feature_names(version_dir) -> set[str] | None:
+  """Top-level feature names of a built configuration, None if not built."""
+  path = os.path.join(os.fspath(version_dir), "features.json")
+  if not os.path.isfile(path):
+    return None
+  with open(path) as f:
+    cfg = json.load(f)
+  return set(cfg["featuresDict"]["features"])
 
 
 class EvdgDataset(tfds.core.GeneratorBasedBuilder):
@@ -112,8 +138,13 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
     super().__init__(**kwargs)
 
   def _info(self) -> tfds.core.DatasetInfo:
+    # Decode a configuration built before `fine_labels` with the features it
+    # was built with, rather than rely on how TFDS decodes a missing key
+    # (today: None).
+    stored = _stored_feature_names(self.data_dir)
     return self.dataset_info_from_configs(
-        features=features(),
+        features=features(fine_labels=stored is None
+                          or "fine_labels" in stored),
         disable_shuffling=True,  # keep sequences contiguous and in order
         metadata=tfds.core.MetadataDict(),
         homepage="https://github.com/evdg",

@@ -29,6 +29,7 @@ def smoke_dir(tmp_path_factory):
 
 
 def test_smoke_builds_all_configs_in_sequence_order(smoke_dir):
+  fine, merged = [], []
   for name in sensors.ALL_CONFIGS:
     assert generate.is_built("smoke", name, smoke_dir)
     for split in presets.SPLITS:
@@ -48,6 +49,14 @@ def test_smoke_builds_all_configs_in_sequence_order(smoke_dir):
               name, town, route, sid)
           assert (f["height"], f["width"]) == (SMOKE.height, SMOKE.width)
           assert f["t_end_us"] - f["t_start_us"] == 50_000
+          fine.append(f["fine_labels"])
+          merged.append(f["labels"])
+  # The real world's fine classes are stored, unmerged and all known.
+  fine, merged = np.concatenate(fine), np.concatenate(merged)
+  assert fine.size and fine.min() >= 0 and fine.max() < len(
+      schema.FINE_CLASSES)
+  np.testing.assert_array_equal(
+      merged, [schema.FINE_TO_MERGED[int(c)] for c in fine])
   # No raw shards remain once packed.
   assert not os.listdir(os.path.join(smoke_dir, generate.RAW_DIRNAME,
                                      "smoke"))
@@ -78,6 +87,7 @@ def test_same_seed_same_numbers(smoke_dir):
     np.testing.assert_array_equal(a["events"], b["events"])
     np.testing.assert_array_equal(a["boxes"], b["boxes"])
     np.testing.assert_array_equal(a["track_ids"], b["track_ids"])
+    np.testing.assert_array_equal(a["fine_labels"], b["fine_labels"])
 
 
 def test_paper_premise_on_smoke(smoke_dir):

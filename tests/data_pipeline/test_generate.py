@@ -4,6 +4,7 @@ Uses the fake world/simulator of `fakes.py` (milliseconds); the real world and
 simulator are exercised by test_dataset.py on the smoke preset.
 """
 
+import json
 import os
 
 import numpy as np
@@ -14,6 +15,7 @@ from data_pipeline import presets
 from data_pipeline import reader
 from data_pipeline import schema
 from evdg import sensors
+from evdg.events.types import EVENT_DTYPE
 from tests.data_pipeline import fakes
 
 SMOKE = presets.get("smoke")
@@ -45,6 +47,7 @@ def _assert_examples_equal(a, b):
       np.testing.assert_array_equal(x["boxes"], y["boxes"])
       np.testing.assert_array_equal(x["labels"], y["labels"])
       np.testing.assert_array_equal(x["track_ids"], y["track_ids"])
+      np.testing.assert_array_equal(x["fine_labels"], y["fine_labels"])
 
 
 def test_parse_configs():
@@ -212,3 +215,110 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path):
   # A third run has nothing to do.
   s = _run(part, configs)
   assert s["built"] == [] and len(s["skipped"]) == 5
+
+
+def _example(**kw):
+  ev = np.zeros((2,), EVENT_DTYPE)
+  ev["t"], ev["x"], ev["y"], ev["p"] = [1000, 2000], [3, 4], [5, 6], [0, 1]
+  args = dict(events=ev, boxes=[[1, 2, 3, 4], [5, 6, 7, 8]], labels=[0, 0],
+              track_ids=[7, 9], config="base", town=1, route=2,
+              sequence_id="s", frame_index=3, t_start_us=0, t_end_us=50_000,
+              height=10, width=20)
+  args.update(kw)
+  return schema.make_example(**args)
+
+
+def test_schema_fine_labels_round_trip():
+  ex = _example(fine_labels=[2, 1])
+  assert ex["fine_labels"].dtype == np.int32
+  back = schema.from_record(schema.to_record(ex))
+  for k in ("boxes", "labels", "track_ids", "fine_labels"):
+    np.testing.assert_array_equal(back[k], ex[k])
+    assert back[k].dtype == ex[k].dtype, k
+  np.testing.assert_array_equal(back["events"], ex["events"])
+  assert {k: back[k] for k in schema.SCALAR_FIELDS} == {
+      k: ex[k] for k in schema.SCALAR_FIELDS}
+  # Unknown by default (real data), and in records older than the field.
+  np.testing.assert_array_equal(_example()["fine_labels"], [-1, -1])
+  old = schema.to_record(ex)
+  del old["fine_labels"]
+  np.testing.assert_array_equal(schema.from_record(old)["fine_labels"],
+                                [-1, -1])
+  old["fine_labels"] = None  # how TFDS decodes a key the record lacks
+  np.testing.assert_array_equal(schema.from_record(old)["fine_labels"],
+                                [-1, -1])
+  with pytest.raises(ValueError, match="fine_labels must be -1"):
+    _example(fine_labels=[0, 3])
+  with pytest.raises(ValueError, match="fine_labels must be -1"):
+    _example(fine_labels=[-2, 0])
+  with pytest.raises(ValueError, match="disagree"):
+    _example(fine_labels=[0])
+  bad = dict(ex)
+  del bad["fine_labels"]
+  with pytest.raises(ValueError, match="missing field 'fine_labels'"):
+    schema.validate_example(bad)
+
+
+def test_generated_fine_labels_match_the_world():
+  """The fake world's class is route % 3 (car, bus, truck): stored unmerged
+  as `fine_labels`, merged through FINE_TO_MERGED as `labels`, and carried
+  through the raw shards."""
+  for route in range(len(schema.FINE_CLASSES)):
+    got = generate.produce_group(SMOKE, 0, route, [sensors.get("base")],
+                                 world=fakes.World(),
+                                 simulator=fakes.simulator)["base"]
+    for e in got:
+      assert e["fine_labels"].tolist() == [route]
+      assert e["labels"].tolist() == [schema.FINE_TO_MERGED[route]]
+
+
+def test_shards_carry_fine_labels_and_read_format_1(tmp_path):
+  ex = generate.produce_group(SMOKE, 0, 2, [sensors.get("base")],
+                              world=fakes.World(),
+                              simulator=fakes.simulator)["base"]
+  path = generate.shard_path(str(tmp_path), "smoke", "base", "train", 0, 2)
+  generate.write_shard(path, ex, {})
+  back = generate.read_shard(path)
+  assert all(b["fine_labels"].tolist() == [2] for b in back)
+  _assert_examples_equal({0: back}, {0: ex})
+  # A shard written before `fine_labels` (format 1) still reads, as -1.
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files if k != "fine_labels"}
+  meta = json.loads(str(arrays["meta"]))
+  arrays["meta"] = np.array(json.dumps(dict(meta, shard_format=1)))
+  np.savez(path, **arrays)
+  old = generate.read_shard(path)
+  assert all(o["fine_labels"].tolist() == [-1] for o in old)
+  np.testing.assert_array_equal(old[3]["labels"], ex[3]["labels"])
+  arrays["meta"] = np.array(json.dumps(dict(meta, shard_format=99)))
+  np.savez(path, **arrays)
+  with pytest.raises(ValueError, match="shard format 99"):
+    generate.read_shard(path)
+
+
+def test_dataset_built_before_fine_labels_still_reads(tmp_path,
+                                                      monkeypatch):
+  """A configuration packed by the code before `fine_labels` existed (no such
+  feature in its features.json) reads with the same version, as -1."""
+  from data_pipeline.evdg_dataset import evdg_dataset_builder as builder
+  new_features, new_to_record = builder.features, schema.to_record
+
+  def old_to_record(ex):
+    rec = new_to_record(ex)
+    del rec["fine_labels"]
+    return rec
+
+  monkeypatch.setattr(builder, "features",
+                      lambda fine_labels=True: new_features(False))
+  monkeypatch.setattr(schema, "to_record", old_to_record)
+  _run(tmp_path, ["base"])
+  monkeypatch.undo()
+  ds = reader.open_split("smoke", "base", "train", str(tmp_path))
+  assert len(ds) == SMOKE.frames_per_sequence
+  for ex in ds.__getitems__(range(len(ds))):
+    assert ex["fine_labels"].tolist() == [-1] * len(ex["labels"])
+  # A new build of another configuration stores them (fake class: car).
+  _run(tmp_path, ["e1"])
+  ds = reader.open_split("smoke", "e1", "train", str(tmp_path))
+  assert all(ex["fine_labels"].tolist() == [0] for ex in
+             ds.__getitems__(range(len(ds))))
