@@ -242,9 +242,10 @@ def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
       lab = fine
     if filter_boxes:
       keep = paper_box_mask(bx, height)
-      bx, lab, inst = bx[keep], lab[keep], inst[keep]
+      bx, lab, inst, fine = bx[keep], lab[keep], inst[keep], fine[keep]
     out.append(schema.make_example(
         events=ev[starts[k]:ends[k]], boxes=bx, labels=lab, track_ids=inst,
+        fine_labels=fine,
         config=config, town=int(town), route=int(route), sequence_id=seq_id,
         frame_index=k, t_start_us=int(t) - window_us, t_end_us=int(t),
         height=int(height), width=int(width)))

@@ -83,6 +83,7 @@ def test_records_to_examples_windows_and_boxes():
     # 8 x 1.5 box; truck -> vehicle (0).
     np.testing.assert_array_equal(ex["labels"], [0])
     np.testing.assert_array_equal(ex["track_ids"], [11])
+    np.testing.assert_array_equal(ex["fine_labels"], [2])  # a truck
     assert ex["sequence_id"] == "carla/town3/route4/e6"
   assert sum(len(ex["events"]) for ex in exs) == np.sum(rel < 250_000)
   with pytest.raises(ValueError, match="outside|width"):
