@@ -1,0 +1,119 @@
+"""Benchmark: training throughput (frames/s) and the data-loading share.
+
+Runs the real jitted train step of `evdg.train` (histograms + augmentation
++ detector + SimOTA loss (+ H2) + clip + Adam) with the real sampler and
+collate, on an in-memory source of random events and boxes at the given
+resolution (so any resolution can be timed without building a dataset).
+
+Rows (issue 5): the default CPU config (RVT, E = 16, batch 4 x L 5,
+180x320) and RVT-T / SSMS-S at 256x320 (same batch and L).
+
+  ./run.sh bench train            # all rows, 6 timed steps each
+  ./run.sh bench train --quick    # the default config, 2 timed steps
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from configs import joint
+from data_pipeline import schema
+from evdg import input_pipeline
+from evdg import optim
+from evdg import sharding
+from evdg import train
+from evdg.events.types import make_events
+
+ROWS = (("default (rvt cpu)", "", 180, 320),
+        ("rvt_t", "size=t", 256, 320),
+        ("ssms_s", "backbone=ssms,size=s", 256, 320))
+
+
+def synthetic_source(height, width, events_per_window=20_000, frames=12,
+                     seed=0):
+  """One sequence of random events (uniform in the window) and 2 boxes."""
+  rng = np.random.default_rng(seed)
+  exs = []
+  for i in range(frames):
+    t0 = i * 50_000
+    t = np.sort(rng.integers(t0, t0 + 50_000, events_per_window))
+    ev = make_events(t, rng.integers(0, width, t.size),
+                     rng.integers(0, height, t.size),
+                     rng.integers(0, 2, t.size))
+    boxes = np.array([[0.2 * width, 0.4 * height, 0.2 * width, 0.15 * height],
+                      [0.6 * width, 0.5 * height, 0.1 * width, 0.1 * height]])
+    exs.append(schema.make_example(
+        events=ev, boxes=boxes, labels=np.zeros(2), config="base", town=0,
+        route=0, sequence_id="bench", frame_index=i, t_start_us=t0,
+        t_end_us=t0 + 50_000, height=height, width=width))
+  return input_pipeline.InMemorySource(exs)
+
+
+def time_row(arg, height, width, steps):
+  config = joint.get_config(arg)
+  config.mixture.names, config.mixture.weights = "base", "1.0"
+  tc = config.train
+  src = synthetic_source(height, width)
+  sampler = input_pipeline.MixtureSampler(src, ["base"], [1.0],
+                                          tc.batch_size, tc.seq_len, "mixed")
+  batches = input_pipeline.BatchIterator(src, sampler, config.data.max_boxes,
+                                         config.data.min_events)
+  model = train.build_model(config.model)
+  tx, schedule = optim.make_optimizer(config.optim, 1000)
+  mesh = sharding.make_mesh()
+  state = train.create_train_state(
+      config, model, tx, jax.random.key_data(jax.random.key(0)), height,
+      width)
+  shardings = train.state_shardings(state, mesh)
+  state = jax.device_put(state, shardings)
+  step = train.jit_train_step(
+      train.make_train_step(config, model, tx, schedule, height, width),
+      mesh, shardings)
+  t0 = time.perf_counter()
+  _, b = next(batches)
+  state, m = step(state, sharding.shard_batch(b, mesh))
+  float(m["train/total_loss"])
+  compile_s = time.perf_counter() - t0
+  data, compute = [], []
+  for _ in range(steps):
+    t0 = time.perf_counter()
+    _, b = next(batches)
+    b = sharding.shard_batch(b, mesh)
+    t1 = time.perf_counter()
+    state, m = step(state, b)
+    float(m["train/total_loss"])
+    t2 = time.perf_counter()
+    data.append(t1 - t0)
+    compute.append(t2 - t1)
+  per_step = statistics.median(np.add(data, compute))
+  frames = tc.batch_size * tc.seq_len
+  return {"compile_s": compile_s, "step_s": per_step,
+          "frames_per_s": frames / per_step,
+          "data_share": sum(data) / (sum(data) + sum(compute)),
+          "batch": f"{tc.batch_size}x{tc.seq_len}"}
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--quick", action="store_true")
+  parser.add_argument("--steps", type=int, default=0)
+  args = parser.parse_args()
+  steps = args.steps or (2 if args.quick else 6)
+  rows = ROWS[:1] if args.quick else ROWS
+  print(f"jax {jax.__version__} on {jax.devices()[0].platform}, median of "
+        f"{steps} steps after the compiling one")
+  for name, arg, h, w in rows:
+    r = time_row(arg, h, w, steps)
+    print(f"{name:>18} {h}x{w} B x L {r['batch']}: {r['step_s'] * 1e3:8.0f} "
+          f"ms/step  {r['frames_per_s']:6.1f} frames/s  data "
+          f"{100 * r['data_share']:4.1f} %  (first step incl. compile "
+          f"{r['compile_s']:.1f} s)", flush=True)
+
+
+if __name__ == "__main__":
+  main()
