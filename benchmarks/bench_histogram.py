@@ -19,7 +19,6 @@ Targets (issue 2): >= 150 M events/s inside jit, >= 3x np.bincount.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
@@ -27,17 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from evdg.events import histogram
+from benchmarks import timing
 
 N_BINS, CLIP, SPAN_US = 10, 10, 50_000
 
-
-def _median_s(fn, repeats: int) -> float:
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t0)
-  return statistics.median(times)
 
 
 def _events(n, height, width, seed=0):
@@ -100,8 +92,10 @@ def run(n_events: int, shapes, repeats: int) -> None:
     ref = _numpy_full(ev, height, width)
     flat = _numpy_flat_index(ev, height, width)
     size = ref.size
-    t_np_full = _median_s(lambda: _numpy_full(ev, height, width), repeats)
-    t_np_bc = _median_s(lambda: np.bincount(flat, minlength=size), repeats)
+    t_np_full = timing.median_seconds(
+        lambda: _numpy_full(ev, height, width), repeats)
+    t_np_bc = timing.median_seconds(
+        lambda: np.bincount(flat, minlength=size), repeats)
 
     dev = {k: jax.device_put(ev[k]) for k in ("t", "x", "y", "p")}
     dev["valid"] = jax.device_put(np.ones(n_events, bool))
@@ -140,7 +134,7 @@ def run(n_events: int, shapes, repeats: int) -> None:
                + ev["y"]) * width + ev["x"]
         ref_rvt = np.minimum(np.bincount(idx, minlength=size), CLIP)
         exact = np.array_equal(np.asarray(out).ravel(), ref_rvt)
-      dt = _median_s(lambda: fn(*args).block_until_ready(), repeats)
+      dt = timing.median_seconds(lambda: fn(*args).block_until_ready(), repeats)
       print(f"  {name:38s} {dt * 1e3:8.2f} ms "
             f"{n_events / dt / 1e6:8.1f} M ev/s  "
             f"x{t_np_bc / dt:5.2f} vs bincount  x{t_np_full / dt:5.2f} vs "

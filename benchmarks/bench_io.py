@@ -26,26 +26,17 @@ from __future__ import annotations
 
 import argparse
 import pathlib
-import statistics
 import tempfile
-import time
 
 import numpy as np
 
 from data_pipeline import prophesee
 from evdg.events import io as evio
 from evdg.events.types import EVENT_DTYPE
+from benchmarks import timing
 
 W, H = 304, 240
 
-
-def _median_s(fn, repeats: int) -> float:
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t0)
-  return statistics.median(times)
 
 
 def _write_events(path, n, duration_us, seed=0):
@@ -80,15 +71,15 @@ def bench_decode(tmp, n, repeats):
   _write_events(path, n, 60_000_000)
   a, b = evio.read_dat(path), _baseline_read(path)
   assert np.array_equal(a, b), "reader and baseline disagree"
-  s_ours = _median_s(lambda: evio.read_dat(path), repeats)
-  s_base = _median_s(lambda: _baseline_read(path), repeats)
+  s_ours = timing.median_seconds(lambda: evio.read_dat(path), repeats)
+  s_base = timing.median_seconds(lambda: _baseline_read(path), repeats)
   rng = np.random.default_rng(1)
   starts = rng.integers(0, 60_000_000 - 50_000, 200)
   def windows():
     return sum(evio.read_dat(path, int(s), int(s) + 50_000).size
                for s in starts)
   n_win = windows()
-  s_win = _median_s(windows, repeats)
+  s_win = timing.median_seconds(windows, repeats)
   print(f"decode {n / 1e6:.0f} M events ({path.stat().st_size / 2**20:.0f} "
         "MiB):")
   print(f"  read_dat full           {n / s_ours / 1e6:8.1f} M ev/s "
@@ -115,8 +106,8 @@ def bench_convert(tmp, events_per_minute, repeats):
                                 ("track_id", "<u4")]))
   conv = lambda: prophesee.convert_sequence(dat, bbox, "gen1")
   exs = conv()
-  s_conv = _median_s(conv, repeats)
-  s_write = _median_s(
+  s_conv = timing.median_seconds(conv, repeats)
+  s_write = timing.median_seconds(
       lambda: prophesee.write_sequence_npz(tmp / "conv.npz", exs,
                                            prophesee.GEN1.class_names),
       repeats)

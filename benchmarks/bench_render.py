@@ -14,24 +14,16 @@ FoV 90 degrees (and 160 degrees, where near objects cover more pixels).
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np
 
 from data_pipeline import world
+from benchmarks import timing
 
 RESOLUTIONS = ((180, 320), (360, 640), (720, 1280))
 RENDER_HZ = 200.0
 
-
-def _time(fn, repeats: int) -> float:
-  out = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    fn()
-    out.append(time.perf_counter() - t0)
-  return statistics.median(out)
 
 
 def main():
@@ -49,8 +41,9 @@ def main():
   # pixel.
   a = np.random.default_rng(0).random(320 * 180, np.float32)
   b = a.copy()
-  calib = _time(lambda: [np.multiply(a, b, out=b) for _ in range(200)],
-                repeats) / (200 * a.size)
+  calib = timing.median_seconds(
+      lambda: [np.multiply(a, b, out=b) for _ in range(200)],
+      repeats) / (200 * a.size)
   print(f"calibration: {1e9 * calib:.2f} ns per float32 multiply "
         f"(well under 1 ns on an idle x86 core)")
   t0 = time.perf_counter()
@@ -65,13 +58,14 @@ def main():
       cam = world.Camera(w, h, fov)
       times = 5.0 + np.arange(n_frames) / RENDER_HZ
       world.render(scene, cam, 5.0)  # build the per-camera caches
-      many = _time(lambda: world.render_many(scene, cam, times), repeats)
-      single = _time(lambda: [world.render(scene, cam, t)
+      many = timing.median_seconds(
+          lambda: world.render_many(scene, cam, times), repeats)
+      single = timing.median_seconds(lambda: [world.render(scene, cam, t)
                               for t in times[: max(2, n_frames // 4)]],
                      repeats) / max(2, n_frames // 4)
       fr = world.render(scene, cam, 5.0)
-      gt = _time(lambda: world.ground_truth(scene, cam, 5.0, fr.instance),
-                 repeats)
+      gt = timing.median_seconds(
+          lambda: world.ground_truth(scene, cam, 5.0, fr.instance), repeats)
       ms = 1e3 * many / n_frames
       fps = n_frames / many
       print(f"{h:>4}x{w:<5} {fov:>5.0f} {ms:>10.2f} {1e3 * single:>12.2f} "
