@@ -288,7 +288,10 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
   # Only the window's events travel to the device; this also keeps every
   # relative time inside the exact float32 range.
   t = events["t"]
-  sel = events[(t >= t_start_us) & (t < t_end_us)]
+  inside = (t >= t_start_us) & (t < t_end_us)
+  # The common case (a simulator window) has every event inside: skip the
+  # copy of the structured array.
+  sel = events if inside.all() else events[inside]
   padded = pad_events(sel, bucket_size(sel.shape[0]), t_start_us)
   hist = _stacked_histogram_jit(
       padded["t"], padded["x"], padded["y"], padded["p"], padded["valid"],
