@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 import tqdm
 
 from data_pipeline import generate
@@ -80,11 +81,6 @@ def event_histograms(batch, *, height, width, n_bins, clip, binning):
       batch["window_s"], height=height, width=width, n_bins=n_bins,
       clip=clip, binning=binning)
   return jnp.moveaxis(hist, 2, -1).astype(jnp.float32)
-
-
-def xywh_to_cxcywh(boxes):
-  return jnp.concatenate([boxes[..., :2] + boxes[..., 2:] / 2,
-                          boxes[..., 2:]], axis=-1)
 
 
 def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:
@@ -146,7 +142,7 @@ def make_train_step(config, model, tx, schedule, height, width):
     x = jnp.swapaxes(x, 0, 1)  # [L, B, H, W, C]
     reset = reset_mask(batch["reset"], seq_len)
     # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
-    gt = xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
+    gt = losses.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
         (-1,) + boxes.shape[2:])
     gt_labels = jnp.swapaxes(batch["labels"], 0, 1).reshape(
         (-1, boxes.shape[2]))
@@ -174,8 +170,8 @@ def make_train_step(config, model, tx, schedule, height, width):
     params = jax.tree.map(lambda p, u: p + u, state.params, updates)
     metrics = {f"train/{k}": v for k, v in terms.items()}
     metrics["train/lr"] = schedule(state.step)
-    metrics["train/l2_grads"] = optax_global_norm(grads)
-    metrics["train/l2_params"] = optax_global_norm(params)
+    metrics["train/l2_grads"] = optax.tree.norm(grads)
+    metrics["train/l2_params"] = optax.tree.norm(params)
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=new_bs,
         opt_state=opt_state,
@@ -184,11 +180,6 @@ def make_train_step(config, model, tx, schedule, height, width):
     return new_state, metrics
 
   return step_fn
-
-
-def optax_global_norm(tree):
-  leaves = jax.tree.leaves(tree)
-  return jnp.sqrt(sum(jnp.sum(jnp.real(x * jnp.conj(x))) for x in leaves))
 
 
 def jit_train_step(step_fn, mesh, state_sharding):
@@ -204,10 +195,6 @@ def state_shardings(state: TrainState, mesh):
   rep, bat = sharding.replicated(mesh), sharding.batch_sharded(mesh)
   s = jax.tree.map(lambda _: rep, state)
   return s.replace(rnn=jax.tree.map(lambda _: bat, state.rnn))
-
-
-def is_finite_metrics(metrics) -> bool:
-  return all(math.isfinite(float(v)) for v in metrics.values())
 
 
 class NonFiniteLossError(RuntimeError):
