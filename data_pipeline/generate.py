@@ -43,6 +43,7 @@ import os
 import shutil
 import sys
 import time
+import zipfile
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -358,6 +359,21 @@ def is_built(preset: str, config: str, data_dir: str) -> bool:
   return os.path.isfile(os.path.join(root, "dataset_info.json"))
 
 
+def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:
+  """Whether the raw shard at `path` exists and holds this preset's frames.
+
+  A shard left by an older definition of the preset (another duration) or a
+  damaged file counts as missing, so it is rendered again rather than packed.
+  """
+  if not os.path.exists(path):
+    return False
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      return len(z["frame_index"]) == preset.frames_per_sequence
+  except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+    return False
+
+
 def plan(preset: presets_lib.Preset, configs: Sequence[str],
          raw_dir: str, built: Iterable[str] = ()) -> list[WorkUnit]:
   """The rendering passes still needed: (sequence, FoV) -> missing configs.
@@ -375,8 +391,8 @@ def plan(preset: presets_lib.Preset, configs: Sequence[str],
                                                             kv[0])):
     for split in presets_lib.SPLITS:
       for town, route in preset.sequences(split):
-        missing = tuple(n for n in names if not os.path.exists(
-            shard_path(raw_dir, preset.name, n, split, town, route)))
+        missing = tuple(n for n in names if not shard_is_current(
+            shard_path(raw_dir, preset.name, n, split, town, route), preset))
         if missing:
           units.append(WorkUnit(split, town, route, fov, missing))
   return units

@@ -13,9 +13,9 @@ section into <base>/study.md, and the figures into <base>/figures/.
 
 Presets (the config argument after the colon, plus field overrides):
   cpu    The CPU-sized default configs (`small` dataset at 180x320, E = 16,
-         batch 8 x L 5) with train.steps = CPU_STEPS = 1000 per model.
-         Expected ~2-2.5 h on 2 CPU cores (an estimate; budget <= 4 h; see
-         CPU_BUDGET_NOTE).
+         batch 4 x L 5) with train.steps = CPU_STEPS = 400 per model: its
+         rvt_joint run is exactly the default main job. ~1.5 h on 2 CPU
+         cores (budget <= 4 h; see CPU_BUDGET_NOTE).
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
          tests.
   paper  `:paper`, the paper's recipe (RVT-B / SSMS-B, 720x1280, batch 8,
@@ -45,21 +45,20 @@ MODELS: tuple[tuple[str, str, str], ...] = (
     ("ssms_joint", "configs/joint.py", "backbone=ssms"),
 )
 
-# Steps per model of the cpu preset (the configs' own default is 400, sized
-# for the 30-minute default run).
-CPU_STEPS = 800
+# Steps per model of the cpu preset: the configs' own default, so the
+# study's rvt_joint is the default main job and its numbers are the README's.
+CPU_STEPS = 400
 
 CPU_BUDGET_NOTE = """\
 cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
-CPU_STEPS = 800 steps of batch 4 x L 5 at 180x320 (the configs' cpu model,
+CPU_STEPS = 400 steps of batch 4 x L 5 at 180x320 (the configs' cpu model,
 E = 16), validation every 200 steps, the final streaming evaluation of all
-14 configurations per model (14 x 80 test frames), plus building the
-`small` dataset once (7.3 min measured). Measured on 2 cores (2026-12-13):
-an RVT train step of batch 8 x L 5 took 4.5 s, so batch 4 ~2.3 s: 800 steps
-~31 min per RVT model; SSMS (S5 + H2) is assumed up to 1.5x slower, ~46 min.
-With ~3 min of evaluation per model the study comes to ~2.8 h. The study
-prints each run's wall time and records it in <base>/study.json, and
-metrics.jsonl has `perf/frames_per_s`: if a step is slower, pass --steps."""
+14 configurations per model (14 x 120 test frames), plus building the
+`small` dataset once (~7 min). An RVT train step takes ~2.3 s on 2 cores
+(~15 min per RVT model), SSMS (S5 + H2) is slower per step; with the
+evaluations the study comes to ~1.5 h. The study prints each run's wall time
+and records it in <base>/study.json, and metrics.jsonl has
+`perf/frames_per_s`: on a slower machine pass --steps."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS}},

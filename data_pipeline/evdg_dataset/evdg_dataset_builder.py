@@ -41,7 +41,7 @@ from data_pipeline import schema
 from evdg import sensors as sensors_lib
 
 BUILDER_NAME = "evdg_dataset"
-_VERSION = "1.0.0"
+_VERSION = "1.1.0"
 
 
 def builder_config_name(preset: str, sensor: str) -> str:
@@ -122,7 +122,11 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
   """Procedural driving sequences seen by 14 DVS configurations."""
 
   VERSION = tfds.core.Version(_VERSION)
-  RELEASE_NOTES = {_VERSION: "Procedural world, CARLA-semantics DVS."}
+  RELEASE_NOTES = {
+      "1.0.0": "Procedural world, CARLA-semantics DVS.",
+      "1.1.0": "small preset: 4 training towns whose weathers cover the "
+               "test weathers, 2 test towns, 3 s sequences.",
+  }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,
                                             "base")

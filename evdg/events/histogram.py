@@ -116,28 +116,39 @@ def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
                      f"{accumulate!r}")
   ts_us = _to_us(jnp.asarray(t_start))
   te_us = _to_us(jnp.asarray(t_end))
-  dt = _to_us(t) - ts_us
+  return _histogram_us(_to_us(t) - ts_us, x, y, p, valid, te_us - ts_us,
+                       height=height, width=width, n_bins=n_bins, clip=clip,
+                       binning=binning, accumulate=accumulate)
+
+
+def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
+                  valid: jax.Array, span: jax.Array, *, height: int,
+                  width: int, n_bins: int, clip: int, binning: str,
+                  accumulate: str) -> jax.Array:
+  """The histogram on integer times: dt int32 [N] microseconds from the
+  window start, span int32 scalar window length in microseconds (|dt| and
+  span < 2^22). Other arguments as `stacked_histogram_jax`.
+  Returns uint8 [2 * n_bins, H, W]."""
   x = x.astype(jnp.int32)
   y = y.astype(jnp.int32)
   p = p.astype(jnp.int32)
-  keep = (valid & (dt >= 0) & (dt < te_us - ts_us)
+  keep = (valid & (dt >= 0) & (dt < span)
           & (x >= 0) & (x < width) & (y >= 0) & (y < height)
           & ((p == 0) | (p == 1)))
 
   if binning == "window":
-    b = _floor_div_bins(dt, jnp.maximum(te_us - ts_us, 1), n_bins)
+    b = _floor_div_bins(dt, jnp.maximum(span, 1), n_bins)
   else:
     # RVT normalises by the first and last event of the window (it assumes
     # sorted times, so min/max are the same thing); at least 1 us.
-    # The reductions run on float seconds (rounding to us is monotone, so
-    # this is the same min/max), stacked into one [2, N] max: XLA's CPU
-    # reductions are 2x faster on float32 than on int32 and than two
-    # separate (or one variadic) reductions.
-    tf = t.astype(jnp.float32)
+    # The reductions run on float32 (exact for |dt| < 2^24 us), stacked
+    # into one [2, N] max: XLA's CPU reductions are 2x faster on float32
+    # than on int32 and than two separate (or one variadic) reductions.
+    tf = dt.astype(jnp.float32)
     ends = jnp.max(jnp.where(keep, jnp.stack([-tf, tf]), -jnp.inf), axis=1)
     any_kept = jnp.isfinite(ends[1])
-    t0 = jnp.where(any_kept, _to_us(-ends[0]) - ts_us, 0)
-    t1 = jnp.where(any_kept, _to_us(ends[1]) - ts_us, 0)
+    ends = jnp.where(any_kept, ends, 0.0).astype(jnp.int32)
+    t0, t1 = -ends[0], ends[1]
     b = _floor_div_bins(dt - t0, jnp.maximum(t1 - t0, 1), n_bins)
   b = jnp.clip(b, 0, n_bins - 1)
 
@@ -183,6 +194,21 @@ _stacked_histogram_jit = jax.jit(
     stacked_histogram_jax,
     static_argnames=("height", "width", "n_bins", "clip", "binning",
                      "accumulate"))
+
+
+@functools.partial(jax.jit, static_argnames=("height", "width", "n_bins",
+                                             "clip", "binning"))
+def _host_histogram_jit(dt, x, y, p, n_valid, span, *, height, width, n_bins,
+                        clip, binning):
+  """The host wrapper's entry: the first n_valid of [N] entries are events.
+
+  Integer microseconds and a count instead of float seconds and a mask: the
+  host then prepares the window with one subtraction and three copies.
+  """
+  valid = jnp.arange(dt.shape[0]) < n_valid
+  return _histogram_us(dt, x, y, p, valid, span, height=height, width=width,
+                       n_bins=n_bins, clip=clip, binning=binning,
+                       accumulate="auto")
 
 
 def bucket_size(n: int) -> int:
@@ -292,11 +318,20 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
   # The common case (a simulator window) has every event inside: skip the
   # copy of the structured array.
   sel = events if inside.all() else events[inside]
-  padded = pad_events(sel, bucket_size(sel.shape[0]), t_start_us)
-  hist = _stacked_histogram_jit(
-      padded["t"], padded["x"], padded["y"], padded["p"], padded["valid"],
-      np.float32(span * 1e-6), np.float32(0.0), height=int(height),
-      width=int(width), n_bins=int(n_bins), clip=int(clip), binning=binning)
+  n = sel.shape[0]
+  size = bucket_size(n)
+  # Relative times fit int32 (span < 2^22 us); the padded tail is zeros and
+  # masked by the count inside jit.
+  dt = np.zeros((size,), np.int32)
+  np.subtract(sel["t"], np.int64(t_start_us), out=dt[:n], casting="unsafe")
+  cols = {}
+  for c, dtype in (("x", np.uint16), ("y", np.uint16), ("p", np.uint8)):
+    cols[c] = np.zeros((size,), dtype)
+    cols[c][:n] = sel[c]
+  hist = _host_histogram_jit(
+      dt, cols["x"], cols["y"], cols["p"], np.int32(n), np.int32(span),
+      height=int(height), width=int(width), n_bins=int(n_bins),
+      clip=int(clip), binning=binning)
   return np.asarray(hist)
 
 

@@ -143,7 +143,7 @@ def test_one_trace_for_every_window_and_count():
     np.testing.assert_array_equal(
         np.asarray(got), _reference(ev, H, W, 0, span, 10, 10, "rvt"))
   # The host wrapper reuses its trace within a bucket, too.
-  jitted = histogram._stacked_histogram_jit
+  jitted = histogram._host_histogram_jit
   histogram.stacked_histogram(_random_events(rng, 5, 0, 10), H, W, 0, 10)
   size = jitted._cache_size()
   for k in (0, 7, 1000):
