@@ -11,7 +11,8 @@ over the set's configurations.
       [--configs=all|base,e3,...] [--split=test]
   python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
 
-writes `DIR/results.json` and `DIR/results.md`.
+writes `DIR/results.json` and `DIR/results.md` (for `--split=train` or
+`validation`: `results_<split>.json/.md`, beside the test results).
 """
 
 from __future__ import annotations
@@ -247,13 +248,23 @@ def results_markdown(columns: dict[str, dict], title: str) -> str:
           f"test set's configurations (Table 3 layout)\n\n{table3(columns)}\n")
 
 
+def results_stem(split: str = "test") -> str:
+  """File stem of a split's results: `results` for the test split (what
+  `--compare` and the study read), `results_<split>` for the others, so that
+  evaluating a training or validation split never replaces the test
+  results."""
+  return "results" if split == "test" else f"results_{split}"
+
+
 def write_results(workdir, per_config: dict, meta: dict) -> dict:
-  """Writes results.json and results.md into `workdir`."""
+  """Writes <stem>.json and <stem>.md into `workdir` (see results_stem;
+  the split is `meta['split']`, default test)."""
   workdir = pathlib.Path(workdir)
   res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
          "meta": meta}
-  (workdir / "results.json").write_text(json.dumps(res, indent=2))
-  (workdir / "results.md").write_text(results_markdown(
+  stem = results_stem(meta.get("split", "test"))
+  (workdir / f"{stem}.json").write_text(json.dumps(res, indent=2))
+  (workdir / f"{stem}.md").write_text(results_markdown(
       {meta.get("name", workdir.name): res},
       f"Results: {meta.get('name', workdir.name)}"))
   return res

@@ -145,6 +145,13 @@ def test_write_results_schema(tmp_path):
   assert evaluate.load_results(tmp_path) == res
   with pytest.raises(FileNotFoundError, match="evdg.evaluate"):
     evaluate.load_results(tmp_path / "nothing")
+  # Another split's results go beside the test results, never over them.
+  evaluate.write_results(tmp_path, {"base": per_config["base"]},
+                         {"name": "m", "split": "train"})
+  assert evaluate.load_results(tmp_path) == res
+  train = json.loads((tmp_path / "results_train.json").read_text())
+  assert set(train["per_config"]) == {"base"}
+  assert (tmp_path / "results_train.md").exists()
 
 
 def test_load_columns_names_and_duplicates(tmp_path):
