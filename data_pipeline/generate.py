@@ -55,6 +55,9 @@ from evdg.events.types import EVENT_DTYPE, empty_events
 
 RAW_DIRNAME = "evdg_raw"
 SHARD_FORMAT = 2  # bump when the raw shard layout changes
+# Bump when the world renders differently (textures, shading, traffic): raw
+# shards of another world version are rendered again, never reused.
+WORLD_VERSION = 2
 # Formats `read_shard` still reads: 1 lacks `fine_labels` (read back as -1),
 # so a build resumed across the change keeps its finished sequences.
 READABLE_SHARD_FORMATS = (1, 2)
@@ -280,7 +283,7 @@ def write_shard(path: str, examples: Sequence[dict[str, Any]],
   box_off = np.cumsum([0] + nb).astype(np.int64)
   cat = np.concatenate(ev) if ev else empty_events()
   first = examples[0]
-  meta = dict(meta, shard_format=SHARD_FORMAT,
+  meta = dict(meta, shard_format=SHARD_FORMAT, world_version=WORLD_VERSION,
               **{k: first[k] for k in ("config", "town", "route",
                                        "sequence_id", "height", "width")})
   arrays = dict(
@@ -360,16 +363,19 @@ def is_built(preset: str, config: str, data_dir: str) -> bool:
 
 
 def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:
-  """Whether the raw shard at `path` exists and holds this preset's frames.
+  """Whether the raw shard at `path` exists and is this world's and preset's.
 
-  A shard left by an older definition of the preset (another duration) or a
-  damaged file counts as missing, so it is rendered again rather than packed.
+  A shard left by an older world (WORLD_VERSION) or an older definition of
+  the preset (another duration), or a damaged file, counts as missing, so it
+  is rendered again rather than packed.
   """
   if not os.path.exists(path):
     return False
   try:
     with np.load(path, allow_pickle=False) as z:
-      return len(z["frame_index"]) == preset.frames_per_sequence
+      meta = json.loads(str(z["meta"]))
+      return (meta.get("world_version") == WORLD_VERSION
+              and len(z["frame_index"]) == preset.frames_per_sequence)
   except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
     return False
 

@@ -54,7 +54,7 @@ derives it from the seeds. (An earlier version trained on sunset/dusk/night
 only and tested on a clear day: the detector did not transfer.)
 Cost: 6 distinct FoVs x 21 s x 200 Hz = 25 200 rendered frames plus 14
 simulator runs over 4 200 frames each; `benchmarks/bench_dataset.py`
-measures it (~7 min with one worker on an idle 2-core machine)."""
+measures it (5.0 min with one worker on an idle 2-core machine)."""
 
 SMOKE_NOTE = """\
 smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split

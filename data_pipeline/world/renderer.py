@@ -255,9 +255,14 @@ def _shade_ground(town, wx, lay, x_e, z_e, cps, sps):
   ix = np.floor(gxw * lay["tex_scale"]).astype(np.int32) & lay["tex_mask"]
   iz = np.floor(gzw * lay["tex_scale"]).astype(np.int32) & lay["tex_mask"]
   tex = town.tex[lay["tex_off"] + (iz << lay["tex_shift"]) + ix]
-  amp = np.where(np.abs(gxw) < town.road_half, np.float32(0.2),
-                 np.float32(0.3))
-  alb = base * (1 + amp * tex) + marks
+  # Log-normal grain (tex has unit std): a log-contrast amplitude, as the
+  # object textures (textures.py), strong enough that asphalt and verges
+  # fire at the paper's thresholds through the tone map when they move.
+  amp = np.where(np.abs(gxw) < town.road_half, np.float32(0.9),
+                 np.float32(1.2))
+  # exp(-amp^2 / 2): the log-normal's mean is 1 (unit-std tex), so the grain
+  # leaves the mean albedo unchanged.
+  alb = base * np.exp(amp * tex - 0.5 * amp * amp) + marks
   irr = np.float32(wx.ambient + wx.sun * max(0.0, wx.sun_dir[1])) + (
       np.float32(wx.headlights) * lay["beam_ground"])
   if wx.street_lamps > 0:

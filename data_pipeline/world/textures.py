@@ -3,7 +3,15 @@
 Every material has a periodic 2-D albedo-multiplier texture over face
 coordinates (s along the face, y up from the part's bottom) at TEXEL metres:
 window grids on buildings, a window band on buses, a windscreen band on truck
-cabs, dark glass on car cabins, and value noise (grain, dirt, leaves). Row
+cabs, dark glass on car cabins, a dark sill (wheels, bumper shadow) along the
+bottom of car bodies, and value noise (grain, dirt, leaves). The noise is
+log-normal, `exp(amp * u)` with u uniform in [-1, 1) (normalised to mean 1):
+its amplitude is a log-contrast of radiance. The camera's tone map and gamma
+(weather.display) compress log-contrast by ~3-4x at mid-tones before the DVS
+sees it, so the amplitudes are sized for textured surfaces to still cross
+the 0.25-1.0 thresholds of the paper's sensors when they move, as real
+street scenes do; with +-10 % grain only silhouettes fired, ~0.01 events per
+pixel per 50 ms (real driving data: ~0.1-0.5). Row
 TOP_ROW holds the pattern for top faces (noise only, no windows). A second
 atlas gives, for window texels, a per-window random value in [0, 1) (lit at
 night iff it is below the weather's lit fraction) and 2 elsewhere.
@@ -27,17 +35,18 @@ N_MATERIALS = 11
 
 # Per material: window cell along s / y (m), window fraction along s / y,
 # window band [y0, y1] (m above the bottom), albedo factor in windows, noise
-# amplitude, noise cell (m), emission when lights are on.
+# log-amplitude, noise cell (m), emission when lights are on.
 _BIG = 1e6
 PARAMS = {
-    parts_lib.CAR_BODY: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.03, 0.5, 0),
-    parts_lib.GLASS: (_BIG, _BIG, 1, 1, -1, _BIG, 0.25, 0.05, 0.25, 0),
-    parts_lib.BUS_BODY: (1.5, _BIG, 0.85, 1, 1.1, 2.5, 0.3, 0.03, 0.5, 0),
-    parts_lib.TRUCK_CAB: (_BIG, _BIG, 1, 1, 1.6, 2.5, 0.25, 0.03, 0.5, 0),
-    parts_lib.CARGO: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.08, 1.5, 0),
-    parts_lib.BUILDING: (4.0, 3.5, 0.5, 0.5, 3.0, _BIG, 0.35, 0.1, 0.75, 0),
-    parts_lib.FOLIAGE: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.45, 0.25, 0),
-    parts_lib.TRUNK: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.2, 0.25, 0),
+    # The sill band: full-width "window" over y in [0, 0.3] m, factor 0.3.
+    parts_lib.CAR_BODY: (_BIG, _BIG, 1, 1, 0, 0.3, 0.15, 0.35, 0.5, 0),
+    parts_lib.GLASS: (_BIG, _BIG, 1, 1, -1, _BIG, 0.2, 0.6, 0.25, 0),
+    parts_lib.BUS_BODY: (1.5, _BIG, 0.85, 1, 1.1, 2.5, 0.2, 0.4, 0.5, 0),
+    parts_lib.TRUCK_CAB: (_BIG, _BIG, 1, 1, 1.6, 2.5, 0.2, 0.4, 0.5, 0),
+    parts_lib.CARGO: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.9, 1.0, 0),
+    parts_lib.BUILDING: (4.0, 3.5, 0.5, 0.5, 3.0, _BIG, 0.2, 0.6, 0.75, 0),
+    parts_lib.FOLIAGE: (_BIG, _BIG, 0, 0, 0, 0, 1, 1.5, 0.25, 0),
+    parts_lib.TRUNK: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.9, 0.25, 0),
     parts_lib.POLE: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.0, 1.0, 0),
     parts_lib.LAMP: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.0, 1.0, 4.0),
     parts_lib.SHADOW: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.0, 1.0, 0),
@@ -76,7 +85,10 @@ def atlas() -> tuple[np.ndarray, np.ndarray]:
            & (np.abs(uy % 1.0 - 0.5) <= fy / 2) & (yy >= y0) & (yy <= y1))
     win[TOP_ROW] = False
     noise = _cell_hash(np.floor(ss / cell), np.floor(yy / cell), 11 + m)
-    alb[m] = np.where(win, win_f, 1.0) * (1 + amp * (2 * noise - 1))
+    # Divided by the mean of exp(amp * u) (sinh(amp) / amp): the grain
+    # changes the contrast, not the material's mean brightness.
+    mean = np.sinh(amp) / amp if amp > 0 else 1.0
+    alb[m] = np.where(win, win_f, 1.0) * np.exp(amp * (2 * noise - 1)) / mean
     cell_id = _cell_hash(np.floor(us), np.floor(uy), 101 + m)
     lit[m] = np.where(win, cell_id, 2.0)
   return (alb.astype(np.float32).ravel(), lit.astype(np.float32).ravel())

@@ -4,6 +4,7 @@ Uses the fake world/simulator of `fakes.py` (milliseconds); the real world and
 simulator are exercised by test_dataset.py on the smoke preset.
 """
 
+import dataclasses
 import json
 import os
 
@@ -167,6 +168,31 @@ def test_half_written_shard_never_reads_as_complete(tmp_path, monkeypatch):
   generate.write_shard(path, ex, {})
   back = generate.read_shard(path)
   _assert_examples_equal({0: back}, {0: ex})
+
+
+def test_shards_of_another_world_or_duration_are_rendered_again(tmp_path):
+  ex = generate.produce_group(SMOKE, 2, 0, [sensors.get("base")],
+                              world=fakes.World(),
+                              simulator=fakes.simulator)["base"]
+  path = generate.shard_path(str(tmp_path), "smoke", "base", "train", 2, 0)
+  generate.write_shard(path, ex, {})
+  assert generate.shard_is_current(path, SMOKE)
+  done = lambda: ("train", 2, 0) not in [
+      (u.split, u.town, u.route)
+      for u in generate.plan(SMOKE, ["base"], str(tmp_path))]
+  assert done()
+  longer = dataclasses.replace(SMOKE, duration_s=2 * SMOKE.duration_s)
+  assert not generate.shard_is_current(path, longer)
+  with np.load(path) as z:
+    arrays = {k: z[k] for k in z.files}
+  meta = json.loads(str(arrays["meta"]))
+  arrays["meta"] = np.array(json.dumps(dict(meta, world_version=1)))
+  np.savez(path, **arrays)
+  assert not generate.shard_is_current(path, SMOKE)
+  assert not done()
+  with open(path, "wb") as f:
+    f.write(b"not a zip")
+  assert not generate.shard_is_current(path, SMOKE)
 
 
 class _Killed(Exception):
