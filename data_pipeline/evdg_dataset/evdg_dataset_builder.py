@@ -41,7 +41,7 @@ from data_pipeline import schema
 from evdg import sensors as sensors_lib
 
 BUILDER_NAME = "evdg_dataset"
-_VERSION = "1.2.0"
+_VERSION = "1.3.0"
 
 
 def builder_config_name(preset: str, sensor: str) -> str:
@@ -129,6 +129,7 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
       "1.2.0": "Log-normal surface grain and darker windows/sills: event "
                "densities of real driving data (~0.1 events per pixel per "
                "50 ms at E_base instead of ~0.01).",
+      "1.3.0": "small preset: 8 training towns (from 4).",
   }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,
