@@ -14,8 +14,8 @@ section into <base>/study.md, and the figures into <base>/figures/.
 Presets (the config argument after the colon, plus field overrides):
   cpu    The CPU-sized default configs (`small` dataset at 180x320, E = 16,
          batch 4 x L 5) with train.steps = CPU_STEPS = 400 per model: its
-         rvt_joint run is exactly the default main job. ~1.5 h on 2 CPU
-         cores (budget <= 4 h; see CPU_BUDGET_NOTE).
+         rvt_joint run is exactly the default main job. ~1 h on 2 CPU
+         cores, measured (budget <= 4 h; see CPU_BUDGET_NOTE).
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
          tests.
   paper  `:paper`, the paper's recipe (RVT-B / SSMS-B, 720x1280, batch 8,
@@ -54,11 +54,12 @@ cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
 CPU_STEPS = 400 steps of batch 4 x L 5 at 180x320 (the configs' cpu model,
 E = 16), validation every 200 steps, the final streaming evaluation of all
 14 configurations per model (14 x 120 test frames), plus building the
-`small` dataset once (~7 min). An RVT train step takes ~2.3 s on 2 cores
-(~15 min per RVT model), SSMS (S5 + H2) is slower per step; with the
-evaluations the study comes to ~1.5 h. The study prints each run's wall time
-and records it in <base>/study.json, and metrics.jsonl has
-`perf/frames_per_s`: on a slower machine pass --steps."""
+`small` dataset once (7.7 min). Measured 2026-12-15 on 2 cores: 10.8 /
+11.9 / 14.2 / 15.4 min per model (RVT static / joint, SSMS static / joint;
+an RVT step ~1.35 s, an SSMS step ~1.9 s), 52 min for the four, ~1 h with
+the dataset. The study prints each run's wall time and records it in
+<base>/study.json, and metrics.jsonl has `perf/frames_per_s`: on a slower
+machine pass --steps."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS}},
