@@ -56,7 +56,8 @@ on 4 towns: the detector did not transfer, then over-fitted within 400
 steps -- validation AP fell from step 200 to 400.)
 Cost: 6 distinct FoVs x 33 s x 200 Hz = 39 600 rendered frames plus 14
 simulator runs over 6 600 frames each; `benchmarks/bench_dataset.py`
-measures it (~8 min with one worker on an idle 2-core machine)."""
+measures it (10.5 min from scratch with one worker on an idle 2-core
+machine, 6 min 17 s with --workers=2)."""
 
 SMOKE_NOTE = """\
 smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split

@@ -54,7 +54,7 @@ cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
 CPU_STEPS = 400 steps of batch 4 x L 5 at 180x320 (the configs' cpu model,
 E = 16), validation every 200 steps, the final streaming evaluation of all
 14 configurations per model (14 x 120 test frames), plus building the
-`small` dataset once (7.7 min). Measured 2026-12-15 on 2 cores: 10.8 /
+`small` dataset once (10.5 min with one worker). Measured 2026-12-15 on 2 cores: 10.8 /
 11.9 / 14.2 / 15.4 min per model (RVT static / joint, SSMS static / joint;
 an RVT step ~1.35 s, an SSMS step ~1.9 s), 52 min for the four, ~1 h with
 the dataset. The study prints each run's wall time and records it in
