@@ -190,12 +190,6 @@ def _check_static(height, width, n_bins, clip, binning):
                      f"{2 * n_bins}x{height}x{width}")
 
 
-_stacked_histogram_jit = jax.jit(
-    stacked_histogram_jax,
-    static_argnames=("height", "width", "n_bins", "clip", "binning",
-                     "accumulate"))
-
-
 @functools.partial(jax.jit, static_argnames=("height", "width", "n_bins",
                                              "clip", "binning"))
 def _host_histogram_jit(dt, x, y, p, n_valid, span, *, height, width, n_bins,
