@@ -9,17 +9,66 @@ A resumed run restores the state (params, batch stats, optimiser state, step,
 RNG, recurrent stream states) and `meta` (the data sampler's position), so it
 continues the same sample stream and ends with the same numbers as an
 uninterrupted run.
+
+Damaged checkpoints. A kill during a save, a full disk or a copied-over
+workdir can leave the newest step unreadable (a truncated array file, a
+missing `manifest.ocdbt`) or, worse, readable with wrong bytes. Every save
+therefore stores a CRC-32 of the state's bytes in `meta`, and every restore
+checks it. `restore_latest` walks the steps newest first: the first one that
+restores and verifies is used, each newer bad one is moved aside to
+`<step>.unreadable` (kept for inspection, invisible to orbax) with a
+one-line warning, and only when no step is readable does it raise
+`CheckpointError`, changing nothing.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 from typing import Any
+import zlib
 
+from absl import logging
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
+
+from evdg import errors
+
+CheckpointError = errors.CheckpointError
+
+# The key of `meta` that holds the state's checksum; stripped on restore.
+_VERIFY_KEY = "_verify"
+UNREADABLE_SUFFIX = ".unreadable"
+
+
+def state_checksum(state: Any) -> dict | None:
+  """CRC-32 over the dtypes, shapes and bytes of a pytree's leaves.
+
+  Returns:
+    {"crc32": int, "leaves": int}, or None when the leaves cannot be read
+    on this host (arrays spread over several processes, typed PRNG keys):
+    such states are saved without a checksum and restored unverified.
+  """
+  leaves = jax.tree.leaves(state)
+  if not all(getattr(x, "is_fully_addressable", True) for x in leaves):
+    return None
+  try:
+    host = jax.device_get(leaves)  # one transfer for all leaves
+    arrays = [np.ascontiguousarray(np.asarray(x)) for x in host]
+  except (TypeError, ValueError):
+    return None
+  crc = 0
+  for a in arrays:
+    crc = zlib.crc32(f"{a.dtype.str}{a.shape}".encode(), crc)
+    crc = zlib.crc32(a.reshape(-1).view(np.uint8).data, crc)
+  return {"crc32": int(crc), "leaves": len(arrays)}
+
+
+class _Unreadable(Exception):
+  """A step that fails to restore or verify; the message is the reason."""
 
 
 class Checkpointer:
@@ -66,6 +115,9 @@ class Checkpointer:
     kwargs = {}
     if metrics is not None:
       kwargs["metrics"] = {k: float(v) for k, v in metrics.items()}
+    check = state_checksum(state)
+    if check is not None:
+      meta = dict(meta, **{_VERIFY_KEY: check})
     self.manager.save(
         step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                       meta=ocp.args.JsonSave(meta)),
@@ -80,34 +132,129 @@ class Checkpointer:
         self.best_path.write_text(json.dumps(
             {"step": int(step), "metric": self.best_metric, "value": value}))
 
+  def _read(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
+    """(state, meta) at `step`, verified; raises `_Unreadable(reason)`."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
+    try:
+      out = self.manager.restore(
+          step, args=ocp.args.Composite(
+              state=ocp.args.StandardRestore(abstract),
+              meta=ocp.args.JsonRestore()))
+    except Exception as e:  # pylint: disable=broad-except
+      # orbax, tensorstore and json raise a dozen types for damaged files;
+      # whichever it is, this step cannot be used.
+      raise _Unreadable(errors.brief(e)) from e
+    meta = dict(out.meta or {})
+    expected = meta.pop(_VERIFY_KEY, None)
+    if expected is not None:
+      got = state_checksum(out.state)
+      if got is not None and got != expected:
+        raise _Unreadable("its state does not match the checksum saved "
+                          "with it")
+    return out.state, meta
+
   def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
-    """Restores (state, meta) at `step`.
+    """Restores (state, meta) at `step`, verified against its checksum.
 
     Args:
       step: a step from `all_steps()`.
       abstract_state: a pytree of `jax.ShapeDtypeStruct` (or arrays) with
         the structure of the saved state; keeps optax containers intact.
+
+    Raises:
+      CheckpointError: the step is damaged (one line naming it and the
+        other steps).
     """
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-    out = self.manager.restore(
-        step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract),
-            meta=ocp.args.JsonRestore()))
-    return out.state, out.meta
+    try:
+      return self._read(step, abstract_state)
+    except _Unreadable as e:
+      others = [s for s in self.all_steps() if s != step]
+      raise CheckpointError(
+          f"checkpoint step {step} in {self.directory} is unreadable "
+          f"({e}); use another step ({others or 'none left'}) or train "
+          "again") from e.__cause__
+
+  def restore_latest(self, abstract_state: Any
+                     ) -> tuple[int, Any, dict] | None:
+    """The newest readable checkpoint, for resuming a run.
+
+    Tries the steps newest first. Newer steps that fail to restore or to
+    verify are renamed to `<step>.unreadable` (nothing is deleted) with a
+    warning each, so that the run continues from the step found and saves
+    over neither. Logs "resuming from step N of DIR" at WARNING, which the
+    default verbosity shows.
+
+    Args:
+      abstract_state: as in `restore`.
+
+    Returns:
+      (step, state, meta), or None when there are no checkpoints.
+
+    Raises:
+      CheckpointError: checkpoints exist but none is readable; nothing is
+        moved then.
+    """
+    steps = sorted(self.all_steps(), reverse=True)
+    if not steps:
+      return None
+    bad = []
+    for step in steps:
+      try:
+        state, meta = self._read(step, abstract_state)
+      except _Unreadable as e:
+        bad.append((step, str(e)))
+        continue
+      for b, why in bad:
+        moved = self._set_aside(b)
+        logging.warning(
+            "checkpoint step %d in %s is unreadable (%s); moved it to %s "
+            "and falling back to step %d", b, self.directory, why,
+            moved.name, step)
+      if bad:
+        self.manager.reload()  # forget the steps moved away
+      logging.warning("resuming from step %d of %s", step, self.directory)
+      return step, state, meta
+    detail = "; ".join(f"step {s}: {why}" for s, why in bad)
+    raise CheckpointError(
+        f"no readable checkpoint in {self.directory} ({detail}; a model "
+        "config other than the run's also fails so); nothing was changed: "
+        f"to train from scratch, move it away (mv "
+        f"{self.directory} {self.directory}.old) or use another --workdir")
+
+  def _set_aside(self, step: int) -> pathlib.Path:
+    """Renames step's folder to `<step>.unreadable[.k]`; returns the path."""
+    src = self.directory / str(step)
+    dst = src.with_name(f"{step}{UNREADABLE_SUFFIX}")
+    k = 1
+    while dst.exists():
+      dst = src.with_name(f"{step}{UNREADABLE_SUFFIX}.{k}")
+      k += 1
+    os.replace(src, dst)
+    return dst
 
   def resolve(self, which: str | int) -> int:
-    """Maps 'best' | 'last' | a step number to an existing step."""
+    """Maps 'best' | 'last' | a step number to an existing step.
+
+    Raises:
+      CheckpointError: no checkpoints at all, or none at that step.
+    """
     steps = self.all_steps()
     if not steps:
-      raise FileNotFoundError(f"no checkpoints in {self.directory}")
+      raise CheckpointError(f"no checkpoints in {self.directory}: train "
+                            "first (python -m evdg.main) or check --workdir")
     if which in ("last", "latest"):
       return max(steps)
     if which == "best":
       best = self.best_step()
       return best if best is not None else max(steps)
-    step = int(which)
+    try:
+      step = int(which)
+    except ValueError:
+      raise CheckpointError(f"checkpoint {which!r} is neither best, last nor "
+                            f"a step number; have {steps}") from None
     if step not in steps:
-      raise ValueError(f"no checkpoint at step {step}; have {steps}")
+      raise CheckpointError(f"no checkpoint at step {step} in "
+                            f"{self.directory}; have {steps}")
     return step
 
   def close(self) -> None:

@@ -284,10 +284,12 @@ def restore_or_init(config, model, tx, height, width, ckpt, sampler):
   state = create_train_state(config, model, tx,
                              jax.random.key_data(jax.random.key(config.seed)),
                              height, width)
-  step = ckpt.latest_step()
-  if step is None:
+  # The newest readable step; damaged newer ones are set aside with a
+  # warning (evdg.checkpoint), none readable raises CheckpointError.
+  found = ckpt.restore_latest(state)
+  if found is None:
     return state, 0
-  state, meta = ckpt.restore(step, state)
+  step, state, meta = found
   sampler.restore(meta["sampler"])
   return state, int(step)
 
