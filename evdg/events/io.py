@@ -7,16 +7,25 @@ y = bits 14-27, p = bit 28 (1 = ON). The reader memory-maps the records
 (`np.memmap`), finds a time window by binary search on the t column (touching
 O(log N) pages), and decodes only that slice, vectorised.
 
-Nothing is silently wrong: a payload that is not a multiple of the record
-size, an unknown event type/size, decreasing timestamps or coordinates
-outside the declared sensor size raise `ValueError` naming the file and the
-byte offset of the first bad record. Documented repairs are opt-in:
-`truncate=True` drops a trailing partial record and `repair='clip_time'`
-replaces t by its running maximum (as RVT's preprocessing does).
+Nothing is silently wrong: a file without a header (unless the caller gives
+the sensor size), a payload that is not a multiple of the record size, an
+unknown event type/size, decreasing timestamps or coordinates outside the
+sensor raise `DataFileError` (a `ValueError`) naming the file, the byte
+offset of the first bad record and the repair. Documented repairs are
+opt-in: `truncate=True` drops a trailing partial record and
+`repair='clip_time'` replaces t by its running maximum (as RVT's
+preprocessing does).
+
+A file that does not start with a `% ` line has no header, so nothing says
+it is a recording at all: any 8 bytes decode as an event (a 16-byte text
+file gives two, at x = 13620). Such files are refused unless the caller
+passes `width` and `height`, which the coordinate check then enforces.
 
 Box files (`events.md` §10.3) come in two spellings (`ts`/`t`,
 `confidence`/`class_confidence`); `read_boxes_npy` / `normalize_boxes` map
-both to one `BBOX_DTYPE`.
+both to one `BBOX_DTYPE`, refusing what the conversion would silently bend:
+non-numeric fields, non-integer or negative times, negative or non-integer
+class and track ids, negative sizes and non-finite coordinates.
 
 CARLA DVS records (`events.md` §1.6) are 13-byte packed
 (x u16, y u16, t i64 ns, pol bool); `decode_carla_dvs` converts them to
@@ -31,7 +40,10 @@ from typing import Optional, Union
 
 import numpy as np
 
+from evdg import errors
 from evdg.events.types import EVENT_DTYPE
+
+DataFileError = errors.DataFileError
 
 PathLike = Union[str, os.PathLike]
 
@@ -94,6 +106,11 @@ class DatHeader:
   file_size: int
   lines: tuple[str, ...]
 
+  @property
+  def has_header(self) -> bool:
+    """Whether the file starts with at least one `% ` header line."""
+    return bool(self.lines)
+
 
 def dat_header(path: PathLike) -> DatHeader:
   """Parses the header of a DAT file (reads only the header bytes).
@@ -111,8 +128,8 @@ def dat_header(path: PathLike) -> DatHeader:
     decides).
 
   Raises:
-    ValueError: unknown event type or size, a header without the type/size
-      bytes, or unparsable Width/Height.
+    DataFileError: unknown event type or size, a header without the
+      type/size bytes, or unparsable Width/Height.
   """
   path = os.fspath(path)
   file_size = os.path.getsize(path)
@@ -126,24 +143,25 @@ def dat_header(path: PathLike) -> DatHeader:
       f.seek(pos)
       line = f.readline()
       if not line.endswith(b"\n"):
-        raise ValueError(f"{path}: unterminated header line at byte offset "
+        raise DataFileError(f"{path}: unterminated header line at byte offset "
                          f"{pos}")
       lines.append(line[2:].rstrip(b"\r\n").decode("latin-1"))
     if lines:
       type_offset = f.tell()
       pair = f.read(2)
       if len(pair) != 2:
-        raise ValueError(f"{path}: file ends at byte offset {type_offset} "
+        raise DataFileError(f"{path}: file ends at byte offset {type_offset} "
                          "before the event type/size bytes")
       ev_type, ev_size = pair[0], pair[1]
     else:
       type_offset, ev_type, ev_size = 0, 0, DAT_RECORD_SIZE
     data_offset = f.tell()
   if ev_type not in DAT_EVENT_TYPES:
-    raise ValueError(f"{path}: unknown DAT event type {ev_type} at byte "
-                     f"offset {type_offset}; known: {DAT_EVENT_TYPES}")
+    raise DataFileError(f"{path}: unknown DAT event type {ev_type} at byte "
+                     f"offset {type_offset}; known: {DAT_EVENT_TYPES}: not "
+                     "a Prophesee CD recording, or a damaged header")
   if ev_size != DAT_RECORD_SIZE:
-    raise ValueError(f"{path}: unsupported DAT event size {ev_size} at byte "
+    raise DataFileError(f"{path}: unsupported DAT event size {ev_size} at byte "
                      f"offset {type_offset + 1}; expected {DAT_RECORD_SIZE}")
   fields = {}
   for ln in lines:
@@ -156,10 +174,10 @@ def dat_header(path: PathLike) -> DatHeader:
     try:
       v = int(fields[name])
     except ValueError:
-      raise ValueError(f"{path}: bad header line '% {name.title()} "
+      raise DataFileError(f"{path}: bad header line '% {name.title()} "
                        f"{fields[name]}'") from None
     if not 0 < v <= DAT_MAX_COORD + 1:
-      raise ValueError(f"{path}: header {name} {v} outside 1..16384")
+      raise DataFileError(f"{path}: header {name} {v} outside 1..16384")
     return v
 
   payload = file_size - data_offset
@@ -201,15 +219,27 @@ class DatFile:
     path: the `.dat` file.
     truncate: drop a trailing partial record instead of raising.
     width, height: sensor size used for the coordinate check when the header
-      declares none (an explicit value must agree with the header's).
+      declares none (an explicit value must agree with the header's). A
+      file without any header is read only when both are given.
+
+  Raises:
+    DataFileError: no header and no size given, a partial trailing record
+      (without `truncate`), a size that disagrees with the header, or a bad
+      header (see `dat_header`).
   """
 
   def __init__(self, path: PathLike, *, truncate: bool = False,
                width: Optional[int] = None, height: Optional[int] = None):
     self.header = h = dat_header(path)
     self.path = h.path
+    if not h.has_header and (width is None or height is None):
+      raise DataFileError(
+          f"{self.path}: no DAT header (the file does not start with '% ' "
+          "lines), so it may not be a Prophesee recording at all; if it is a "
+          "headerless one, pass width= and height= of its sensor so its "
+          "events can be checked")
     if h.trailing_bytes and not truncate:
-      raise ValueError(
+      raise DataFileError(
           f"{self.path}: payload of {h.file_size - h.data_offset} bytes is "
           f"not a multiple of the {h.ev_size}-byte record; partial record at "
           f"byte offset {h.data_offset + h.num_events * h.ev_size} "
@@ -217,8 +247,9 @@ class DatFile:
     for name, given, declared in (("width", width, h.width),
                                   ("height", height, h.height)):
       if given is not None and declared is not None and given != declared:
-        raise ValueError(f"{self.path}: {name}={given} disagrees with the "
-                         f"header's {declared}")
+        raise DataFileError(f"{self.path}: {name}={given} disagrees with the "
+                            f"header's {declared}; pass the header's size "
+                            "or none")
     self.width = h.width if h.width is not None else width
     self.height = h.height if h.height is not None else height
     self.num_events = h.num_events
@@ -254,7 +285,7 @@ class DatFile:
     else:
       return
     prev = int(self._t[bad - 1])
-    raise ValueError(
+    raise DataFileError(
         f"{self.path}: timestamps decrease at byte offset "
         f"{self.offset_of(bad)} (record {bad}: t={int(self._t[bad])} "
         f"us after t={prev} us); pass repair='clip_time' for RVT's running "
@@ -275,10 +306,11 @@ class DatFile:
     if over_y:
       bad_mask |= ev["y"] >= self.height
     k = int(np.argmax(bad_mask))
-    raise ValueError(
+    raise DataFileError(
         f"{self.path}: event (x={int(ev['x'][k])}, y={int(ev['y'][k])}) "
         f"at byte offset {self.offset_of(i0 + k)} is outside the declared "
-        f"{self.width}x{self.height} sensor")
+        f"{self.width}x{self.height} sensor: the file is damaged from there "
+        "on, or the sensor size is wrong")
 
   def decode(self, i0: int, i1: int,
              t: Optional[np.ndarray] = None) -> np.ndarray:
@@ -334,10 +366,11 @@ def read_dat(path: PathLike, t_start_us: Optional[int] = None,
     order, with t_start_us <= t < t_end_us.
 
   Raises:
-    ValueError: partial trailing record (without `truncate`), unknown event
-      type/size, decreasing timestamps (without `repair`), coordinates outside
-      the declared size, an unknown `repair`; messages name the file and the
-      byte offset.
+    DataFileError: no header (without `width`/`height`), partial trailing
+      record (without `truncate`), unknown event type/size, decreasing
+      timestamps (without `repair`), coordinates outside the declared size;
+      messages name the file and the byte offset.
+    ValueError: an unknown `repair`.
   """
   if repair not in _REPAIRS:
     raise ValueError(f"repair must be one of {_REPAIRS}, got {repair!r}")
@@ -409,11 +442,74 @@ def write_dat(path: PathLike, events: np.ndarray, width: int, height: int,
 # Box files.
 
 
+_BOX_FORMAT = ("a Prophesee box array has the fields t|ts (us), x, y, w, h "
+               "(px), class_id and optionally class_confidence|confidence, "
+               "track_id")
+# Integer fields of BBOX_DTYPE and the values they can hold.
+_BOX_INT_RANGE = {"t": (0, np.iinfo(np.int64).max),
+                  "class_id": (0, np.iinfo(np.uint32).max),
+                  "track_id": (0, np.iinfo(np.uint32).max)}
+
+
+def _box_column(boxes: np.ndarray, field: str, target: str,
+                source: str) -> np.ndarray:
+  """One source column, checked to convert exactly to BBOX_DTYPE[target].
+
+  Integer targets (t, class_id, track_id) accept integer columns and float
+  columns of whole values, within range; float targets accept any finite
+  real; w and h must be >= 0. A cast would otherwise wrap (class_id -1 ->
+  4294967295) or truncate (t 1.5 -> 1) without a word.
+  """
+  col = boxes[field]
+  if col.ndim != 1 or col.dtype.kind not in "iuf":
+    raise DataFileError(
+        f"{source}: box field {field!r} has dtype {col.dtype}"
+        f"{'' if col.ndim == 1 else f' and shape {col.shape[1:]} per row'}, "
+        f"not a number; {_BOX_FORMAT}")
+  if not col.size:
+    return col
+  if target in _BOX_INT_RANGE:
+    lo, hi = _BOX_INT_RANGE[target]
+    if col.dtype.kind == "f":
+      bad = ~np.isfinite(col) | (col != np.floor(col))
+      if bad.any():
+        k = int(np.argmax(bad))
+        what = ("times are whole microseconds" if target == "t" else
+                "ids are integers")
+        raise DataFileError(
+            f"{source}: box field {field!r} holds the non-integer value "
+            f"{col[k].item()!r} at row {k}; box {what} (fix the file or "
+            "round it explicitly before converting)")
+    # NumPy compares its integer scalars with Python ints exactly (no cast
+    # of the bound to the column's dtype).
+    if col.min() < lo or col.max() > hi:
+      k = int(np.argmax((col < lo) | (col > hi)))
+      what = "time" if target == "t" else "id"
+      raise DataFileError(
+          f"{source}: box field {field!r} holds {col[k].item()!r} at row "
+          f"{k}, outside [{lo}, {hi}]: a negative or overflowing {what} "
+          "(the file is damaged or not a box file)")
+  else:
+    bad = ~np.isfinite(col)
+    if target in ("w", "h"):
+      bad |= col < 0
+    if bad.any():
+      k = int(np.argmax(bad))
+      what = ("negative" if np.isfinite(col[k]) else "non-finite")
+      raise DataFileError(
+          f"{source}: {what} box field {field!r} = {col[k].item()!r} at "
+          f"row {k}; sizes must be >= 0 and coordinates finite (the file is "
+          "damaged or not a box file)")
+  return col
+
+
 def normalize_boxes(boxes: np.ndarray, *, source: str = "boxes") -> np.ndarray:
   """Maps a Prophesee box array of either spelling onto `BBOX_DTYPE`.
 
   Accepts `ts` or `t` (us) and `confidence` or `class_confidence`; a missing
   confidence becomes 1 and a missing track_id 0 (GT files always have them).
+  Every value must convert exactly (see `_box_column`); boxes may extend
+  beyond the frame (negative x, y are fine).
 
   Args:
     boxes: structured array [M] with at least t|ts, x, y, w, h, class_id.
@@ -424,37 +520,40 @@ def normalize_boxes(boxes: np.ndarray, *, source: str = "boxes") -> np.ndarray:
     class_id/track_id uint32, class_confidence float32.
 
   Raises:
-    ValueError: not a structured array, both spellings present, a required
-      field missing, negative times or non-finite coordinates.
+    DataFileError: not a structured array, both spellings present, a
+      required field missing, a non-numeric field, negative or non-integer
+      times, ids that are negative or non-integer, negative sizes or
+      non-finite values; the message names the field and the row.
   """
   boxes = np.asarray(boxes)
   names = boxes.dtype.names
   if names is None or boxes.ndim != 1:
-    raise ValueError(f"{source}: expected a 1-D structured box array, got "
-                     f"{boxes.dtype} {boxes.shape}")
+    raise DataFileError(f"{source}: expected a 1-D structured box array, got "
+                        f"{boxes.dtype} {boxes.shape}; {_BOX_FORMAT}")
   mapping = {}
   for n in names:
     target = _BOX_ALIASES.get(n, n)
     if target in mapping:
-      raise ValueError(f"{source}: both {mapping[target]!r} and {n!r} present")
+      raise DataFileError(f"{source}: both {mapping[target]!r} and {n!r} "
+                          "present; keep one spelling")
     mapping[target] = n
   missing = [k for k in ("t", "x", "y", "w", "h", "class_id")
              if k not in mapping]
   if missing:
-    raise ValueError(f"{source}: box array lacks fields {missing} "
-                     f"(has {list(names)})")
+    raise DataFileError(f"{source}: box array lacks fields {missing} "
+                        f"(has {list(names)}); {_BOX_FORMAT}")
   out = np.zeros(boxes.shape, BBOX_DTYPE)
   out["class_confidence"] = 1.0
   for k in BBOX_DTYPE.names:
     if k in mapping:
-      out[k] = boxes[mapping[k]]
+      out[k] = _box_column(boxes, mapping[k], k, source)
   if boxes.size:
-    if np.any(np.asarray(boxes[mapping["t"]]) < 0):
-      raise ValueError(f"{source}: negative box timestamps")
+    # float64 values beyond float32's range become inf in the cast.
     xywh = np.stack([out[k] for k in "xywh"], -1)
     if not np.all(np.isfinite(xywh)):
       bad = int(np.flatnonzero(~np.isfinite(xywh).all(-1))[0])
-      raise ValueError(f"{source}: non-finite box at row {bad}")
+      raise DataFileError(f"{source}: non-finite box at row {bad} (values "
+                          "beyond float32's range)")
   return out
 
 
@@ -462,10 +561,23 @@ def read_boxes_npy(path: PathLike) -> np.ndarray:
   """Reads a `*_bbox.npy` file into `BBOX_DTYPE` [M] (see `normalize_boxes`).
 
   Raises:
-    ValueError: as `normalize_boxes`, naming the file.
+    DataFileError: not a readable `.npy` file (text, pickle, truncated), or
+      as `normalize_boxes`; the message names the file.
   """
   path = os.fspath(path)
-  return normalize_boxes(np.load(path, allow_pickle=False), source=path)
+  try:
+    boxes = np.load(path, allow_pickle=False)
+  except FileNotFoundError:
+    raise
+  except (OSError, ValueError, EOFError) as e:
+    raise DataFileError(
+        f"{path}: not a readable .npy box file ({errors.brief(e)}); "
+        f"{_BOX_FORMAT}, saved with np.save") from None
+  if not isinstance(boxes, np.ndarray):  # an .npz archive
+    boxes.close()
+    raise DataFileError(f"{path}: is an .npz archive, not an .npy box "
+                        f"array; {_BOX_FORMAT}")
+  return normalize_boxes(boxes, source=path)
 
 
 # ---------------------------------------------------------------------------
@@ -488,32 +600,38 @@ def decode_carla_dvs(raw, *, width: Optional[int] = None,
     p = uint8(pol).
 
   Raises:
-    ValueError: a byte length not a multiple of 13, negative times or
-      coordinates outside the given size.
+    DataFileError: a byte length not a multiple of 13, negative times or
+      coordinates outside the given size, naming `source` and the byte
+      offset.
   """
   if isinstance(raw, np.ndarray) and raw.dtype == CARLA_DVS_DTYPE:
     rec = raw.reshape(-1)
   else:
     buf = memoryview(raw).cast("B")
     if len(buf) % CARLA_DVS_DTYPE.itemsize:
-      raise ValueError(
+      raise DataFileError(
           f"{source}: {len(buf)} bytes is not a multiple of the 13-byte DVS "
           f"record; partial record at byte offset "
-          f"{len(buf) // 13 * 13}")
+          f"{len(buf) // 13 * 13} (an interrupted recording: cut it to that "
+          "many bytes to keep the whole records, or record it again)")
     rec = np.frombuffer(buf, CARLA_DVS_DTYPE)
   ev = np.empty(rec.shape, EVENT_DTYPE)
   t_ns = rec["t"]
   if rec.size and t_ns.min() < 0:
     k = int(np.argmax(t_ns < 0))
-    raise ValueError(f"{source}: negative timestamp at byte offset {13 * k}")
+    raise DataFileError(f"{source}: negative timestamp at byte offset "
+                        f"{13 * k} (the records are damaged from there on, "
+                        "or t_origin_ns is later than the recording)")
   ev["t"] = t_ns // 1000
   ev["x"], ev["y"] = rec["x"], rec["y"]
   ev["p"] = rec["pol"].astype(np.uint8)
   for name, lim, col in (("width", width, "x"), ("height", height, "y")):
     if lim is not None and rec.size and ev[col].max() >= lim:
       k = int(np.argmax(ev[col] >= lim))
-      raise ValueError(f"{source}: {col}={int(ev[col][k])} >= {name} {lim} "
-                       f"at byte offset {13 * k}")
+      raise DataFileError(f"{source}: {col}={int(ev[col][k])} >= {name} "
+                          f"{lim} at byte offset {13 * k} (the records are "
+                          "damaged from there on, or meta.json has the "
+                          "wrong sensor size)")
   return ev
 
 

@@ -70,14 +70,18 @@ def test_empty_file_and_headerless_file(tmp_path):
   path = _write(tmp_path, np.zeros(0, EVENT_DTYPE))
   assert evio.read_dat(path).size == 0
   assert evio.read_dat(path, 0, 10).size == 0
-  # No header at all: type 0, size 8 assumed (toolbox behaviour).
+  # No header at all: type 0, size 8 assumed (toolbox behaviour), read only
+  # with the sensor size given, since nothing else says it is a recording.
   ev = _events(50)
   full = _write(tmp_path, ev, name="b.dat")
   raw = full.read_bytes()[evio.dat_header(full).data_offset:]
   bare = tmp_path / "bare.dat"
   bare.write_bytes(raw)
   assert evio.dat_header(bare).data_offset == 0
-  np.testing.assert_array_equal(evio.read_dat(bare), ev)
+  with pytest.raises(ValueError, match="no DAT header"):
+    evio.read_dat(bare)
+  np.testing.assert_array_equal(evio.read_dat(bare, width=304, height=240),
+                                ev)
 
 
 def test_partial_record_raises_or_truncates(tmp_path):
