@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Mapping, Sequence
 
 import ml_collections
+import numpy as np
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,16 +53,23 @@ class SensorConfig:
   noise_seed: int = 0
 
   def __post_init__(self):
+    # Any real scalar is accepted, NumPy's included (np.float64 subclasses
+    # float, np.float32 does not; both must work), and stored as a Python
+    # float so that configs compare, hash and serialise (JSON) the same way
+    # whatever type the value came in.
     def check(field, ok, allowed):
       value = getattr(self, field)
-      if isinstance(value, bool) or not isinstance(value, (int, float)):
+      if (isinstance(value, (bool, np.bool_))
+          or not isinstance(value, numbers.Real)):
         raise ValueError(
             f"SensorConfig {self.name!r}: {field} must be a number, "
             f"got {value!r}")
+      value = float(value)
       if not math.isfinite(value) or not ok(value):
         raise ValueError(
             f"SensorConfig {self.name!r}: {field}={value!r} is invalid; "
             f"allowed range: {allowed}")
+      object.__setattr__(self, field, value)  # frozen: the one way in
 
     if not isinstance(self.name, str) or not self.name:
       raise ValueError(f"SensorConfig name must be a non-empty string, got "
@@ -72,10 +81,11 @@ class SensorConfig:
     check("log_eps", lambda v: v > 0, "log_eps > 0")
     check("sigma_pos", lambda v: v >= 0, "sigma_pos >= 0")
     check("sigma_neg", lambda v: v >= 0, "sigma_neg >= 0")
-    if isinstance(self.noise_seed, bool) or not isinstance(
-        self.noise_seed, int):
+    if isinstance(self.noise_seed, (bool, np.bool_)) or not isinstance(
+        self.noise_seed, numbers.Integral):
       raise ValueError(f"SensorConfig {self.name!r}: noise_seed must be an "
                        f"int, got {self.noise_seed!r}")
+    object.__setattr__(self, "noise_seed", int(self.noise_seed))
 
   @property
   def refractory_ns(self) -> int:

@@ -264,6 +264,29 @@ def pad_events(events: np.ndarray, n: int,
   return out
 
 
+def _whole_us(name: str, value) -> int:
+  """A window edge as an exact int: ints, or floats holding whole values.
+
+  `int(12.7)` would move the edge by 0.7 us and silently change which
+  events fall in the window; event times are whole microseconds, so a
+  fractional edge is a caller's unit mistake.
+  """
+  if isinstance(value, np.generic) or (isinstance(value, np.ndarray)
+                                       and value.ndim == 0):
+    value = value.item()  # NumPy scalars: Python's rules and repr
+  if isinstance(value, bool):
+    raise ValueError(f"{name} must be whole microseconds, got {value!r}")
+  if isinstance(value, int):
+    return value
+  if isinstance(value, float):
+    if value.is_integer():
+      return int(value)
+    raise ValueError(f"{name} must be whole microseconds, got {value!r}; "
+                     "round it explicitly (event times are int64 us)")
+  raise ValueError(f"{name} must be an int number of microseconds, got "
+                   f"{type(value).__name__} {value!r}")
+
+
 def stacked_histogram(events: np.ndarray, height: int, width: int,
                       t_start_us: int, t_end_us: int, n_bins: int = 10,
                       clip: int = 10, binning: str = "window") -> np.ndarray:
@@ -273,8 +296,10 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
     events: `EVENT_DTYPE` [N] (any order); x < width, y < height, p in {0, 1}.
     height: image height H in pixels.
     width: image width W in pixels.
-    t_start_us: window start, int microseconds (inclusive).
-    t_end_us: window end, int microseconds (exclusive), > t_start_us.
+    t_start_us: window start, int microseconds (inclusive); a float must
+      hold a whole number (a fractional edge is refused, not truncated).
+    t_end_us: window end, int microseconds (exclusive), > t_start_us; as
+      t_start_us.
     n_bins: time bins per polarity, >= 1.
     clip: counts are clipped to [0, clip], 1..255.
     binning: 'window' or 'rvt' (see the module docstring). Note RVT's own
@@ -285,12 +310,13 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
 
   Raises:
     ValueError: on a wrong dtype, coordinates outside the image, a polarity
-      other than 0/1, bad n_bins/clip/binning, t_end_us <= t_start_us, or a
-      window too long for exact binning.
+      other than 0/1, bad n_bins/clip/binning, non-integer window edges,
+      t_end_us <= t_start_us, or a window too long for exact binning.
   """
   _check_events(events)
   _check_static(height, width, n_bins, clip, binning)
-  t_start_us, t_end_us = int(t_start_us), int(t_end_us)
+  t_start_us = _whole_us("t_start_us", t_start_us)
+  t_end_us = _whole_us("t_end_us", t_end_us)
   span = t_end_us - t_start_us
   if span <= 0:
     raise ValueError(f"t_end_us ({t_end_us}) must be > t_start_us "
