@@ -42,10 +42,12 @@ from __future__ import annotations
 import json
 import pathlib
 from typing import Any, Mapping, Optional, Sequence
+import zipfile
 
 import numpy as np
 
 from data_pipeline import schema
+from evdg import errors
 from evdg import eval_protocol
 from evdg import sensors
 from evdg.events import io as evio
@@ -177,7 +179,8 @@ def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
                         window_us: int = WINDOW_US,
                         merge_classes: bool = True,
                         filter_boxes: bool = True,
-                        sequence_id: Optional[str] = None
+                        sequence_id: Optional[str] = None,
+                        source: Optional[str] = None
                         ) -> list[dict[str, Any]]:
   """Raw CARLA DVS records + per-label-frame boxes -> schema examples.
 
@@ -196,25 +199,28 @@ def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
     merge_classes: car/bus/truck -> one 'vehicle' class (the paper).
     filter_boxes: apply `paper_box_mask`.
     sequence_id: default "carla/town{town}/route{route}/{config}".
+    source: what error messages call the records (the `.bin` file); default
+      "DVS records of {config}".
 
   Returns:
     One validated example per label frame, in the given order.
 
   Raises:
-    ValueError: malformed records, times before the origin, coordinates
-      outside the size, or mismatched label inputs.
+    DataFileError: malformed records, times before the origin, coordinates
+      outside the size (naming `source` and the byte offset).
+    ValueError: mismatched label inputs.
   """
+  source = source or f"DVS records of {config}"
   if isinstance(dvs_raw, np.ndarray) and dvs_raw.dtype == evio.CARLA_DVS_DTYPE:
     rec = dvs_raw.reshape(-1).copy()
   else:
     buf = memoryview(dvs_raw).cast("B")
     if len(buf) % evio.CARLA_DVS_DTYPE.itemsize:
       # Let the decoder raise its error with the byte offset.
-      evio.decode_carla_dvs(buf, source=f"DVS records of {config}")
+      evio.decode_carla_dvs(buf, source=source)
     rec = np.frombuffer(buf, evio.CARLA_DVS_DTYPE).copy()
   rec["t"] -= np.int64(t_origin_ns)
-  ev = evio.decode_carla_dvs(rec, width=width, height=height,
-                             source=f"DVS records of {config}")
+  ev = evio.decode_carla_dvs(rec, width=width, height=height, source=source)
   # CARLA sorts within a frame; messages across frames arrive in order but a
   # stable global sort makes the order a property of the data, not of the
   # transport.
@@ -274,15 +280,32 @@ def write_label_file(path, label_times_ns, frame_boxes) -> None:
            instance_ids=cat(2, np.int32, (-1,)), box_offsets=offs)
 
 
+_FIX = ("the recording is incomplete or damaged: record it again "
+        "(carla_collect.collect)")
+
+
 def read_label_file(path):
-  """Inverse of `write_label_file`: (label_times_ns [F], F box tuples)."""
-  with np.load(path, allow_pickle=False) as z:
-    t, b, f, i, o = (z[k] for k in ("label_times_ns", "boxes",
-                                    "fine_classes", "instance_ids",
-                                    "box_offsets"))
-  if o.shape != (t.size + 1,):
-    raise ValueError(f"{path}: box_offsets has shape {o.shape}, expected "
-                     f"({t.size + 1},)")
+  """Inverse of `write_label_file`: (label_times_ns [F], F box tuples).
+
+  Raises:
+    DataFileError: a missing, unreadable or inconsistent file, named.
+  """
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      t, b, f, i, o = (z[k] for k in ("label_times_ns", "boxes",
+                                      "fine_classes", "instance_ids",
+                                      "box_offsets"))
+  except FileNotFoundError:
+    raise errors.DataFileError(f"{path}: missing; {_FIX}") from None
+  except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+    raise errors.DataFileError(
+        f"{path}: unreadable label file ({errors.brief(e)}); {_FIX}") from e
+  if o.shape != (t.size + 1,) or (o.size and (
+      o[0] != 0 or np.any(np.diff(o) < 0) or o[-1] != len(b)
+      or len(f) != len(b) or len(i) != len(b))):
+    raise errors.DataFileError(
+        f"{path}: box_offsets (shape {o.shape}) do not index the "
+        f"{len(b)} boxes of {t.size} label times; {_FIX}")
   return t, [(b[o[k]:o[k + 1]], f[o[k]:o[k + 1]], i[o[k]:o[k + 1]])
              for k in range(t.size)]
 
@@ -314,7 +337,18 @@ def convert_recording(rec_dir, configs: Optional[Sequence[str]] = None,
     config name -> list of examples (one per label frame).
   """
   rec_dir = pathlib.Path(rec_dir)
-  meta = json.loads((rec_dir / "meta.json").read_text())
+  meta_path = rec_dir / "meta.json"
+  try:
+    meta = json.loads(meta_path.read_text())
+  except FileNotFoundError:
+    raise errors.DataFileError(f"{meta_path}: missing; {_FIX}") from None
+  except (OSError, ValueError) as e:
+    raise errors.DataFileError(
+        f"{meta_path}: unreadable ({errors.brief(e)}); {_FIX}") from e
+  missing = [k for k in ("configs", "town", "route", "width", "height",
+                         "t_origin_ns") if k not in meta]
+  if missing:
+    raise errors.DataFileError(f"{meta_path}: lacks {missing}; {_FIX}")
   names = list(meta["configs"]) if configs is None else list(configs)
   out = {}
   for name in names:
@@ -322,11 +356,15 @@ def convert_recording(rec_dir, configs: Optional[Sequence[str]] = None,
       raise ValueError(f"{rec_dir}: configuration {name!r} not recorded")
     fov = float(meta["configs"][name]["fov"])
     t, boxes = read_label_file(rec_dir / f"labels_fov{_fov_key(fov)}.npz")
-    raw = (rec_dir / f"dvs_{name}.bin").read_bytes()
+    bin_path = rec_dir / f"dvs_{name}.bin"
+    try:
+      raw = bin_path.read_bytes()
+    except FileNotFoundError:
+      raise errors.DataFileError(f"{bin_path}: missing; {_FIX}") from None
     out[name] = records_to_examples(
         raw, t, boxes, config=name, town=meta["town"], route=meta["route"],
         width=meta["width"], height=meta["height"],
-        t_origin_ns=meta["t_origin_ns"], **kwargs)
+        t_origin_ns=meta["t_origin_ns"], source=str(bin_path), **kwargs)
   return out
 
 

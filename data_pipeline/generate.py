@@ -40,6 +40,7 @@ import glob
 import importlib
 import json
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -50,6 +51,7 @@ import numpy as np
 
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
+from evdg import errors
 from evdg import sensors as sensors_lib
 from evdg.events.types import EVENT_DTYPE, empty_events
 
@@ -93,6 +95,24 @@ def build_command(preset: str, configs: Sequence[str] | str = "all",
       default_data_dir()):
     cmd += f" --data_dir={data_dir}"
   return cmd
+
+
+def built_dir(preset: str, config: str, data_dir: str) -> str:
+  """The folder TFDS builds (preset, config) into (the version folder)."""
+  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
+  return os.path.join(os.path.abspath(data_dir), evdg_dataset.BUILDER_NAME,
+                      evdg_dataset.builder_config_name(preset, config),
+                      str(evdg_dataset.EvdgDataset.VERSION))
+
+
+def rebuild_command(preset: str, config: str,
+                    data_dir: str | None = None) -> str:
+  """The shell command that deletes a built (preset, config) and builds it
+  again: a damaged configuration still reads as built, so `build_command`
+  alone would skip it."""
+  root = built_dir(preset, config, data_dir or default_data_dir())
+  build = build_command(preset, config, data_dir)
+  return f"rm -r {shlex.quote(root)} && {build}"
 
 
 def parse_configs(spec: str | Sequence[str]) -> list[str]:
@@ -311,13 +331,30 @@ def read_shard(path: str) -> list[dict[str, Any]]:
   """Reads a raw shard back into validated schema examples (frame order).
 
   Shards of format 1 (before `fine_labels`) read with `fine_labels` -1.
+
+  Raises:
+    DataFileError: a damaged or foreign shard; the message names it and
+      says to delete it and build again (which renders it anew).
   """
+  try:
+    return _read_shard(path)
+  except errors.EvdgError:
+    raise
+  except (OSError, ValueError, KeyError, IndexError, EOFError,
+          zipfile.BadZipFile) as e:
+    raise errors.DataFileError(
+        f"{path}: damaged raw shard ({errors.brief(e)}); delete it and run "
+        "the build again (python -m data_pipeline.generate with the same "
+        "--preset and --configs), which renders it anew") from e
+
+
+def _read_shard(path: str) -> list[dict[str, Any]]:
   with np.load(path, allow_pickle=False) as z:
     meta = json.loads(str(z["meta"]))
     if meta.get("shard_format") not in READABLE_SHARD_FORMATS:
-      raise ValueError(f"{path}: shard format {meta.get('shard_format')} is "
-                       f"not one of {READABLE_SHARD_FORMATS}; delete it and "
-                       f"regenerate")
+      raise errors.DataFileError(
+          f"{path}: shard format {meta.get('shard_format')} is not one of "
+          f"{READABLE_SHARD_FORMATS}; delete it and regenerate")
     cols = {c: z[f"events_{c}"] for c in "txyp"}
     eo, bo = z["event_offsets"], z["box_offsets"]
     boxes, labels, tids = z["boxes"], z["labels"], z["track_ids"]
@@ -355,11 +392,8 @@ class WorkUnit:
 
 def is_built(preset: str, config: str, data_dir: str) -> bool:
   """Whether TFDS has finalised (preset, config) under data_dir."""
-  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
-  root = os.path.join(data_dir, evdg_dataset.BUILDER_NAME,
-                      evdg_dataset.builder_config_name(preset, config),
-                      str(evdg_dataset.EvdgDataset.VERSION))
-  return os.path.isfile(os.path.join(root, "dataset_info.json"))
+  return os.path.isfile(os.path.join(built_dir(preset, config, data_dir),
+                                     "dataset_info.json"))
 
 
 def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:

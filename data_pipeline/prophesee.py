@@ -55,10 +55,12 @@ import os
 import pathlib
 import sys
 from typing import Any, Iterable, Mapping, Optional, Sequence
+import zipfile
 
 import numpy as np
 
 from data_pipeline import schema
+from evdg import errors
 from evdg.events import io as evio
 from evdg.events.types import EVENT_DTYPE
 
@@ -364,12 +366,29 @@ def read_sequence_npz(path) -> tuple[list[dict[str, Any]], tuple[str, ...]]:
 
   Returns:
     (examples, class_names): validated example dicts in file order.
+
+  Raises:
+    DataFileError: a damaged or foreign file; the message names it and
+      says to convert the recording again.
   """
+  try:
+    return _read_sequence_npz(path)
+  except (errors.EvdgError, FileNotFoundError):
+    raise
+  except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError,
+          zipfile.BadZipFile) as e:
+    raise errors.DataFileError(
+        f"{path}: not a readable converted sequence ({errors.brief(e)}); "
+        "convert the recording again with python -m data_pipeline.prophesee "
+        "--src ... --out ... --dataset gen1|gen4") from e
+
+
+def _read_sequence_npz(path):
   with np.load(path, allow_pickle=False) as z:
     d = {k: z[k] for k in z.files}
   ev, eo, bo = d["events"], d["event_offsets"], d["box_offsets"]
   if ev.dtype != EVENT_DTYPE:
-    raise ValueError(f"{path}: events have dtype {ev.dtype}")
+    raise ValueError(f"events have dtype {ev.dtype}, not {EVENT_DTYPE}")
   meta = {k: (str(d[k]) if d[k].dtype.kind == "U" else int(d[k]))
           for k in _SEQ_SCALARS}
   out = []

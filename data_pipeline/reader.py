@@ -13,6 +13,12 @@ Records are read through `tfds.data_source`-style array_record random access
 (`builder.as_data_source()`); no TensorFlow is imported. The sequence index
 (first record and length of each sequence) comes from the dataset metadata
 written by the builder, and is checked against the records at open time.
+
+A damaged configuration (a truncated or overwritten array_record shard,
+unreadable metadata) raises `DatasetCorruptError` at open or at the read
+that meets it, naming the shard and the command that rebuilds the
+configuration, instead of riegeli's "chunk header hash mismatch" without a
+file name.
 """
 
 from __future__ import annotations
@@ -25,11 +31,17 @@ import numpy as np
 from data_pipeline import generate
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
+from evdg import errors
 from evdg import sensors as sensors_lib
 
 
-class DatasetNotBuiltError(FileNotFoundError):
+class DatasetNotBuiltError(errors.EvdgError, FileNotFoundError):
   """The requested (preset, config) was never built (or not completely)."""
+
+
+class DatasetCorruptError(errors.DataFileError):
+  """A built (preset, config) whose files cannot be read; the message names
+  the file and the rebuild command."""
 
 
 class EventSplit:
@@ -54,6 +66,8 @@ class EventSplit:
       ValueError: unknown preset, config or split.
       DatasetNotBuiltError: the configuration was never built; the message
         names the command that builds it.
+      DatasetCorruptError: it was built but its files are damaged; the
+        message names the file and the command that rebuilds it.
     """
     p = presets_lib.get(preset)
     name = sensors_lib.get(config).name
@@ -67,33 +81,93 @@ class EventSplit:
           f"{data_dir}; build it with: "
           f"{generate.build_command(p.name, name, data_dir)}")
     from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
-    self._builder = evdg_dataset.EvdgDataset(
-        config=evdg_dataset.builder_config_name(p.name, name),
-        data_dir=data_dir, file_format="array_record")
-    self.records = self._builder.as_data_source(split=split)
     self.preset, self.config, self.split = p.name, name, split
-    meta = self._builder.info.metadata
+    self.directory = generate.built_dir(p.name, name, data_dir)
+    self._rebuild = generate.rebuild_command(p.name, name, data_dir)
+    self._shards: list[str] = []
+    self._shard_ends = np.zeros(0, np.int64)
+    try:
+      self._builder = evdg_dataset.EvdgDataset(
+          config=evdg_dataset.builder_config_name(p.name, name),
+          data_dir=data_dir, file_format="array_record")
+      info = self._builder.info
+      meta = info.metadata
+      if split in info.splits:
+        self._shards = [os.fspath(f) for f in info.splits[split].filepaths]
+        self._shard_ends = np.cumsum(info.splits[split].shard_lengths)
+    except errors.EvdgError:
+      raise
+    except Exception as e:  # pylint: disable=broad-except
+      # TFDS raises JSON, protobuf and OS errors for damaged metadata.
+      raise DatasetCorruptError(
+          f"{self.directory}: the dataset metadata is unreadable "
+          f"({errors.brief(e)}); rebuild it with: {self._rebuild}") from e
+    try:
+      self.records = self._builder.as_data_source(split=split)
+    except Exception as e:  # pylint: disable=broad-except
+      raise self._corrupt(None, e) from e
     if meta is None or "sequences" not in meta:
-      raise DatasetNotBuiltError(
-          f"{self._builder.data_dir} has no sequence index; rebuild with: "
-          f"{generate.build_command(p.name, name, data_dir)}")
+      raise DatasetCorruptError(
+          f"{self.directory} has no sequence index; rebuild it with: "
+          f"{self._rebuild}")
     self._seqs: dict[str, tuple[int, int]] = {
         sid: (int(start), int(n)) for sid, start, n in meta["sequences"][split]}
     total = sum(n for _, n in self._seqs.values())
     if total != len(self.records):
-      raise ValueError(f"{self._builder.data_dir}: the sequence index covers "
-                       f"{total} records, the split has {len(self.records)}")
+      raise DatasetCorruptError(
+          f"{self.directory}: the sequence index covers {total} records, the "
+          f"{split} split has {len(self.records)}; rebuild it with: "
+          f"{self._rebuild}")
     self._check_order()
 
   def _check_order(self):
     # Cheap sanity check of the index: first and last frame of each sequence.
     for sid, (start, n) in self._seqs.items():
       for i, fi in ((start, 0), (start + n - 1, n - 1)):
-        rec = self.records[i]
+        rec = self._read([i])[0]
         got = (_text(rec["sequence_id"]), int(rec["frame_index"]))
         if got != (sid, fi):
-          raise ValueError(f"record {i} of {self.split} is {got}, the index "
-                           f"says {(sid, fi)}")
+          raise DatasetCorruptError(
+              f"{self._shard_of(i)}: record {i} of {self.split} is {got}, "
+              f"the index says {(sid, fi)}; rebuild it with: "
+              f"{self._rebuild}")
+
+  def _shard_of(self, index: int | None) -> str:
+    """The shard file holding record `index` (or the split's, if unknown)."""
+    if index is not None and len(self._shards) == len(self._shard_ends) > 0:
+      k = int(np.searchsorted(self._shard_ends, index, side="right"))
+      return self._shards[min(k, len(self._shards) - 1)]
+    if len(self._shards) == 1:
+      return self._shards[0]
+    from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
+    return os.path.join(self.directory, f"{evdg_dataset.BUILDER_NAME}-"
+                        f"{self.split}.array_record-*")
+
+  def _corrupt(self, index: int | None, e: Exception) -> DatasetCorruptError:
+    return DatasetCorruptError(
+        f"{self._shard_of(index)}: damaged dataset shard "
+        f"({errors.brief(e)}); rebuild it with: {self._rebuild}")
+
+  def _read(self, idx: list[int]) -> list[Any]:
+    """Raw TFDS records at `idx`; a damaged shard raises DatasetCorruptError
+    naming the shard of the first record that fails."""
+    try:
+      if len(idx) == 1:
+        return [self.records[idx[0]]]
+      return list(self.records.__getitems__(idx))
+    except (IndexError, KeyError):
+      raise
+    except Exception as e:  # pylint: disable=broad-except
+      # riegeli (RuntimeError: hash mismatch), TFDS decoding of a
+      # truncated record (ValueError), OS errors: all mean a bad shard.
+      bad = idx[0]
+      for i in idx if len(idx) > 1 else ():
+        try:
+          self.records[i]
+        except Exception:  # pylint: disable=broad-except
+          bad = i
+          break
+      raise self._corrupt(bad, e) from e
 
   def __len__(self) -> int:
     return len(self.records)
@@ -102,11 +176,10 @@ class EventSplit:
     """The i-th example (schema dict; see data_pipeline/schema.py)."""
     if not -len(self) <= i < len(self):
       raise IndexError(f"index {i} out of range for {len(self)} examples")
-    return schema.from_record(self.records[int(i) % len(self)])
+    return schema.from_record(self._read([int(i) % len(self)])[0])
 
   def __getitems__(self, idx: Sequence[int]) -> list[dict[str, Any]]:
-    return [schema.from_record(r)
-            for r in self.records.__getitems__([int(i) for i in idx])]
+    return [schema.from_record(r) for r in self._read([int(i) for i in idx])]
 
   @property
   def sequence_ids(self) -> list[str]:

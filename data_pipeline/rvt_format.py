@@ -27,21 +27,42 @@ A label frame yields a dict: `histogram` uint8 [20, H, W] (channels 0-9 OFF,
 class_confidence column), `t_us` (label time), `repr_index`, `repr_t_us`,
 `frame_index`, `sequence_id`, `height`, `width`. Boxes are returned as stored
 (RVT's loader clamps them to the frame; use `clamp_boxes=True`).
+
+A missing, truncated or inconsistent file raises `DataFileError` naming it
+and the repair (rerun RVT's preprocessing for that sequence).
 """
 
 from __future__ import annotations
 
 import pathlib
 from typing import Any, Optional, Sequence
+import zipfile
 
 import h5py
 import hdf5plugin  # pylint: disable=unused-import  (registers blosc)
 import numpy as np
 
+from evdg import errors
 from evdg.events import io as evio
 
 DEFAULT_REPR = "stacked_histogram_dt=50_nbins=10"
 H5_NAMES = ("event_representations.h5", "event_representations_ds2_nearest.h5")
+_FIX = ("regenerate the sequence with RVT's "
+        "scripts/genx/preprocess_dataset.py")
+
+
+def _bad(path, what: str) -> errors.DataFileError:
+  return errors.DataFileError(f"{path}: {what}; {_FIX}")
+
+
+def _load_npy(path: pathlib.Path) -> np.ndarray:
+  """np.load of one index array, errors naming the file."""
+  try:
+    return np.load(path, allow_pickle=False)
+  except FileNotFoundError:
+    raise _bad(path, "missing") from None
+  except (OSError, ValueError, EOFError) as e:
+    raise _bad(path, f"unreadable ({errors.brief(e)})") from e
 
 
 def _repr_dir(seq_dir: pathlib.Path, repr_name: str) -> pathlib.Path:
@@ -54,7 +75,7 @@ def _find_h5(rdir: pathlib.Path, downsampled: Optional[bool]) -> pathlib.Path:
   for n in names:
     if (rdir / n).is_file():
       return rdir / n
-  raise ValueError(f"{rdir}: none of {list(names)} found")
+  raise _bad(rdir, f"none of {list(names)} found")
 
 
 class RVTSequence:
@@ -71,7 +92,8 @@ class RVTSequence:
     clamp_boxes: clamp boxes to the frame as RVT's loader does.
 
   Raises:
-    ValueError: missing files or inconsistent index arrays.
+    DataFileError: missing, unreadable or inconsistent files (a
+      ValueError), named in the message.
   """
 
   def __init__(self, seq_dir, repr_name: str = DEFAULT_REPR,
@@ -82,24 +104,40 @@ class RVTSequence:
     rdir = _repr_dir(self.seq_dir, repr_name)
     self.h5_path = _find_h5(rdir, downsampled)
     lab_dir = self.seq_dir / "labels_v2"
-    with np.load(lab_dir / "labels.npz", allow_pickle=False) as z:
-      for k in ("labels", "objframe_idx_2_label_idx"):
-        if k not in z.files:
-          raise ValueError(f"{lab_dir / 'labels.npz'}: missing {k!r}")
-      self.labels = evio.normalize_boxes(z["labels"],
-                                         source=str(lab_dir / "labels.npz"))
-      self.frame_start = np.asarray(z["objframe_idx_2_label_idx"], np.int64)
-    self.frame_t_us = np.load(lab_dir / "timestamps_us.npy").astype(np.int64)
-    self.repr_t_us = np.load(rdir / "timestamps_us.npy").astype(np.int64)
-    self.frame_repr = np.load(rdir / "objframe_idx_2_repr_idx.npy").astype(
+    labels_path = lab_dir / "labels.npz"
+    try:
+      with np.load(labels_path, allow_pickle=False) as z:
+        for k in ("labels", "objframe_idx_2_label_idx"):
+          if k not in z.files:
+            raise _bad(labels_path, f"missing {k!r}")
+        raw_labels = z["labels"]
+        self.frame_start = np.asarray(z["objframe_idx_2_label_idx"],
+                                      np.int64)
+    except errors.EvdgError:
+      raise
+    except FileNotFoundError:
+      raise _bad(labels_path, "missing") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+      raise _bad(labels_path, f"unreadable ({errors.brief(e)})") from e
+    self.labels = evio.normalize_boxes(raw_labels, source=str(labels_path))
+    self.frame_t_us = _load_npy(lab_dir / "timestamps_us.npy").astype(
         np.int64)
-    with h5py.File(self.h5_path, "r") as f:
-      if "data" not in f:
-        raise ValueError(f"{self.h5_path}: no dataset 'data'")
-      shape, dtype = f["data"].shape, f["data"].dtype
+    self.repr_t_us = _load_npy(rdir / "timestamps_us.npy").astype(np.int64)
+    self.frame_repr = _load_npy(rdir / "objframe_idx_2_repr_idx.npy").astype(
+        np.int64)
+    try:
+      with h5py.File(self.h5_path, "r") as f:
+        if "data" not in f:
+          raise _bad(self.h5_path, "no dataset 'data'")
+        shape, dtype = f["data"].shape, f["data"].dtype
+    except errors.EvdgError:
+      raise
+    except (OSError, KeyError, RuntimeError) as e:
+      raise _bad(self.h5_path, f"unreadable HDF5 file "
+                 f"({errors.brief(e)})") from e
     if len(shape) != 4 or dtype != np.uint8:
-      raise ValueError(f"{self.h5_path}: data must be uint8 [N, C, H, W], got "
-                       f"{dtype} {shape}")
+      raise _bad(self.h5_path, f"data must be uint8 [N, C, H, W], got "
+                 f"{dtype} {shape}")
     self.num_repr, self.channels, self.height, self.width = shape
     self._check()
 
@@ -107,25 +145,25 @@ class RVTSequence:
     f = len(self.frame_t_us)
     src = str(self.seq_dir)
     if len(self.frame_start) != f or len(self.frame_repr) != f:
-      raise ValueError(f"{src}: {f} label timestamps but "
-                       f"{len(self.frame_start)} label offsets and "
-                       f"{len(self.frame_repr)} representation indices")
+      raise _bad(src, f"{f} label timestamps but {len(self.frame_start)} "
+                 f"label offsets and {len(self.frame_repr)} representation "
+                 "indices")
     if len(self.repr_t_us) != self.num_repr:
-      raise ValueError(f"{src}: {self.num_repr} representations but "
-                       f"{len(self.repr_t_us)} representation timestamps")
+      raise _bad(src, f"{self.num_repr} representations but "
+                 f"{len(self.repr_t_us)} representation timestamps")
     ends = np.append(self.frame_start[1:], len(self.labels))
     if f and (self.frame_start[0] != 0 or np.any(ends < self.frame_start)):
-      raise ValueError(f"{src}: objframe_idx_2_label_idx must start at 0 and "
-                       "be non-decreasing")
+      raise _bad(src, "objframe_idx_2_label_idx must start at 0 and be "
+                 "non-decreasing")
     if np.any((self.frame_repr < 0) | (self.frame_repr >= self.num_repr)):
-      raise ValueError(f"{src}: objframe_idx_2_repr_idx out of range "
-                       f"[0, {self.num_repr})")
+      raise _bad(src, "objframe_idx_2_repr_idx out of range "
+                 f"[0, {self.num_repr})")
     self.frame_end = ends
     for i in range(f):
       t = self.labels["t"][self.frame_start[i]:ends[i]]
       if t.size and np.any(t != self.frame_t_us[i]):
-        raise ValueError(f"{src}: label frame {i} holds boxes with t != "
-                         f"timestamps_us[{i}] = {self.frame_t_us[i]}")
+        raise _bad(src, f"label frame {i} holds boxes with t != "
+                   f"timestamps_us[{i}] = {self.frame_t_us[i]}")
 
   def __len__(self) -> int:
     return len(self.frame_t_us)
@@ -133,9 +171,20 @@ class RVTSequence:
   def histograms(self, repr_indices: Sequence[int]) -> np.ndarray:
     """uint8 [K, C, H, W] representations by index (one h5 open)."""
     idx = np.asarray(repr_indices, np.int64)
-    with h5py.File(self.h5_path, "r") as f:
-      return np.stack([f["data"][int(i)] for i in idx]) if idx.size else (
-          np.zeros((0, self.channels, self.height, self.width), np.uint8))
+    if not idx.size:
+      return np.zeros((0, self.channels, self.height, self.width), np.uint8)
+    i = -1
+    try:
+      with h5py.File(self.h5_path, "r") as f:
+        out = []
+        for i in idx.tolist():
+          out.append(f["data"][i])
+        return np.stack(out)
+    except (OSError, KeyError, RuntimeError) as e:
+      # h5py reports a damaged chunk ("filter returned failure") without
+      # the file's name.
+      raise _bad(self.h5_path, f"representation {i} is unreadable "
+                 f"({errors.brief(e)})") from e
 
   def frame(self, i: int) -> dict[str, Any]:
     """Label frame i: histogram, boxes and metadata (module docstring)."""

@@ -32,12 +32,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pathlib
 
 import numpy as np
 import tensorflow_datasets as tfds
 
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
+from evdg import errors
 from evdg import sensors as sensors_lib
 
 BUILDER_NAME = "evdg_dataset"
@@ -108,14 +110,24 @@ def features(fine_labels: bool = True) -> tfds.features.FeaturesDict:
   return tfds.features.FeaturesDict(spec)
 
 
-def _stored_feature_names(version_dir) -> set[str] | None:
-  """Top-level feature names of a built configuration, None if not built."""
+def _stored_feature_names(version_dir, fix: str = "") -> set[str] | None:
+  """Top-level feature names of a built configuration, None if not built.
+
+  Raises:
+    DataFileError: features.json is damaged; the message names it and
+      appends `fix` (the rebuild command).
+  """
   path = os.path.join(os.fspath(version_dir), "features.json")
   if not os.path.isfile(path):
     return None
-  with open(path) as f:
-    cfg = json.load(f)
-  return set(cfg["featuresDict"]["features"])
+  try:
+    with open(path) as f:
+      cfg = json.load(f)
+    return set(cfg["featuresDict"]["features"])
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise errors.DataFileError(
+        f"{path}: unreadable feature spec ({errors.brief(e)}); rebuild the "
+        f"configuration{': ' + fix if fix else ''}") from e
 
 
 class EvdgDataset(tfds.core.GeneratorBasedBuilder):
@@ -149,7 +161,13 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
     # Decode a configuration built before `fine_labels` with the features it
     # was built with, rather than rely on how TFDS decodes a missing key
     # (today: None).
-    stored = _stored_feature_names(self.data_dir)
+    # Imported here: generate imports this package (for building).
+    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+    cfg = self.builder_config
+    # data_dir is <root>/evdg_dataset/<preset>_<sensor>/<version>.
+    root = pathlib.Path(os.fspath(self.data_dir)).parents[2]
+    stored = _stored_feature_names(self.data_dir, generate.rebuild_command(
+        cfg.preset, cfg.sensor, str(root)))
     return self.dataset_info_from_configs(
         features=features(fine_labels=stored is None
                           or "fine_labels" in stored),
