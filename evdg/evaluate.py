@@ -365,20 +365,26 @@ def main(argv) -> None:
     # orbax and TFDS log every file they touch at INFO; keep the console to
     # the results unless -v is given (as evdg.main does).
     logging.set_verbosity(logging.WARNING)
-  if flags.compare:
-    if len(argv) < 2:
-      raise SystemExit("--compare needs at least one workdir")
-    md = compare(argv[1:])
-    if flags.out:
-      pathlib.Path(flags.out).write_text(md)
-    print(md)
-    return
-  if len(argv) > 1:
-    raise SystemExit(f"unexpected arguments: {argv[1:]}")
-  if not flags.workdir:
-    raise SystemExit("--workdir (or --compare DIR ...) is required")
-  res = evaluate_workdir(flags.workdir, flags.checkpoint, flags.configs,
-                         flags.split)
+  from evdg import errors  # pylint: disable=g-import-not-at-top
+  try:
+    if flags.compare:
+      if len(argv) < 2:
+        raise SystemExit("--compare needs at least one workdir")
+      md = compare(argv[1:])
+      if flags.out:
+        pathlib.Path(flags.out).write_text(md)
+      print(md)
+      return
+    if len(argv) > 1:
+      raise SystemExit(f"unexpected arguments: {argv[1:]}")
+    if not flags.workdir:
+      raise SystemExit("--workdir (or --compare DIR ...) is required")
+    res = evaluate_workdir(flags.workdir, flags.checkpoint, flags.configs,
+                           flags.split)
+  except errors.EvdgError as e:
+    # A damaged checkpoint or data file: the one-line message names it and
+    # the fix (as evdg.main reports them).
+    raise SystemExit(f"error: {e}") from None
   print(results_markdown({res["meta"]["name"]: res}, res["meta"]["name"]))
 
 

@@ -4,7 +4,11 @@
   python -m evdg.main --config=configs/static.py:backbone=ssms \
       --workdir=workdirs/ssms_static --config.train.steps=500
 
-Killing and re-running the same command resumes from the last checkpoint.
+Killing and re-running the same command resumes from the last readable
+checkpoint. A config that cannot be used (a missing file, an unknown
+--config.* key, a value out of range) is refused in one line before the
+workdir is created; damaged data files and checkpoints end the run with one
+line naming the file and the fix (evdg.errors).
 """
 
 import os
@@ -13,6 +17,9 @@ from absl import app
 from absl import flags
 from absl import logging
 from ml_collections import config_flags
+
+from evdg import config_check
+from evdg import errors
 
 FLAGS = flags.FLAGS
 config_flags.DEFINE_config_file(
@@ -25,13 +32,44 @@ flags.DEFINE_string("compilation_cache", ".cache/jax",
                     "Persistent XLA compilation cache dir ('' to disable).")
 
 
+def fail(message: str) -> None:
+  """Ends the process with `error: message` on stderr, exit status 1."""
+  raise SystemExit(f"error: {message}")
+
+
+def parse_flags(argv):
+  """absl's flag parsing, with config faults reported in one line.
+
+  ml_collections raises from inside the parse for an unknown --config.<key>
+  (an AttributeError) or a `get_config` argument the file rejects (a
+  traceback in the message), and defers a missing file until the config is
+  first used (two chained tracebacks); `config_check.diagnose_argv` says
+  which it was.
+  """
+  try:
+    rest = FLAGS(argv)
+    if FLAGS.config is not None:
+      FLAGS.config.keys()  # raises here if the file failed to load
+  except Exception as e:  # pylint: disable=broad-except
+    fail(config_check.diagnose_argv(argv) or errors.brief(e, 300))
+  return rest
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   if not FLAGS["verbosity"].present:
     # TFDS and orbax log every file they touch at INFO; keep the console to
-    # the progress bar and the results unless -v is given.
+    # the progress bar, warnings and the results unless -v is given.
     logging.set_verbosity(logging.WARNING)
+  config = FLAGS.config
+  if config is None:
+    raise app.UsageError("--config is required, e.g. "
+                         "--config=configs/joint.py")
+  try:
+    config_check.validate(config)  # before anything is written
+  except errors.ConfigError as e:
+    fail(str(e))
   # Set up JAX before any computation happens.
   import jax  # pylint: disable=g-import-not-at-top
   if FLAGS.platform:
@@ -41,14 +79,15 @@ def main(argv):
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
   from evdg import train  # pylint: disable=g-import-not-at-top
-  config = FLAGS.config
-  if config is None:
-    raise app.UsageError("--config is required, e.g. "
-                         "--config=configs/joint.py")
   workdir = FLAGS.workdir or os.path.join("workdirs", config.name)
   logging.info("workdir: %s", workdir)
-  train.train_and_evaluate(config, workdir)
+  try:
+    train.train_and_evaluate(config, workdir)
+  except (errors.EvdgError, train.NonFiniteLossError) as e:
+    # The message is the whole story (file, step, fix); the traceback of a
+    # damaged file adds nothing.
+    fail(str(e))
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=parse_flags)
