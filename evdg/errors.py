@@ -42,7 +42,8 @@ def brief(e: BaseException, limit: int = 160) -> str:
   a one-line message: their messages can run to several kilobytes.
   """
   text = str(e).strip().splitlines()
-  line = text[0].strip() if text else ""
+  # A first line ending in ":" introduces details on the next lines.
+  line = text[0].strip().rstrip(":") if text else ""
   if len(line) > limit:
     line = line[:limit - 3].rstrip() + "..."
   return f"{type(e).__name__}: {line}" if line else type(e).__name__
