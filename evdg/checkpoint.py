@@ -142,8 +142,12 @@ class Checkpointer:
               meta=ocp.args.JsonRestore()))
     except Exception as e:  # pylint: disable=broad-except
       # orbax, tensorstore and json raise a dozen types for damaged files;
-      # whichever it is, this step cannot be used.
-      raise _Unreadable(errors.brief(e)) from e
+      # whichever it is, this step cannot be used. orbax appends a repr of
+      # the whole TensorStore spec to its read errors: not for a one-liner.
+      reason = errors.brief(e, 400).split(" See full TensorStore")[0]
+      if len(reason) > 160:
+        reason = reason[:157].rstrip() + "..."
+      raise _Unreadable(reason) from e
     meta = dict(out.meta or {})
     expected = meta.pop(_VERIFY_KEY, None)
     if expected is not None:
