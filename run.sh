@@ -33,6 +33,33 @@ if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$want" ]]; then
 fi
 
 export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
+
+# A caching malloc for XLA:CPU: glibc hands the step's large buffers back to
+# the OS every step (~10^6 page faults per 5 steps); tcmalloc or mimalloc
+# keep them, ~1.5x on a CPU training step, same numbers. EVDG_ALLOCATOR =
+# auto (tcmalloc if the system has it, else the mimalloc wheel of
+# requirements.txt) | tcmalloc | mimalloc | glibc (no preload).
+pick_allocator() {
+  local want=${EVDG_ALLOCATOR:-auto} lib=""
+  if [[ "$want" == auto || "$want" == tcmalloc ]]; then
+    lib=$(ldconfig -p 2>/dev/null | awk '/libtcmalloc_minimal\.so\.4 /{print $NF; exit}')
+    [[ -n "$lib" ]] && { echo "tcmalloc $lib"; return; }
+    [[ "$want" == tcmalloc ]] && echo "[run.sh] tcmalloc not found; trying mimalloc" >&2
+  fi
+  if [[ "$want" != glibc ]]; then
+    lib=$(ls "$VENV"/lib/python3*/site-packages/cmeel.prefix/lib/libmimalloc.so 2>/dev/null | head -1)
+    [[ -n "$lib" ]] && { echo "mimalloc $lib"; return; }
+  fi
+  echo "glibc"
+}
+if [[ -z "${EVDG_ALLOCATOR_ACTIVE:-}" ]]; then
+  read -r alloc_name alloc_lib <<< "$(pick_allocator)"
+  if [[ -n "${alloc_lib:-}" ]]; then
+    export LD_PRELOAD="$alloc_lib${LD_PRELOAD:+:$LD_PRELOAD}"
+  fi
+  export EVDG_ALLOCATOR_ACTIVE=$alloc_name
+  echo "[run.sh] allocator: $alloc_name${alloc_lib:+ ($alloc_lib)}" >&2
+fi
 # A private persistent compilation cache: repeated runs skip XLA compiles.
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$ROOT/.cache/jax}
 PYBIN="$VENV/bin/python"

@@ -10,16 +10,20 @@ compile time reported separately:
               head on the labelled (last) step only as in RVT,
               optax.chain(clip(1.0), adam(2e-4)); RVT-T at 128x160 and
               256x320, RVT-B at 256x320.
-The PyTorch reference RVT (torch 2.13 CPU, oneDNN, 2 threads) and the evdg
-targets (1.5x faster) are printed next to each figure.
+The PyTorch reference RVT (torch 2.13 CPU, oneDNN, 2 threads; measured on
+REF_DATE, so a figure from another sitting) and the evdg targets (1.5x
+faster than it) are printed next to each figure.
 
   ./run.sh bench models            # all rows
   ./run.sh bench models --quick    # RVT-T only, 2 repeats: checks it works
+  ./run.sh bench models --json     # + one JSON line: infer_ms, train_ms
+  ./run.sh bench models --platform=gpu
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 
@@ -29,13 +33,20 @@ import numpy as np
 import optax
 
 from evdg import losses
+from evdg import runtime
 from evdg.models import presets
 
-# name -> (PyTorch reference ms, evdg target ms); issue 4.
-INFER_REF = {"rvt_t": (50, 34), "rvt_s": (77, 51), "rvt_b": (114, 76),
+# The PyTorch reference (uzh-rpg/RVT's YoloXDetector, torch 2.13 CPU,
+# oneDNN, 2 threads, same shapes), measured on REF_DATE on the 2-core CPU
+# machine, and evdg's targets (1.5x faster than it; issue 11). The
+# reference is a figure from another sitting: the column says so, and no
+# speed-up is printed against it (rerun the reference beside evdg for
+# ratios, see benchmarks/RESULTS.md).
+REF_DATE = "2026-12-16"
+INFER_REF = {"rvt_t": (37.7, 25), "rvt_s": (68.8, 46), "rvt_b": (105, 70),
              "ssms_s": (None, None), "ssms_b": (None, None)}
-TRAIN_REF = {("rvt_t", 128, 160): (417, 280), ("rvt_t", 256, 320): (1069, 710),
-             ("rvt_b", 256, 320): (3121, 2080)}
+TRAIN_REF = {("rvt_t", 128, 160): (310, 207), ("rvt_t", 256, 320): (818, 545),
+             ("rvt_b", 256, 320): (2147, 1430)}
 NUM_CLASSES = 2
 
 
@@ -150,8 +161,8 @@ def _row(label, ms, compile_s, ref):
   extra = ""
   if ref_ms:
     ok = "ok" if ms <= target else "MISSED"
-    extra = (f"  ref {ref_ms:>5} ms  target <= {target:>5} ms  "
-             f"speed-up {ref_ms / ms:4.2f}x  {ok}")
+    extra = (f"  PyTorch ref ({REF_DATE}) {ref_ms:>6} ms  target <= "
+             f"{target:>5} ms  {ok}")
   print(f"{label:<34} {ms:9.1f} ms  (compile {compile_s:5.1f} s){extra}",
         flush=True)
 
@@ -163,18 +174,30 @@ def main():
   parser.add_argument("--quick", action="store_true",
                       help="RVT-T rows only, 2 repeats (a smoke check)")
   parser.add_argument("--repeats", type=int, default=None)
+  parser.add_argument("--json", action="store_true",
+                      help="print one JSON object of all figures last")
+  parser.add_argument("--platform", default=None,
+                      help="force a JAX platform (cpu, gpu)")
   args = parser.parse_args()
+  if args.platform:
+    jax.config.update("jax_platforms", args.platform)
   repeats = args.repeats or (2 if args.quick else 7)
-  print(f"jax {jax.__version__} on {jax.devices()[0].platform}, "
-        f"float32, median of {repeats} after warm-up")
+  print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
+        f"({jax.devices()[0].device_kind}), float32, median of {repeats} "
+        f"after warm-up, allocator {runtime.active_allocator()}")
   infer = ["rvt_t"] if args.quick else list(INFER_REF)
   trains = ([("rvt_t", 128, 160)] if args.quick else list(TRAIN_REF))
+  out = {"infer_ms": {}, "train_ms": {}}
   for name in infer:
     ms, c = bench_inference(name, repeats)
     _row(f"inference {name} 256x320 b1", ms, c, INFER_REF[name])
+    out["infer_ms"][name] = round(ms, 2)
   for name, h, w in trains:
     ms, c = bench_train(name, h, w, repeats)
     _row(f"train step {name} {h}x{w} b2 L5", ms, c, TRAIN_REF[(name, h, w)])
+    out["train_ms"][f"{name}_{h}x{w}"] = round(ms, 1)
+  if args.json:
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from configs import joint
 from data_pipeline import schema
 from evdg import input_pipeline
 from evdg import optim
+from evdg import runtime
 from evdg import sharding
 from evdg import train
 from evdg.events.types import make_events
@@ -106,7 +107,8 @@ def main():
   steps = args.steps or (2 if args.quick else 6)
   rows = ROWS[:1] if args.quick else ROWS
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}, median of "
-        f"{steps} steps after the compiling one")
+        f"{steps} steps after the compiling one, allocator "
+        f"{runtime.active_allocator()}")
   for name, arg, h, w in rows:
     r = time_row(arg, h, w, steps)
     print(f"{name:>18} {h}x{w} B x L {r['batch']}: {r['step_s'] * 1e3:8.0f} "
