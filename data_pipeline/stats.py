@@ -2,6 +2,7 @@
 
   python -m data_pipeline.stats --preset=small --configs=all --split=train
   python -m data_pipeline.stats --preset=smoke --json=/tmp/stats.json
+  python -m data_pipeline.stats --preset=small --checksum   # data identity
 
 These are the quantities behind the paper's premise: a lower contrast
 threshold gives more events, a longer refractory period fewer, and a wider
@@ -11,6 +12,7 @@ field of view smaller objects (f = W / (2 tan(FoV/2)) shrinks).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from typing import Any, Iterable, Sequence
@@ -18,7 +20,10 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from data_pipeline import generate
+from data_pipeline import presets as presets_lib
+from data_pipeline import schema
 from data_pipeline import reader as reader_lib
+from evdg import diagnostics
 from evdg import sensors as sensors_lib
 
 _QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
@@ -44,7 +49,7 @@ def example_stats(examples: Iterable[dict[str, Any]]) -> dict[str, Any]:
     p10..p90), `on_fraction` (float, ON events / all events), and
     `box_size_px` (summary of sqrt(w*h) in pixels), `box_height_px`.
   """
-  n_ev, n_on, n_box, size, height = [], 0, [], [], []
+  n_ev, n_on, n_box, size, height, in_box, at_edge = [], 0, [], [], [], [], []
   for ex in examples:
     ev = ex["events"]
     n_ev.append(len(ev))
@@ -53,13 +58,24 @@ def example_stats(examples: Iterable[dict[str, Any]]) -> dict[str, Any]:
     n_box.append(len(b))
     size.append(np.sqrt(b[:, 2] * b[:, 3]))
     height.append(b[:, 3])
+    in_box.append(diagnostics.events_in_boxes(ev["x"], ev["y"], b))
+    w, h = ex["width"], ex["height"]
+    at_edge.append((b[:, 0] <= 0.5) | (b[:, 1] <= 0.5)
+                   | (b[:, 0] + b[:, 2] >= w - 0.5)
+                   | (b[:, 1] + b[:, 3] >= h - 0.5))
   total = int(np.sum(n_ev))
   cat = lambda xs: np.concatenate(xs) if xs else np.zeros((0,))
+  ib, edge = cat(in_box), cat(at_edge).astype(bool)
   return {"events_per_window": _summary(n_ev),
           "on_fraction": (n_on / total) if total else float("nan"),
           "boxes_per_frame": _summary(n_box),
           "box_size_px": _summary(cat(size)),
-          "box_height_px": _summary(cat(height))}
+          "box_height_px": _summary(cat(height)),
+          "events_per_box": _summary(ib),
+          "share_boxes_lt10_events": (float(np.mean(ib < 10)) if ib.size
+                                      else float("nan")),
+          "share_boxes_at_border": (float(np.mean(edge)) if edge.size
+                                    else float("nan"))}
 
 
 def matched_box_scale(examples_a: Iterable[dict[str, Any]],
@@ -139,12 +155,54 @@ def dataset_stats(preset: str, configs: Sequence[str], split: str,
   return out
 
 
+def example_digest(ex: dict[str, Any], h) -> None:
+  """Feeds one example into a hashlib object in a canonical byte form.
+
+  The digest covers what training and evaluation read: the scalar fields
+  (in schema order), the events (t, x, y, p as little-endian EVENT_DTYPE
+  bytes), boxes (float32), labels, track ids and fine labels -- decoded
+  values, so it does not depend on how the record container lays out bytes.
+  """
+  for k in schema.SCALAR_FIELDS:
+    h.update(f"{k}={ex[k]};".encode())
+  ev = ex["events"]
+  h.update(np.ascontiguousarray(ev.astype(ev.dtype.newbyteorder("<")))
+           .tobytes())
+  for k, dt in (("boxes", "<f4"), ("labels", "<i4"), ("track_ids", "<i4"),
+                ("fine_labels", "<i4")):
+    a = np.ascontiguousarray(np.asarray(ex[k]).astype(dt))
+    h.update(f"{k}{a.shape};".encode())
+    h.update(a.tobytes())
+
+
+def dataset_checksums(preset: str, configs: Sequence[str],
+                      data_dir: str | None = None) -> dict[str, str]:
+  """SHA-256 of every split of each built configuration, in record order.
+
+  Two builds train and evaluate on the same data iff their checksums agree.
+
+  Returns:
+    {config name: hex digest over the train, validation and test splits}.
+  """
+  out = {}
+  for name in generate.parse_configs(configs):
+    h = hashlib.sha256()
+    for split in presets_lib.SPLITS:
+      ds = reader_lib.open_split(preset, name, split, data_dir)
+      h.update(f"[{split}:{len(ds)}]".encode())
+      for i in range(len(ds)):
+        example_digest(ds[i], h)
+    out[name] = h.hexdigest()
+  return out
+
+
 def format_table(stats: dict[str, Any]) -> str:
   """Human-readable tables of `dataset_stats`' output."""
   lines = [f"preset {stats['preset']}, split {stats['split']}",
            f"{'config':>6} {'C+':>5} {'C-':>5} {'T_r ms':>7} {'FoV':>5} "
            f"{'ev/win mean':>12} {'p50':>9} {'p90':>9} {'ON %':>6} "
-           f"{'box/frame':>9}"]
+           f"{'box/frame':>9} {'ev/box p50':>10} {'<10 ev %':>8} "
+           f"{'border %':>8}"]
   for name, st in stats["configs"].items():
     s, e = st["sensor"], st["events_per_window"]
     lines.append(
@@ -152,7 +210,10 @@ def format_table(stats: dict[str, Any]) -> str:
         f"{s['refractory_us'] / 1000:7.2f} {s['fov_deg']:5.0f} "
         f"{e.get('mean', 0):12.1f} {e.get('p50', 0):9.0f} "
         f"{e.get('p90', 0):9.0f} {100 * st['on_fraction']:6.1f} "
-        f"{st['boxes_per_frame'].get('mean', 0):9.2f}")
+        f"{st['boxes_per_frame'].get('mean', 0):9.2f} "
+        f"{st['events_per_box'].get('p50', 0):10.0f} "
+        f"{100 * st['share_boxes_lt10_events']:8.1f} "
+        f"{100 * st['share_boxes_at_border']:8.1f}")
   lines.append("")
   lines.append(f"{'FoV':>5} {'boxes':>6} {'sqrt(wh) p10':>13} {'p50':>7} "
                f"{'p90':>7} {'height p50':>11}")
@@ -178,7 +239,21 @@ def main(argv: Sequence[str] | None = None) -> int:
   ap.add_argument("--split", default="train")
   ap.add_argument("--data_dir", default=None)
   ap.add_argument("--json", default=None, help="also write the stats here")
+  ap.add_argument("--checksum", action="store_true",
+                  help="print the SHA-256 of each built configuration (all "
+                       "splits) instead of the statistics")
   args = ap.parse_args(argv)
+  if args.checksum:
+    try:
+      sums = dataset_checksums(args.preset, args.configs, args.data_dir)
+    except (ValueError, reader_lib.DatasetNotBuiltError) as e:
+      ap.error(str(e))
+    for name, digest in sums.items():
+      print(f"{args.preset}/{name}  sha256 {digest}")
+    if args.json:
+      with open(args.json, "w") as f:
+        json.dump(sums, f, indent=1)
+    return 0
   try:
     st = dataset_stats(args.preset, args.configs, args.split, args.data_dir)
   except (ValueError, reader_lib.DatasetNotBuiltError) as e:

@@ -72,3 +72,33 @@ def test_stats_cli_on_a_built_dataset(tmp_path, capsys):
   with pytest.raises(SystemExit):
     stats.main(["--preset=smoke", "--configs=e5", f"--data_dir={tmp_path}"])
   assert "generate --preset=smoke --configs=e5" in capsys.readouterr().err
+
+
+def test_events_per_box_and_border_share():
+  st = stats.example_stats([_example(3, 1, [[0, 0, 4, 9], [5, 5, 2, 2]])])
+  # Events sit at x = 0..3, y = 0: all four inside the first box, none in
+  # the second; the first box touches the image border, the second not.
+  assert st["events_per_box"]["n"] == 2
+  assert st["share_boxes_lt10_events"] == pytest.approx(1.0)
+  assert st["share_boxes_at_border"] == pytest.approx(0.5)
+
+
+def test_checksum_is_stable_and_sensitive(tmp_path, capsys):
+  a, b = tmp_path / "a", tmp_path / "b"
+  for d in (a, b):
+    generate.run("smoke", "base,e3", str(d), progress=False,
+                 world=fakes.World(), simulator=fakes.simulator)
+  sa = stats.dataset_checksums("smoke", "base,e3", str(a))
+  assert sa == stats.dataset_checksums("smoke", "base,e3", str(b))
+  assert sa["base"] != sa["e3"] and len(sa["base"]) == 64
+  assert stats.main(["--preset=smoke", "--configs=base", "--checksum",
+                     f"--data_dir={a}"]) == 0
+  assert f"smoke/base  sha256 {sa['base']}" in capsys.readouterr().out
+  # One changed event changes the digest.
+  import hashlib
+  ex = stats.reader_lib.open_split("smoke", "base", "train", str(a))[0]
+  h1, h2 = hashlib.sha256(), hashlib.sha256()
+  stats.example_digest(ex, h1)
+  ex["events"]["x"][0] ^= 1
+  stats.example_digest(ex, h2)
+  assert h1.hexdigest() != h2.hexdigest()

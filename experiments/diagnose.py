@@ -1,0 +1,136 @@
+"""Where a trained detector loses its AP: by box size, by events per box.
+
+  python -m experiments.diagnose --workdir=W [--configs=base]
+      [--split=validation] [--checkpoint=best] [--out=W/diagnostics]
+
+Restores the checkpoint, streams the split of each configuration as the
+evaluation does, and writes to --out:
+  diagnostics.json   per configuration: COCO AP / AP50 in bins of box size
+                     (sqrt(w h), px) and of events inside the box in its
+                     window, the share of GT boxes with < 10 events, and
+                     the run's validation AP against step (metrics.jsonl);
+  ap_by_size.png, ap_by_events.png, val_ap.png   the same as figures.
+Design choices are made on the validation split (the default); the test
+split is for the final numbers only.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from absl import app
+from absl import flags
+from absl import logging
+
+from evdg import diagnostics
+from evdg import eval_protocol
+from evdg import evaluate
+from evdg import metrics_log
+from evdg import train as train_lib
+
+_WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir.")
+_CONFIGS = flags.DEFINE_string("configs", "base", "Comma-separated names.")
+_SPLIT = flags.DEFINE_enum("split", "validation",
+                           ["train", "validation", "test"], "Split.")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
+_OUT = flags.DEFINE_string("out", None, "Output dir (default W/diagnostics).")
+
+
+def diagnose(workdir, configs, split="validation", checkpoint="best"):
+  """Breakdown per configuration (see the module docstring)."""
+  config, model, variables, step, (h, w) = train_lib.load_trained(
+      workdir, checkpoint)
+  from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+  data_dir = config.data.data_dir or generate.default_data_dir()
+  source = train_lib.open_source(config, split, configs, data_dir)
+  protocol = eval_protocol.get_protocol(config.eval.protocol, height=h,
+                                        width=w)
+  out = {"workdir": str(workdir), "split": split, "step": int(step),
+         "configs": {}}
+  eval_step = None
+  for name in configs:
+    frames, eval_step = evaluate.predict_split(
+        model, variables, source, name, eval_cfg=config.eval,
+        data_cfg=config.data, height=h, width=w, eval_step=eval_step)
+    events = [source.frame(name, f["sequence_id"], f["frame_index"])["events"]
+              for f in frames]
+    out["configs"][name] = diagnostics.breakdown(
+        frames, events, height=h, width=w, protocol=protocol,
+        num_classes=config.model.num_classes)
+  rows = metrics_log.read_metrics(pathlib.Path(workdir) / "metrics.jsonl")
+  out["val_ap"] = [(r["step"], r["val/AP"]) for r in rows if "val/AP" in r]
+  return out
+
+
+def _bars(result, key, bins, path, title):
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  names = list(result["configs"])
+  fig, ax = plt.subplots(figsize=(6.4, 3.6))
+  width = 0.8 / max(len(names), 1)
+  for i, name in enumerate(names):
+    b = result["configs"][name][key]
+    vals = [100 * (b[n]["AP"] or 0.0) for n, _, _ in bins]
+    xs = [j + i * width for j in range(len(bins))]
+    ax.bar(xs, vals, width, label=name)
+    for x, n in zip(xs, (b[n]["n_gt"] for n, _, _ in bins)):
+      ax.text(x, 0.5, str(n), ha="center", va="bottom", fontsize=7,
+              rotation=90)
+  ax.set_xticks([j + 0.4 - width / 2 for j in range(len(bins))])
+  ax.set_xticklabels([n for n, _, _ in bins])
+  ax.set_ylabel("AP (%)")
+  ax.set_title(title + " (numbers: GT boxes)", fontsize=9)
+  ax.legend(fontsize=8)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def _val_curve(result, path):
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  fig, ax = plt.subplots(figsize=(5, 3.2))
+  if result["val_ap"]:
+    s, ap = zip(*result["val_ap"])
+    ax.plot(s, [100 * a for a in ap], "o-")
+  ax.set_xlabel("step")
+  ax.set_ylabel("validation AP (%)")
+  ax.grid(alpha=0.3)
+  fig.tight_layout()
+  fig.savefig(path, dpi=110)
+  plt.close(fig)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  logging.set_verbosity(logging.WARNING)
+  if not _WORKDIR.value:
+    raise app.UsageError("--workdir is required")
+  configs = [c.strip() for c in _CONFIGS.value.split(",") if c.strip()]
+  res = diagnose(_WORKDIR.value, configs, _SPLIT.value, _CHECKPOINT.value)
+  out = pathlib.Path(_OUT.value or pathlib.Path(_WORKDIR.value) /
+                     "diagnostics")
+  out.mkdir(parents=True, exist_ok=True)
+  (out / "diagnostics.json").write_text(json.dumps(res, indent=1))
+  split = res["split"]
+  _bars(res, "size", diagnostics.SIZE_BINS, out / "ap_by_size.png",
+        f"AP by box size, {split}")
+  _bars(res, "events", diagnostics.EVENT_BINS, out / "ap_by_events.png",
+        f"AP by events in the box per window, {split}")
+  _val_curve(res, out / "val_ap.png")
+  for name, r in res["configs"].items():
+    print(f"{name}: {r['n_gt']} GT boxes, "
+          f"{100 * r['share_gt_lt10_events']:.1f} % with < 10 events")
+    for key in ("size", "events"):
+      print("  " + "  ".join(
+          f"{b}: {'-' if v['AP'] is None else f'{100 * v['AP']:.1f}'}"
+          f" ({v['n_gt']})" for b, v in r[key].items()))
+  print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+  app.run(main)
