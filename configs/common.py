@@ -113,6 +113,12 @@ def base_config(arg: str | None, mixture_name: str,
                                "paper": "paper"}[mode]
   c.data.data_dir = ""  # "" = $EVDG_DATA_DIR or <repo>/data
   c.data.build_if_missing = True
+  # Processes that build a missing dataset (the renderer is NumPy, one core
+  # each; the records do not depend on it). 2 = the CPU machine's cores.
+  c.data.build_workers = 1 if mode == "smoke" else 2
+  # Training-split sequence positions to use ('' = all, '0', '0-3'): the
+  # overfit check (experiments/overfit.py) trains on one.
+  c.data.train_sequences = ""
   c.data.n_bins = 10
   c.data.clip = 10
   c.data.binning = "window"  # or "rvt" (first/last event normalisation)
@@ -180,7 +186,10 @@ def base_config(arg: str | None, mixture_name: str,
   c.loss.h2_band = (math.pi / 2, math.pi)
 
   c.eval = ml_collections.ConfigDict()
-  c.eval.at_end = True  # evaluate on the test split after training
+  c.eval.at_end = True  # evaluate on `eval.split` after training
+  # The split of the final evaluation: test (results.json); the overfit
+  # check evaluates on the train split it fitted (results_train.json).
+  c.eval.split = "test"
   c.eval.checkpoint = "best"  # best (validation AP) | last | a step
   c.eval.configs = "all" if mode != "smoke" else "base,e3,e9"
   c.eval.conf_threshold = 0.001  # the papers' evaluation setting

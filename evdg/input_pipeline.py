@@ -275,3 +275,59 @@ class InMemorySource:
 
   def frame(self, config, sequence_id, index):
     return self._frames[(config, sequence_id)][index]
+
+
+class SubsetSource:
+  """A `FrameSource` restricted to some sequences of another one.
+
+  Used by the overfit check (train and evaluate on one sequence) and by
+  experiments that vary the amount of training data. Sequences are picked
+  by their position in `source.sequences(config)`, so the same positions
+  select the same places in every configuration.
+  """
+
+  def __init__(self, source: FrameSource, positions: Sequence[int]):
+    """Args:
+      source: the full FrameSource.
+      positions: indices into each configuration's sequence list (>= 0).
+    """
+    if not positions:
+      raise ValueError("SubsetSource needs at least one sequence position")
+    if any(p < 0 for p in positions):
+      raise ValueError(f"sequence positions must be >= 0, got {positions}")
+    self._source = source
+    self._positions = tuple(dict.fromkeys(int(p) for p in positions))
+
+  def sequences(self, config):
+    seqs = list(self._source.sequences(config))
+    bad = [p for p in self._positions if p >= len(seqs)]
+    if bad:
+      raise ValueError(f"configuration {config!r} has {len(seqs)} sequences;"
+                       f" positions {bad} do not exist")
+    return [seqs[p] for p in self._positions]
+
+  def num_frames(self, config, sequence_id):
+    return self._source.num_frames(config, sequence_id)
+
+  def frame(self, config, sequence_id, index):
+    return self._source.frame(config, sequence_id, index)
+
+
+def parse_positions(spec: str) -> list[int]:
+  """'' -> [] (all sequences); '0,3' -> [0, 3]; '0-2' -> [0, 1, 2]."""
+  out = []
+  for item in (spec or "").split(","):
+    item = item.strip()
+    if not item:
+      continue
+    lo, sep, hi = item.partition("-")
+    try:
+      a = int(lo)
+      b = int(hi) if sep else a
+    except ValueError as e:
+      raise ValueError(f"sequence positions {spec!r}: expected integers or "
+                       "ranges like 0,3 or 0-2") from e
+    if b < a:
+      raise ValueError(f"sequence positions {spec!r}: empty range {item!r}")
+    out.extend(range(a, b + 1))
+  return out

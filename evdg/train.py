@@ -226,7 +226,20 @@ def eval_config_names(config) -> list[str]:
 def open_source(config, split: str, names: Sequence[str], data_dir: str):
   """A FrameSource of one split: the built synthetic dataset, or converted
   real recordings (`data.source='npz'`: `<data.npz_dir>/<split>/*.npz` as
-  written by `python -m data_pipeline.prophesee`)."""
+  written by `python -m data_pipeline.prophesee`).
+
+  `data.train_sequences` ('' = all; e.g. '0' or '0-3') restricts the
+  training split to those sequence positions (the overfit check trains and
+  evaluates on one sequence)."""
+  src = _open_source(config, split, names, data_dir)
+  positions = input_pipeline.parse_positions(
+      config.data.get("train_sequences", ""))
+  if split == "train" and positions:
+    src = input_pipeline.SubsetSource(src, positions)
+  return src
+
+
+def _open_source(config, split, names, data_dir):
   if not is_real_data(config):
     return reader.FrameSource(config.data.preset, split, names, data_dir)
   from data_pipeline import prophesee  # pylint: disable=g-import-not-at-top
@@ -262,7 +275,8 @@ def ensure_dataset(config, names: Sequence[str], log=print) -> str:
     log(f"Building dataset {config.data.preset!r} for {missing} in "
         f"{data_dir} ...")
     generate.run(config.data.preset, missing, data_dir,
-                 progress=config.progress)
+                 progress=config.progress,
+                 workers=int(config.data.get("build_workers", 1)))
   return data_dir
 
 
@@ -391,9 +405,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
     return {"final_step": tc.steps, "train": last, "results": None}
 
   variables = _eval_variables(config, ckpt, state)
-  test_src = open_source(config, "test", eval_names, data_dir)
-  log(f"Evaluating ({config.eval.checkpoint} checkpoint) on the test split "
-      f"of {len(eval_names)} configurations:")
+  split = config.eval.get("split", "test")
+  test_src = open_source(config, split, eval_names, data_dir)
+  log(f"Evaluating ({config.eval.checkpoint} checkpoint) on the {split} "
+      f"split of {len(eval_names)} configurations:")
   per_config = evaluate.evaluate_configs(
       model, variables, test_src, eval_names, eval_cfg=config.eval,
       data_cfg=config.data, height=height, width=width,
@@ -401,7 +416,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
   results = evaluate.write_results(workdir, per_config, {
       "name": config.name, "checkpoint": config.eval.checkpoint,
       "preset": config.data.preset, "height": height, "width": width,
-      "train_mixture": list(names), "steps": tc.steps})
+      "train_mixture": list(names), "steps": tc.steps, "split": split})
   log(evaluate.results_markdown({config.name: results}, config.name))
   ckpt.close()
   return {"final_step": tc.steps, "train": last, "results": results}
