@@ -16,6 +16,11 @@ runs at one resolution.
 faster-coco-eval can serve as the engine (`engine='faster'`); it gives
 identical numbers (tested) and is several times faster. pycocotools stays
 the reference.
+
+`coco_metrics_and_matches` also returns the evaluation's per-image match
+records (`evdg.coco_matches`), from which the AP of any subset or bootstrap
+multiset of the frames is recomputed without pycocotools (pycocotools
+engine only).
 """
 
 from __future__ import annotations
@@ -76,8 +81,37 @@ def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
     COCO leaves a metric undefined (no GT in that size range). With no GT
     box at all every metric is None.
   """
+  return coco_metrics_and_matches(gt, det, height, width, num_classes,
+                                  min_side, min_diag, engine)[0]
+
+
+def coco_metrics_and_matches(
+    gt: Sequence[tuple[np.ndarray, np.ndarray]],
+    det: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    height: int, width: int, num_classes: int = 1, min_side: float = 0.0,
+    min_diag: float = 0.0, engine: str = "pycocotools",
+    sequence_ids: Sequence | None = None,
+    frame_indices: Sequence[int] | None = None):
+  """`coco_metrics` plus the per-image match records of the evaluation.
+
+  Args:
+    gt, det, height, width, num_classes, min_side, min_diag, engine: as
+      `coco_metrics`.
+    sequence_ids: per frame, its sequence (kept in the records so that a
+      bootstrap can resample sequences; None = one per frame).
+    frame_indices: per frame, its index within the sequence (None = 0..).
+
+  Returns:
+    (metrics, records): metrics as `coco_metrics`; records an
+    `evdg.coco_matches.MatchRecords` over the frames (from which the AP of
+    any multiset of the frames can be recomputed), or None with
+    engine='faster' (its C++ evaluator keeps no per-image results).
+  """
+  from evdg import coco_matches  # pylint: disable=g-import-not-at-top
   if len(gt) != len(det):
     raise ValueError(f"{len(gt)} GT frames but {len(det)} detection frames")
+  if sequence_ids is not None and len(sequence_ids) != len(gt):
+    raise ValueError(f"{len(sequence_ids)} sequence ids for {len(gt)} frames")
   images, annotations, results = [], [], []
   for i, ((gb, gl), (db, ds, dl)) in enumerate(zip(gt, det), start=1):
     images.append({"id": i, "height": int(height), "width": int(width)})
@@ -98,7 +132,9 @@ def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
                       "bbox": [float(v) for v in b], "score": float(s),
                       "area": float(b[2] * b[3])})
   if not annotations:
-    return {k: None for k in METRIC_NAMES}
+    return ({k: None for k in METRIC_NAMES},
+            coco_matches.empty(num_classes, _ids(sequence_ids, len(gt)),
+                               frame_indices))
   COCO, COCOeval = _engine(engine)
   with contextlib.redirect_stdout(io.StringIO()):
     coco_gt = COCO()
@@ -118,5 +154,15 @@ def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
     ev.accumulate()
     ev.summarize()
   stats = np.asarray(ev.stats[:6], np.float64)
-  return {k: (None if v < 0 else float(v))
-          for k, v in zip(METRIC_NAMES, stats)}
+  metrics = {k: (None if v < 0 else float(v))
+             for k, v in zip(METRIC_NAMES, stats)}
+  # Image ids 1..n are in frame order, as pycocotools sorts them.
+  records = (coco_matches.from_cocoeval(ev, _ids(sequence_ids, len(gt)),
+                                        frame_indices)
+             if engine == "pycocotools" else None)
+  return metrics, records
+
+
+def _ids(sequence_ids, n):
+  return [str(i) for i in range(n)] if sequence_ids is None else list(
+      sequence_ids)
