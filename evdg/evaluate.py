@@ -12,7 +12,10 @@ over the set's configurations.
   python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
 
 writes `DIR/results.json` and `DIR/results.md` (for `--split=train` or
-`validation`: `results_<split>.json/.md`, beside the test results).
+`validation`: `results_<split>.json/.md`, beside the test results), and the
+per-image COCO match records of each configuration,
+`DIR/matches/<split>_<config>.npz` (`evdg.coco_matches`: the AP of any
+resampled set of test sequences, for the study's bootstrap intervals).
 """
 
 from __future__ import annotations
@@ -124,15 +127,26 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
 
 
 def frame_metrics(frames, *, height, width, num_classes, protocol,
-                  skip_empty_frames=True, engine="pycocotools"):
+                  skip_empty_frames=True, engine="pycocotools",
+                  return_matches=False):
   """COCO metrics of predicted frames under an evaluation protocol.
 
   The protocol's box filter (and initial skip) applies to GT and
   detections alike. With `skip_empty_frames`, frames whose filtered GT is
   empty are not evaluated (RVT/Prophesee: timestamps without GT are not
   COCO images).
+
+  Args:
+    frames: `predict_split` output.
+    return_matches: also return the evaluation's per-image match records.
+
+  Returns:
+    {AP, AP50, ...} as `evdg.coco.coco_metrics`; with `return_matches`,
+    (metrics, records): records an `evdg.coco_matches.MatchRecords` over the
+    evaluated frames, each image tagged with its `sequence_id` and
+    `frame_index` (None with engine='faster').
   """
-  gt, det = [], []
+  gt, det, seqs, idx = [], [], [], []
   for f in frames:
     gk = eval_protocol.filter_boxes(f["gt_boxes"], f["t_end_us"], protocol)
     if skip_empty_frames and not gk.any():
@@ -140,25 +154,49 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
     dk = eval_protocol.filter_boxes(f["det_boxes"], f["t_end_us"], protocol)
     gt.append((f["gt_boxes"][gk], f["gt_labels"][gk]))
     det.append((f["det_boxes"][dk], f["det_scores"][dk], f["det_labels"][dk]))
-  return coco.coco_metrics(gt, det, height, width, num_classes,
-                           engine=engine)
+    seqs.append(f.get("sequence_id", ""))
+    idx.append(int(f.get("frame_index", len(idx))))
+  metrics, records = coco.coco_metrics_and_matches(
+      gt, det, height, width, num_classes, engine=engine, sequence_ids=seqs,
+      frame_indices=idx)
+  return (metrics, records) if return_matches else metrics
+
+
+class ConfigResults(dict):
+  """{configuration: metrics}, as `evaluate_configs` returns it, with the
+  evaluation's match records beside the numbers.
+
+  A plain dict for every existing use (JSON, comparisons); `matches` holds
+  {configuration: MatchRecords or None} and is what `write_results` saves.
+  """
+
+  def __init__(self, *args, matches=None, **kwargs):
+    super().__init__(*args, **kwargs)
+    self.matches = dict(matches or {})
 
 
 def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
                      data_cfg, height, width, num_classes,
                      log=print) -> dict[str, dict[str, float | None]]:
-  """Metrics per configuration (streamed prediction + COCO)."""
+  """Metrics per configuration (streamed prediction + COCO).
+
+  Returns:
+    A `ConfigResults`: {configuration: {AP, AP50, ...}}, with the per-image
+    match records of each configuration in `.matches` (saved by
+    `write_results`; extracting them costs well under 1 % of the COCO
+    evaluation).
+  """
   protocol = eval_protocol.get_protocol(eval_cfg.protocol, height=height,
                                         width=width)
-  results, step = {}, None
+  results, step = ConfigResults(), None
   for name in config_names:
     frames, step = predict_split(model, variables, source, name,
                                  eval_cfg=eval_cfg, data_cfg=data_cfg,
                                  height=height, width=width, eval_step=step)
-    results[name] = frame_metrics(
+    results[name], results.matches[name] = frame_metrics(
         frames, height=height, width=width, num_classes=num_classes,
         protocol=protocol, skip_empty_frames=eval_cfg.skip_empty_frames,
-        engine=eval_cfg.engine)
+        engine=eval_cfg.engine, return_matches=True)
     ap = results[name]["AP"]
     log(f"  {sensors.DISPLAY_NAMES.get(name, name):>7}: AP "
         f"{'n/a' if ap is None else f'{ap:.4f}'}")
@@ -256,18 +294,56 @@ def results_stem(split: str = "test") -> str:
   return "results" if split == "test" else f"results_{split}"
 
 
-def write_results(workdir, per_config: dict, meta: dict) -> dict:
+def matches_path(workdir, split: str, config: str) -> pathlib.Path:
+  """Where the match records of one evaluated configuration live:
+  `<workdir>/matches/<split>_<config>.npz`."""
+  return pathlib.Path(workdir) / "matches" / f"{split}_{config}.npz"
+
+
+def write_results(workdir, per_config: dict, meta: dict,
+                  matches: dict | None = None) -> dict:
   """Writes <stem>.json and <stem>.md into `workdir` (see results_stem;
-  the split is `meta['split']`, default test)."""
+  the split is `meta['split']`, default test).
+
+  Also writes the per-image match records, one file per configuration
+  (`matches_path`), from `matches` ({configuration: MatchRecords or None})
+  or, when None, from `per_config.matches` (a `ConfigResults`). The split's
+  older record files are removed first: records on disk always belong to
+  the results beside them.
+  """
+  from evdg import coco_matches  # pylint: disable=g-import-not-at-top
   workdir = pathlib.Path(workdir)
+  split = meta.get("split", "test")
+  if matches is None:
+    matches = getattr(per_config, "matches", None) or {}
+  for old in (workdir / "matches").glob(f"{split}_*.npz"):
+    old.unlink()
+  for name, records in matches.items():
+    if records is not None and name in per_config:
+      coco_matches.save(matches_path(workdir, split, name), records)
+  per_config = dict(per_config)
   res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
          "meta": meta}
-  stem = results_stem(meta.get("split", "test"))
+  stem = results_stem(split)
   (workdir / f"{stem}.json").write_text(json.dumps(res, indent=2))
   (workdir / f"{stem}.md").write_text(results_markdown(
       {meta.get("name", workdir.name): res},
       f"Results: {meta.get('name', workdir.name)}"))
   return res
+
+
+def load_matches(workdir, configs: Sequence[str], split: str = "test"
+                 ) -> dict[str, Any]:
+  """The saved match records of `configs` ({configuration: MatchRecords});
+  configurations without a record file (an evaluation with
+  engine='faster', or one from before records were kept) are left out."""
+  from evdg import coco_matches  # pylint: disable=g-import-not-at-top
+  out = {}
+  for name in configs:
+    path = matches_path(workdir, split, name)
+    if path.exists():
+      out[name] = coco_matches.load(path)
+  return out
 
 
 def load_results(workdir) -> dict[str, Any]:

@@ -217,6 +217,13 @@ def test_cli_evaluates_a_workdir_and_compares(smoke_workdir, tmp_path):
   assert ap["n"] == 2 and 0 <= ap["mean"] <= 1 and ap["std"] >= 0
   assert res["meta"]["step"] == 2 and res["meta"]["checkpoint"] == "last"
   assert res["meta"]["train_mixture"] == ["base"]
+  # The per-image match records beside the results reproduce their AP.
+  recs = evaluate.load_matches(smoke_workdir, ["base", "e3", "e9"])
+  assert set(recs) == {"base", "e3"}
+  for c, r in recs.items():
+    assert r.metrics()["AP"] == pytest.approx(res["per_config"][c]["AP"],
+                                              abs=1e-12)
+    assert all(c in s for s in r.sequence_id.tolist())
   md = (smoke_workdir / "results.md").read_text()
   assert "Table 2 layout" in md and "Table 3 layout" in md
   assert "| S_test^1 | E_base |" in md and "| Score_1 |" in md
