@@ -2,12 +2,27 @@
 
 Trains RVT and SSMS, each static (E_base only, configs/static.py) and joint
 (S_train, configs/joint.py), by running `python -m evdg.main` once per model
-(one workdir each under --base, sequentially; a finished run -- one with
-results.json -- is skipped, a killed one resumes from its last checkpoint).
-Then renders Tables 2 and 3 of the four side by side with a findings
-section into <base>/study.md, and the figures into <base>/figures/.
+and seed (one workdir each under --base, sequentially; a finished run -- one
+with results.json -- is skipped, a killed one resumes from its last
+checkpoint). Then renders into <base>/study.md (and study.json):
+
+  --seeds=1 (default): Tables 2 and 3 of the four side by side with a
+      findings section, as single numbers (runs <base>/<model>).
+  --seeds=N > 1: each model trained N times (runs <base>/<model>_s<k>,
+      --config.seed=k for k = 0..N-1); the tables give the mean ± sample std
+      over the seeds.
+  Both: an "Error bars" section (experiments.study_stats): per (backbone,
+      test set) the joint − static difference of the set-average AP with a
+      95 % bootstrap interval (resampling the test sequences, paired across
+      models and configurations, and the seeds), and one row per finding of
+      the paper -- its figure, ours with its interval, and a verdict agrees /
+      disagrees / inconclusive. With one seed only the test sequences are
+      resampled. See docs/study.md.
+
+and the figures into <base>/figures/ (of each model's lowest seed).
 
   python -m experiments.paper_study                       # --preset=cpu
+  python -m experiments.paper_study --seeds=3             # with error bars
   python -m experiments.paper_study --preset=smoke --base=/tmp/study
   python -m experiments.paper_study --preset=paper --dry_run
 
@@ -15,7 +30,7 @@ Presets (the config argument after the colon, plus field overrides):
   cpu    The CPU-sized default configs (`small` dataset at 180x320, E = 16,
          batch 4 x L 5) with train.steps = CPU_STEPS = 400 per model: its
          rvt_joint run is exactly the default main job. ~1 h on 2 CPU
-         cores, measured (budget <= 4 h; see CPU_BUDGET_NOTE).
+         cores per seed, measured (see CPU_BUDGET_NOTE for the scaling).
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
          tests.
   paper  `:paper`, the paper's recipe (RVT-B / SSMS-B, 720x1280, batch 8,
@@ -34,6 +49,8 @@ import subprocess
 import sys
 import time
 from typing import Any, Sequence
+
+from experiments import study_stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -59,7 +76,20 @@ E = 16), validation every 200 steps, the final streaming evaluation of all
 an RVT step ~1.35 s, an SSMS step ~1.9 s), 52 min for the four, ~1 h with
 the dataset. The study prints each run's wall time and records it in
 <base>/study.json, and metrics.jsonl has `perf/frames_per_s`: on a slower
-machine pass --steps."""
+machine pass --steps.
+
+With --seeds=N the study is 4 N runs and its time grows N-fold (the
+dataset is built once): ~N x 52 min + 10.5 min at 400 steps (--seeds=3:
+~2.8 h). One run costs about steps x its step time (RVT ~1.35 s, SSMS
+~1.9 s) plus ~1.5-2 min of compilation, validation and final evaluation
+(nearly independent of the steps), so a budget of T minutes allows about
+  steps ~ (T - 10.5 - 4 N x 1.8) x 60 / (2 N x (1.35 + 1.9))
+per model (T = 240, N = 3: ~640). The bootstrap adds ~0.6 s per run and
+configuration at B = 1000 (measured on synthetic records of the cpu scale's
+size, 120 frames and 12 000 detections per configuration): ~2 min for 12
+runs x 14 configurations; it scales with B and the number of true
+positives."""
+
 
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS}},
@@ -68,9 +98,24 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def run_name(model: str, seed: int, seeds: int = 1) -> str:
+  """A run's workdir name: the model's name with one seed (today's names),
+  `<model>_s<seed>` with several."""
+  return model if seeds == 1 else f"{model}_s{seed}"
+
+
+def parse_run_name(name: str) -> tuple[str, int]:
+  """(model, seed) of a run's workdir name (inverse of `run_name`; a name
+  without `_s<k>` is seed 0)."""
+  model, sep, k = name.rpartition("_s")
+  if sep and model and k.isdigit():
+    return model, int(k)
+  return name, 0
+
+
 def study_runs(preset: str, models: Sequence[str] | None = None,
-               steps: int = 0, overrides: dict[str, Any] | None = None
-               ) -> list[dict[str, Any]]:
+               steps: int = 0, overrides: dict[str, Any] | None = None,
+               seeds: int = 1) -> list[dict[str, Any]]:
   """The runs of the study.
 
   Args:
@@ -79,11 +124,16 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
     steps: train.steps for every run (0 = the preset's).
     overrides: extra dotted config fields for every run (e.g.
       {"data.data_dir": "/data"}).
+    seeds: runs per model. 1: one run per model named after it, with the
+      config's seed. N > 1: runs `<model>_s<k>` with `seed=k`, k = 0..N-1
+      (model-major order).
 
   Returns:
     One dict per run: name, config (file, relative to the repo), arg (the
     config argument) and overrides (dotted field -> value).
   """
+  if seeds < 1:
+    raise ValueError(f"seeds must be >= 1, got {seeds}")
   if preset not in PRESETS:
     raise ValueError(f"unknown preset {preset!r}; known: "
                      f"{', '.join(PRESETS)}")
@@ -100,13 +150,16 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
   for name, config, arg in MODELS:
     if name not in models:
       continue
-    ov = dict(p["overrides"])
-    if steps:
-      ov["train.steps"] = int(steps)
-    ov.update(overrides or {})
-    runs.append({"name": name, "config": config,
-                 "arg": ",".join(a for a in (arg, p["arg"]) if a),
-                 "overrides": ov})
+    for k in range(seeds):
+      ov = dict(p["overrides"])
+      if steps:
+        ov["train.steps"] = int(steps)
+      ov.update(overrides or {})
+      if seeds > 1:
+        ov["seed"] = k
+      runs.append({"name": run_name(name, k, seeds), "config": config,
+                   "arg": ",".join(a for a in (arg, p["arg"]) if a),
+                   "overrides": ov})
   return runs
 
 
@@ -206,25 +259,99 @@ def findings(columns: dict[str, dict[str, Any]]) -> str:
   return "\n".join(lines)
 
 
+def group_runs(workdirs: Sequence[str]) -> dict[str, dict[int, str]]:
+  """{model: {seed: workdir}} from the workdirs' folder names
+  (`parse_run_name`), models in the order first seen."""
+  groups: dict[str, dict[int, str]] = {}
+  for wd in workdirs:
+    model, seed = parse_run_name(pathlib.Path(wd).name)
+    if seed in groups.setdefault(model, {}):
+      raise ValueError(f"two runs of {model} seed {seed}: "
+                       f"{groups[model][seed]} and {wd}")
+    groups[model][seed] = str(wd)
+  return groups
+
+
+def load_study(groups: dict[str, dict[int, str]]):
+  """(ap, records) of grouped runs: ap {model: {seed: {config: AP}}} from
+  results.json, records {model: {seed: {config: MatchRecords}}} from
+  <workdir>/matches/ (a configuration without a record file is absent)."""
+  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  ap, records = {}, {}
+  for model, by_seed in groups.items():
+    ap[model], records[model] = {}, {}
+    for seed, wd in sorted(by_seed.items()):
+      res = evaluate.load_results(wd)
+      ap[model][seed] = {c: m.get("AP") for c, m in
+                         res["per_config"].items()}
+      records[model][seed] = evaluate.load_matches(wd, list(ap[model][seed]))
+  return ap, records
+
+
+def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
+               tolerance: float = study_stats.FLAT_TOLERANCE, log=print
+               ) -> tuple[str, dict[str, Any]]:
+  """The study's "Error bars" markdown section and its study.json part."""
+  t0 = time.perf_counter()
+  boot = study_stats.bootstrap_ap(ap, records, n_boot, boot_seed, log=log)
+  diffs = study_stats.differences(ap, boot)
+  rows = study_stats.findings(ap, boot, tolerance)
+  log(f"[study] bootstrap ({boot.resampled}, B = {n_boot}): "
+      f"{time.perf_counter() - t0:.1f} s")
+  md = (f"\n## Error bars\n\n{study_stats.describe(boot, tolerance)}\n\n"
+        "### Joint − static, set-average AP (points; static / joint: mean "
+        "± sample std over seeds)\n\n"
+        + (study_stats.differences_table(diffs) if diffs else
+           "(no static/joint pair of one backbone among the models)")
+        + "\n\n### The paper's findings\n\n"
+        + (study_stats.findings_table(rows) if rows else
+           "(no finding is testable with these models and configurations)")
+        + "\n")
+  counts = {v: sum(r["verdict"] == v for r in rows)
+            for v in study_stats.VERDICTS}
+  md += ("\nVerdicts: " + ", ".join(f"{n} {v}" for v, n in counts.items())
+         + ".\n")
+  part = {"units": "AP points (COCO AP x 100)",
+          "bootstrap": {"n_boot": n_boot, "seed": boot_seed,
+                        "level": study_stats.LEVEL,
+                        "resampled": boot.resampled, "note": boot.note},
+          "flat_tolerance": tolerance,
+          "summary": study_stats.seed_summary(ap),
+          "differences": diffs, "findings": rows}
+  return md, part
+
+
 def write_study(workdirs: Sequence[str], base, preset: str,
                 times: dict[str, float | None] | None = None,
-                figures: bool = True, fig4: bool = True, log=print) -> str:
-  """Writes <base>/study.md (tables + findings), study.json and figures.
+                figures: bool = True, fig4: bool = True, log=print,
+                n_boot: int = 1000, boot_seed: int = 0,
+                flat_tolerance: float = study_stats.FLAT_TOLERANCE) -> str:
+  """Writes <base>/study.md (tables, findings, error bars), study.json and
+  figures.
 
   Args:
-    workdirs: the evaluated run workdirs (results.json in each).
+    workdirs: the evaluated run workdirs (results.json in each), named as
+      `run_name` makes them (`<model>` or `<model>_s<k>`).
     base: the study folder.
     preset: the preset name (printed as the scale the study ran at).
     times: wall seconds per run of this invocation (None = skipped).
-    figures: also write the PNG figures into <base>/figures/.
+    figures: also write the PNG figures into <base>/figures/ (of each
+      model's lowest seed).
     fig4: include the predictions figure (restores the trained models).
+    log: progress messages.
+    n_boot: bootstrap resamples B.
+    boot_seed: the bootstrap's generator seed.
+    flat_tolerance: the refractory finding's band, AP points.
 
   Returns:
     The markdown written.
   """
   from evdg import evaluate  # pylint: disable=g-import-not-at-top
   base = pathlib.Path(base)
-  columns = evaluate.load_columns(workdirs)
+  groups = group_runs(workdirs)
+  n_seeds = max(len(v) for v in groups.values())
+  first = [by_seed[min(by_seed)] for by_seed in groups.values()]
+  columns = evaluate.load_columns(first)
   meta = next(iter(columns.values())).get("meta", {})
   steps = meta.get("steps", meta.get("step"))
   scale = f"preset `{preset}`"
@@ -233,22 +360,41 @@ def write_study(workdirs: Sequence[str], base, preset: str,
               f"{meta.get('width')}")
   if steps is not None:
     scale += f", {steps} training steps per model"
-  md = evaluate.results_markdown(columns, f"The paper's study ({preset} "
-                                 "scale)")
-  md += (f"\n## Findings (computed from the numbers above)\n\nScale: "
-         f"{scale}.\n\n{findings(columns)}\n")
+  ap, records = load_study(groups)
+  if n_seeds == 1:
+    md = evaluate.results_markdown(columns, f"The paper's study ({preset} "
+                                   "scale)")
+    md += (f"\n## Findings (computed from the numbers above)\n\nScale: "
+           f"{scale}.\n\n{findings(columns)}\n")
+  else:
+    seeds_of = "; ".join(f"{m}: {', '.join(str(k) for k in sorted(v))}"
+                         for m, v in groups.items())
+    md = (f"# The paper's study ({preset} scale, {n_seeds} seeds)\n\n"
+          f"Scale: {scale}. Seeds: {seeds_of}.\n\n"
+          "## AP (points) per configuration and test-set average, mean ± "
+          "sample std over seeds (Table 2 layout)\n\n"
+          f"{study_stats.seed_tables(study_stats.seed_summary(ap))}\n")
+  bars_md, stats = error_bars(ap, records, n_boot, boot_seed,
+                              flat_tolerance, log=log)
+  md += bars_md
   pngs = []
   if figures:
     from experiments import figures as fig_lib  # pylint: disable=g-import-not-at-top
-    pngs = fig_lib.make_all(workdirs, base / "figures", fig4=fig4, log=log)
-    md += "\n## Figures\n\n" + "\n".join(
-        f"![{pathlib.Path(p).stem}](figures/{pathlib.Path(p).name})"
-        for p in pngs) + "\n"
+    pngs = fig_lib.make_all(first, base / "figures", fig4=fig4, log=log)
+    md += ("\n## Figures" + (" (seed-0 runs)" if n_seeds > 1 else "")
+           + "\n\n" + "\n".join(
+               f"![{pathlib.Path(p).stem}](figures/{pathlib.Path(p).name})"
+               for p in pngs) + "\n")
   (base / "study.md").write_text(md)
-  (base / "study.json").write_text(json.dumps({
+  runs = {m: {str(k): {"workdir": wd,
+                       "AP": {c: None if v is None else 100 * v
+                              for c, v in ap[m][k].items()}}
+              for k, wd in sorted(by_seed.items())}
+          for m, by_seed in groups.items()}
+  (base / "study.json").write_text(json.dumps(dict({
       "preset": preset, "workdirs": [str(w) for w in workdirs],
-      "run_seconds": times or {}, "figures": [str(p) for p in pngs]},
-                                              indent=2))
+      "seeds": n_seeds, "run_seconds": times or {},
+      "figures": [str(p) for p in pngs], "runs": runs}, **stats), indent=2))
   return md
 
 
@@ -267,7 +413,7 @@ def main(argv):
     overrides[k] = v
   models = [m.strip() for m in f.models.split(",") if m.strip()] or None
   try:
-    runs = study_runs(f.preset, models, f.steps, overrides)
+    runs = study_runs(f.preset, models, f.steps, overrides, f.seeds)
   except ValueError as e:
     raise SystemExit(str(e)) from e
   base = pathlib.Path(f.base or f"workdirs/study_{f.preset}")
@@ -277,7 +423,8 @@ def main(argv):
     return
   times = run_all(runs, base)
   md = write_study([str(base / r["name"]) for r in runs], base, f.preset,
-                   times, figures=f.figures)
+                   times, figures=f.figures, n_boot=f.n_boot,
+                   boot_seed=f.boot_seed, flat_tolerance=f.flat_tolerance)
   print(md)
 
 
@@ -292,6 +439,15 @@ def _define_flags():
   flags.DEFINE_string("data_dir", "", "Dataset root passed to every run.")
   flags.DEFINE_multi_string("override", [], "Extra field=value config "
                             "override for every run (repeatable).")
+  flags.DEFINE_integer("seeds", 1, "Training runs per model: 1 = one run "
+                       "named after the model; N > 1 = runs <model>_s<k> "
+                       "with --config.seed=k, k = 0..N-1.")
+  flags.DEFINE_integer("n_boot", 1000, "Bootstrap resamples for the "
+                       "intervals.")
+  flags.DEFINE_integer("boot_seed", 0, "Seed of the bootstrap's draws.")
+  flags.DEFINE_float("flat_tolerance", study_stats.FLAT_TOLERANCE,
+                     "AP points: the refractory-is-flat finding agrees when "
+                     "its interval lies inside +-this.")
   flags.DEFINE_bool("figures", True, "Also write the PNG figures.")
   flags.DEFINE_bool("dry_run", False, "Print the commands only.")
 

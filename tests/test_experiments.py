@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import generate
+from evdg import coco
 from evdg import evaluate
 from evdg import sensors
 from experiments import figures
@@ -101,6 +102,35 @@ def test_study_runs_and_bad_input():
     paper_study.study_runs("cpu", ["rvt_b"])
   with pytest.raises(ValueError, match="steps"):
     paper_study.study_runs("cpu", steps=-1)
+
+
+def test_study_runs_with_seeds_and_run_names(tmp_path):
+  runs = paper_study.study_runs("smoke", ["rvt_static", "ssms_joint"],
+                                seeds=2)
+  assert [r["name"] for r in runs] == ["rvt_static_s0", "rvt_static_s1",
+                                       "ssms_joint_s0", "ssms_joint_s1"]
+  assert [r["overrides"]["seed"] for r in runs] == [0, 1, 0, 1]
+  assert "seed" not in paper_study.study_runs("smoke")[0]["overrides"]
+  with pytest.raises(ValueError, match="seeds"):
+    paper_study.study_runs("smoke", seeds=0)
+  for name, want in (("rvt_static", ("rvt_static", 0)),
+                     ("ssms_static_s2", ("ssms_static", 2)),
+                     ("ssms_joint_s10", ("ssms_joint", 10)),
+                     ("custom_sx", ("custom_sx", 0))):
+    assert paper_study.parse_run_name(name) == want
+  assert paper_study.group_runs(["/a/rvt_joint_s1", "/a/rvt_joint_s0",
+                                 "/b/ssms_joint"]) == {
+                                     "rvt_joint": {1: "/a/rvt_joint_s1",
+                                                   0: "/a/rvt_joint_s0"},
+                                     "ssms_joint": {0: "/b/ssms_joint"}}
+  with pytest.raises(ValueError, match="two runs"):
+    paper_study.group_runs(["/a/rvt_joint", "/b/rvt_joint_s0"])
+  out = _run("experiments.paper_study", "--dry_run", "--seeds=2",
+             "--models=rvt_joint", f"--base={tmp_path}").strip().splitlines()
+  assert len(out) == 2
+  for k, line in enumerate(out):
+    assert f"--workdir={tmp_path / f'rvt_joint_s{k}'} " in line
+    assert line.endswith(f"--config.seed={k}")
 
 
 # ---------------------------------------------------------------------------
@@ -212,6 +242,90 @@ def test_study_report_and_finished_runs_skipped(tmp_path):
   assert meta["preset"] == "smoke" and len(meta["figures"]) == 2
   for p in meta["figures"]:
     _png_ok(p)
+
+
+def _synthetic_seeded(tmp_path, seeds=2):
+  """Four models x `seeds` evaluated runs with match records: a detector
+  that finds the one box of each frame in some sequences (more for joint
+  models, fewer for configurations far from E_base), none in others."""
+  wds = []
+  for i, name in enumerate(paper_study_models()):
+    for k in range(seeds):
+      per_config, matches = {}, {}
+      for j, c in enumerate(("base", "e3", "e9", "e12")):
+        hits = 5 - j + (i % 2) + k  # of 8 sequences
+        gt, det, seqs = [], [], []
+        for s in range(8):
+          for f in range(3):
+            box = np.array([[10.0 + 3 * f, 10.0, 40.0, 30.0]])
+            gt.append((box, np.array([0])))
+            found = s < hits
+            det.append((box if found else np.zeros((0, 4)),
+                        np.array([0.9 - 0.1 * f] if found else []),
+                        np.array([0] if found else [], int)))
+            seqs.append(f"evdg-smoke-{c}-t11r{s:02d}")  # as generate names
+        per_config[c], matches[c] = coco.coco_metrics_and_matches(
+            gt, det, 90, 160, sequence_ids=seqs)
+      wd = tmp_path / f"{name}_s{k}"
+      wd.mkdir()
+      evaluate.write_results(wd, per_config, {"name": name}, matches)
+      wds.append(str(wd))
+  return wds
+
+
+def paper_study_models():
+  return [m[0] for m in paper_study.MODELS]
+
+
+def test_study_with_seeds_reports_error_bars(tmp_path):
+  wds = _synthetic_seeded(tmp_path)
+  assert (pathlib.Path(wds[0]) / "matches" / "test_e12.npz").exists()
+  logs = []
+  md = paper_study.write_study(wds, tmp_path, "smoke", figures=False,
+                               n_boot=200, log=logs.append)
+  assert md.startswith("# The paper's study (smoke scale, 2 seeds)")
+  assert "mean ± sample std over seeds" in md
+  # Static RVT on E_base: seed 0 finds 5 of 8 sequences (AP = 63 of 101
+  # recall points), seed 1 6 of 8 (76 of 101).
+  assert "| S_test^1 | E_base | 68.81 ± 9.10 |" in md
+  assert "## Error bars" in md and "B = 200 resamples" in md
+  assert "test sequences (the same draw of scenes for every model" in md
+  assert "| RVT | S_test^1 |" in md and "| SSMS | S_test^4 |" in md
+  assert "| RVT static drops: E3 − E_base | 45.6 → 23.7 (-21.9) |" in md
+  assert "on the set average AP in" not in md  # single-number findings
+  meta = json.loads((tmp_path / "study.json").read_text())
+  assert meta["seeds"] == 2 and meta["units"].startswith("AP points")
+  assert meta["bootstrap"]["resampled"] == "sequences+seeds"
+  assert set(meta["runs"]) == set(paper_study_models())
+  assert set(meta["runs"]["rvt_joint"]) == {"0", "1"}
+  assert meta["runs"]["rvt_joint"]["1"]["AP"]["base"] == pytest.approx(
+      100 * evaluate.load_results(wds[3])["per_config"]["base"]["AP"])
+  rows = {r["label"]: r for r in meta["findings"]}
+  # Joint finds one more sequence everywhere: joint > static agrees
+  # wherever the interval clears 0.
+  j4 = rows["RVT joint > static: S_test^4 average, ours over E12"]
+  assert j4["value"] > 0 and j4["verdict"] in ("agrees", "inconclusive")
+  assert {r["verdict"] for r in meta["findings"]} <= set(
+      ("agrees", "disagrees", "inconclusive"))
+  d = meta["differences"][0]
+  assert d["backbone"] == "rvt" and d["test_set"] == "1"
+  assert d["difference"]["lo"] <= d["difference"]["value"] <= (
+      d["difference"]["hi"])
+  assert any("bootstrap (sequences+seeds" in line for line in logs)
+  # One seed, today's layout, and still intervals from the sequences.
+  md1 = paper_study.write_study([w for w in wds if w.endswith("_s0")],
+                                tmp_path, "smoke", figures=False, n_boot=50)
+  assert md1.startswith("# The paper's study (smoke scale)\n")
+  assert "on the set average AP in" in md1 and "## Error bars" in md1
+  assert "; one seed per model" in md1
+  # Stale records (results rewritten without them) are not used.
+  res = evaluate.load_results(wds[0])
+  evaluate.write_results(wds[0], res["per_config"], res["meta"])
+  assert not list((pathlib.Path(wds[0]) / "matches").iterdir())
+  paper_study.write_study(wds, tmp_path, "smoke", figures=False, n_boot=20)
+  meta = json.loads((tmp_path / "study.json").read_text())
+  assert meta["bootstrap"]["resampled"] == "seeds"
+  assert "no match records for rvt_static seed 0" in meta["bootstrap"]["note"]
 
 
 # ---------------------------------------------------------------------------
