@@ -19,6 +19,15 @@ restores and verifies is used, each newer bad one is moved aside to
 `<step>.unreadable` (kept for inspection, invisible to orbax) with a
 one-line warning, and only when no step is readable does it raise
 `CheckpointError`, changing nothing.
+
+Several processes (multi-host training). Every process calls `save` and the
+restores with the same arguments: orbax writes each array shard once (the
+replicated leaves from the primary host, process 0) and coordinates the
+commit, so `<workdir>` must be one shared filesystem for all processes.
+Files of evdg's own (`best.json`, setting damaged steps aside) are written by
+process 0 alone, and the others wait for it at a barrier. The CRC-32 needs
+every byte on one host, so a multi-process save stores none and its restore
+is unverified (orbax's own checks still apply).
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from absl import logging
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from orbax.checkpoint import multihost
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 from evdg import errors
@@ -65,6 +75,12 @@ def state_checksum(state: Any) -> dict | None:
     crc = zlib.crc32(f"{a.dtype.str}{a.shape}".encode(), crc)
     crc = zlib.crc32(a.reshape(-1).view(np.uint8).data, crc)
   return {"crc32": int(crc), "leaves": len(arrays)}
+
+
+def _sync(name: str) -> None:
+  """Barrier of all processes (none needed with one)."""
+  if jax.process_count() > 1:
+    multihost.sync_global_processes(name)
 
 
 class _Unreadable(Exception):
@@ -131,6 +147,9 @@ class Checkpointer:
           self.all_steps()):
         self.best_path.write_text(json.dumps(
             {"step": int(step), "metric": self.best_metric, "value": value}))
+    if metrics is not None:
+      # Nobody resolves `best` before process 0 has written it.
+      _sync(f"evdg_best_json_{step}")
 
   def _read(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
     """(state, meta) at `step`, verified; raises `_Unreadable(reason)`."""
@@ -209,12 +228,15 @@ class Checkpointer:
         bad.append((step, str(e)))
         continue
       for b, why in bad:
+        if jax.process_index() != 0:
+          continue  # one process moves the folder on the shared filesystem
         moved = self._set_aside(b)
         logging.warning(
             "checkpoint step %d in %s is unreadable (%s); moved it to %s "
             "and falling back to step %d", b, self.directory, why,
             moved.name, step)
       if bad:
+        _sync(f"evdg_set_aside_{step}")
         self.manager.reload()  # forget the steps moved away
       logging.warning("resuming from step %d of %s", step, self.directory)
       return step, state, meta

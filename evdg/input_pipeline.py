@@ -23,7 +23,7 @@ returns those positions as JSON; `restore()` puts them back.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -213,14 +213,32 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
 
 
 class BatchIterator:
-  """Sampler + collate: yields (slots, batch) for training."""
+  """Sampler + collate: yields (slots, batch) for training.
+
+  Under multi-process training every process runs the same sampler (it is a
+  pure function of the seed) but loads only its own rows `rows = (lo, hi)`
+  of each global batch; `agree` then makes the padded event count the same
+  on every process (the shapes of the global batch must match).
+  """
 
   def __init__(self, source: FrameSource, sampler: MixtureSampler,
                max_boxes: int, min_events: int = 4096,
-               max_events: int | None = None):
+               max_events: int | None = None,
+               rows: tuple[int, int] | None = None,
+               agree: Callable[[int], int] | None = None):
+    """Args:
+      source, sampler: where the frames come from and which ones.
+      max_boxes, min_events, max_events: as in `collate`.
+      rows: the rows [lo, hi) of the batch to load (default all).
+      agree: maps this process's needed bucket to the one used everywhere
+        (e.g. the maximum over processes; a collective, called once per
+        batch). Default: the local bucket.
+    """
     self.source, self.sampler = source, sampler
     self.max_boxes, self.min_events = max_boxes, min_events
     self.max_events = max_events
+    self.rows = rows or (0, sampler.batch_size)
+    self.agree = agree
     self.config_index = {n: i for i, n in enumerate(sampler.names)}
     # High-water mark of the event bucket: it only grows, so the jitted
     # step recompiles at most a few times early in a run, never back and
@@ -231,17 +249,23 @@ class BatchIterator:
     return self
 
   def __next__(self) -> tuple[list[Slot], dict[str, Any]]:
-    slots = self.sampler.next_slots()
+    """The next batch's slots (all rows) and its arrays (rows `rows`)."""
+    all_slots = self.sampler.next_slots()
+    slots = all_slots[self.rows[0]:self.rows[1]]
     L = self.sampler.seq_len
     frames = [[self.source.frame(s.config, s.sequence_id, s.start + l)
                for l in range(L)] for s in slots]
+    bucket = self.bucket
+    if self.agree is not None:
+      most = max(f["events"].shape[0] for row in frames for f in row)
+      bucket = self.agree(bucket_size(most, bucket))
     batch = collate(frames, self.max_boxes, self.config_index,
-                    self.bucket, self.max_events)
+                    bucket, self.max_events)
     self.bucket = batch["ev_t"].shape[-1]
     batch["reset"] = np.asarray([s.reset for s in slots], bool)
     batch["stream_row"] = np.asarray([s.stream for s in slots], bool)
     batch["aug_seed"] = np.asarray([s.aug_seed for s in slots], np.int32)
-    return slots, batch
+    return all_slots, batch
 
 
 class InMemorySource:

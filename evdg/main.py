@@ -4,6 +4,14 @@
   python -m evdg.main --config=configs/static.py:backbone=ssms \
       --workdir=workdirs/ssms_static --config.train.steps=500
 
+Multi-host (docs/distributed.md): one process per host or GPU, each
+started with the same command plus where the coordinator is and which
+process it is:
+
+  python -m evdg.main --config=configs/joint.py:paper \
+      --coordinator_address=host0:1234 --num_processes=4 --process_id=$RANK
+  srun python -m evdg.main --config=configs/joint.py:paper --distributed=auto
+
 Killing and re-running the same command resumes from the last readable
 checkpoint. A config that cannot be used (a missing file, an unknown
 --config.* key, a value out of range) is refused in one line before the
@@ -30,6 +38,19 @@ flags.DEFINE_string("workdir", None, "Where checkpoints, metrics and results "
 flags.DEFINE_string("platform", None, "Force a JAX platform (cpu, gpu, tpu).")
 flags.DEFINE_string("compilation_cache", ".cache/jax",
                     "Persistent XLA compilation cache dir ('' to disable).")
+flags.DEFINE_string(
+    "distributed", "",
+    "Multi-process training: '' = when --coordinator_address (or "
+    "$JAX_COORDINATOR_ADDRESS) is given; 'auto' = always, JAX detects the "
+    "cluster (SLURM, Open MPI, ...) for what is not given; 'off' = never.")
+flags.DEFINE_string("coordinator_address", None,
+                    "host:port of process 0's coordinator (default "
+                    "$JAX_COORDINATOR_ADDRESS).")
+flags.DEFINE_integer("num_processes", None,
+                     "Processes in the job (default $JAX_NUM_PROCESSES).")
+flags.DEFINE_integer("process_id", None,
+                     "This process's index, 0..num_processes-1 (default "
+                     "$JAX_PROCESS_ID).")
 
 
 def fail(message: str) -> None:
@@ -78,6 +99,19 @@ def main(argv):
   if cache:
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  from evdg import sharding  # pylint: disable=g-import-not-at-top
+  try:
+    multi = sharding.initialize_distributed(
+        FLAGS.distributed, FLAGS.coordinator_address, FLAGS.num_processes,
+        FLAGS.process_id)
+  except ValueError as e:
+    fail(str(e))
+  if multi and jax.process_count() > 1:
+    # N processes building one missing dataset would race on its files:
+    # refuse with the build command instead (run it once, then train).
+    config.data.build_if_missing = False
+    if jax.process_index() != 0:
+      config.progress = False  # one progress bar and results log: process 0
   from evdg import train  # pylint: disable=g-import-not-at-top
   workdir = FLAGS.workdir or os.path.join("workdirs", config.name)
   logging.info("workdir: %s", workdir)

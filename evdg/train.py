@@ -293,11 +293,19 @@ def _meta(sampler, config_names):
   return {"sampler": sampler.state(), "mixture": list(config_names)}
 
 
-def restore_or_init(config, model, tx, height, width, ckpt, sampler):
-  """A fresh state, or the latest checkpoint's (state, sampler) if any."""
+def restore_or_init(config, model, tx, height, width, ckpt, sampler,
+                    mesh=None):
+  """A fresh state, or the latest checkpoint's (state, sampler) if any.
+
+  With `mesh`, the state is placed on it first (`state_shardings`), so a
+  checkpoint is restored straight into those shardings, each process
+  reading the shards its devices hold.
+  """
   state = create_train_state(config, model, tx,
                              jax.random.key_data(jax.random.key(config.seed)),
                              height, width)
+  if mesh is not None:
+    state = sharding.put_global(state, state_shardings(state, mesh))
   # The newest readable step; damaged newer ones are set aside with a
   # warning (evdg.checkpoint), none readable raises CheckpointError.
   found = ckpt.restore_latest(state)
@@ -333,18 +341,21 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
   sampler = input_pipeline.MixtureSampler(
       train_src, names, weights, tc.batch_size, tc.seq_len, tc.sampling,
       seed=config.seed)
+  # Every process draws the whole batch's slots, loads only its own rows,
+  # and agrees with the others on the padded event count.
   batches = input_pipeline.BatchIterator(
-      train_src, sampler, config.data.max_boxes, config.data.min_events)
+      train_src, sampler, config.data.max_boxes, config.data.min_events,
+      rows=sharding.process_rows(tc.batch_size, mesh),
+      agree=sharding.process_max if jax.process_count() > 1 else None)
 
   model = build_model(config.model)
   tx, schedule = optim.make_optimizer(config.optim, tc.steps)
   ckpt = ckpt_lib.Checkpointer(workdir, keep=tc.keep_checkpoints)
   state, start = restore_or_init(config, model, tx, height, width, ckpt,
-                                 sampler)
+                                 sampler, mesh)
   writer = metrics_log.MetricsWriter(workdir)
   writer.truncate_after(start)
   shardings = state_shardings(state, mesh)
-  state = jax.device_put(state, shardings)
   step_fn = jit_train_step(
       make_train_step(config, model, tx, schedule, height, width), mesh,
       shardings)
@@ -354,11 +365,23 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
     nonlocal val_src
     if val_src is None:
       val_src = open_source(config, "validation", names, data_dir)
+    # Process p validates configurations p, p + P, ... on its own copy of
+    # the (replicated) variables; the APs are then gathered, so every
+    # process gets the same val/AP as one process would.
+    n_proc, me = jax.process_count(), jax.process_index()
     res = evaluate.evaluate_configs(
-        model, {"params": st.params, "batch_stats": st.batch_stats}, val_src,
-        names, eval_cfg=config.eval, data_cfg=config.data, height=height,
-        width=width, num_classes=config.model.num_classes, log=lambda *_: 0)
-    aps = [r["AP"] for r in res.values() if r["AP"] is not None]
+        model, sharding.host_local({"params": st.params,
+                                    "batch_stats": st.batch_stats}),
+        val_src, names[me::n_proc], eval_cfg=config.eval,
+        data_cfg=config.data, height=height, width=width,
+        num_classes=config.model.num_classes, log=lambda *_: 0)
+    ap = [res[n]["AP"] if n in res else None for n in names]
+    if n_proc > 1:
+      mine = np.asarray([np.nan if a is None else a for a in ap])
+      got = sharding.process_allgather_f64(mine)
+      ap = [got[i % n_proc, i] for i in range(len(names))]
+      ap = [None if np.isnan(a) else float(a) for a in ap]
+    aps = [a for a in ap if a is not None]
     return {"val/AP": float(np.mean(aps)) if aps else 0.0}
 
   t_data = t_step = 0.0
@@ -368,7 +391,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
   for step in range(start, tc.steps):
     t0 = time.perf_counter()
     _, host_batch = next(batches)
-    batch = sharding.shard_batch(host_batch, mesh)
+    batch = sharding.shard_batch(host_batch, mesh, tc.batch_size)
     t1 = time.perf_counter()
     state, metrics = step_fn(state, batch)
     loss = float(metrics["train/total_loss"])  # syncs: the step's real time
@@ -404,7 +427,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
     ckpt.close()
     return {"final_step": tc.steps, "train": last, "results": None}
 
-  variables = _eval_variables(config, ckpt, state)
+  # Every process evaluates on its own copy of the variables (the restore
+  # of a `best` step needs them all); process 0 writes the results.
+  variables = sharding.host_local(_eval_variables(config, ckpt, state))
   split = config.eval.get("split", "test")
   test_src = open_source(config, split, eval_names, data_dir)
   log(f"Evaluating ({config.eval.checkpoint} checkpoint) on the {split} "
@@ -413,6 +438,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
       model, variables, test_src, eval_names, eval_cfg=config.eval,
       data_cfg=config.data, height=height, width=width,
       num_classes=config.model.num_classes, log=log)
+  if jax.process_index() != 0:
+    ckpt.close()
+    return {"final_step": tc.steps, "train": last, "results": None}
   results = evaluate.write_results(workdir, per_config, {
       "name": config.name, "checkpoint": config.eval.checkpoint,
       "preset": config.data.preset, "height": height, "width": width,
