@@ -3,6 +3,9 @@
   python -m data_pipeline.generate --preset=small --configs=all
   python -m data_pipeline.generate --preset=smoke --configs=base,e3 \\
       --data_dir=/tmp/evdg
+  python -m data_pipeline.generate --preset=paper --configs=all \\
+      --beam_runner=DirectRunner --direct_num_workers=16 \\
+      --direct_running_mode=multi_processing
 
 Per sequence (town, route) and per distinct field of view, the world is
 rendered ONCE at `render_hz` and the frames feed one streaming DVS simulator
@@ -29,6 +32,15 @@ A killed run, started again with the same arguments, skips finished
 configurations and sequences and redoes only the unfinished ones; because
 every sequence is generated from its seeds alone, the result equals an
 uninterrupted run.
+
+Where stage 1 runs. In this process (`--workers=1`), in a pool of local
+processes (`--workers=N`), or as an Apache Beam pipeline (`--beam_runner`:
+DirectRunner on this machine, or Dataflow / Flink / Spark on a cluster, the
+other command-line options going to Beam as pipeline options). Each work
+unit is the same `_do_unit` call wherever it runs, and stage 2 packs in this
+process, so every path writes the same records (tests/data_pipeline/
+test_generate_beam.py). On a cluster, `--data_dir` must be a filesystem that
+the Beam workers and this process share.
 """
 
 from __future__ import annotations
@@ -493,6 +505,62 @@ def _units_in_process(p, units, raw_dir, world, simulator, bar):
                    on_frame=lambda s=step: bar.update(s))
 
 
+def _beam_unit(unit: dict[str, Any], preset: str, raw_dir: str) -> str:
+  """One work unit inside a Beam worker; its report as a JSON line."""
+  u = WorkUnit(**dict(unit, configs=tuple(unit["configs"])))
+  _, sec, tim = _do_unit(preset, u, raw_dir)
+  return json.dumps({"unit": dataclasses.asdict(u), "seconds": sec,
+                     "timings": tim}, sort_keys=True)
+
+
+def _units_in_beam(p, units, raw_dir, runner, options, bar):
+  """Runs the work units as an Apache Beam pipeline, then reports them.
+
+  The pipeline is Create(units) -> Reshuffle (so that the runner spreads the
+  units over its workers instead of keeping one bundle) -> render + simulate
+  + write shards -> the per-unit reports as JSON lines beside the shards,
+  read back here once the pipeline has finished.
+  """
+  try:
+    import apache_beam as beam  # pylint: disable=g-import-not-at-top
+    from apache_beam.options import pipeline_options  # pylint: disable=g-import-not-at-top
+  except ImportError as e:
+    raise RuntimeError("--beam_runner needs apache-beam (pip install -r "
+                       "requirements.txt)") from e
+  if not units:
+    return
+  report_dir = os.path.join(raw_dir, p.name, f"beam-{os.getpid()}")
+  shutil.rmtree(report_dir, ignore_errors=True)
+  options = list(options)
+  if not any(o.startswith("--default_sdk_harness_log_level") for o in options):
+    # Beam's workers log every bundle at INFO; the progress is ours.
+    options.append("--default_sdk_harness_log_level=WARNING")
+  opts = pipeline_options.PipelineOptions(options, runner=runner)
+  with beam.Pipeline(options=opts) as pipeline:
+    _ = (pipeline
+         | "units" >> beam.Create([dataclasses.asdict(u) for u in units])
+         | "spread" >> beam.Reshuffle()
+         | "render_and_simulate" >> beam.Map(_beam_unit, p.name, raw_dir)
+         | "reports" >> beam.io.WriteToText(
+             os.path.join(report_dir, "units"), file_name_suffix=".jsonl"))
+  reports = []
+  for path in sorted(glob.glob(os.path.join(report_dir, "units*.jsonl"))):
+    with open(path) as f:
+      reports += [json.loads(line) for line in f if line.strip()]
+  shutil.rmtree(report_dir, ignore_errors=True)
+  # Report in plan order, so that configurations are packed in that order.
+  order = {u: i for i, u in enumerate(units)}
+  done = sorted(((WorkUnit(**dict(r["unit"], configs=tuple(
+      r["unit"]["configs"]))), r["seconds"], r["timings"]) for r in reports),
+                key=lambda x: order[x[0]])
+  if [u for u, _, _ in done] != list(units):
+    raise RuntimeError(f"the Beam pipeline reported {len(done)} of "
+                       f"{len(units)} work units")
+  for u, sec, tim in done:
+    bar.update(p.frames_per_sequence * (1 + len(u.configs)))
+    yield u, sec, tim
+
+
 def _units_in_workers(p, units, raw_dir, workers, bar):
   import concurrent.futures as cf  # pylint: disable=g-import-not-at-top
   import multiprocessing  # pylint: disable=g-import-not-at-top
@@ -532,7 +600,8 @@ class _Tick:
 def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
         data_dir: str | None = None, *, keep_raw: bool = False,
         progress: bool = True, workers: int = 1, world=None, simulator=None,
-        after_unit: Callable[[WorkUnit], None] | None = None
+        after_unit: Callable[[WorkUnit], None] | None = None,
+        beam_runner: str | None = None, beam_options: Sequence[str] = ()
         ) -> dict[str, Any]:
   """Builds (preset, configs) into data_dir; resumes an interrupted build.
 
@@ -549,6 +618,11 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
       with workers=1).
     after_unit: called after each finished work unit (tests use it to
       simulate a kill).
+    beam_runner: run the work units as an Apache Beam pipeline on this
+      runner ("DirectRunner", "DataflowRunner", "FlinkRunner", ...) instead
+      of here or in `workers` processes. Results do not depend on it.
+    beam_options: Beam pipeline options, e.g. ["--direct_num_workers=2",
+      "--direct_running_mode=multi_processing"].
 
   Returns:
     A summary: {"built": [...], "skipped": [...], "seconds": float,
@@ -559,8 +633,13 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
   names = parse_configs(configs)
   if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
     raise ValueError(f"workers must be an int >= 1, got {workers!r}")
-  if workers > 1 and (world is not None or simulator is not None):
-    raise ValueError("custom world/simulator modules need workers=1")
+  if (workers > 1 or beam_runner) and (world is not None
+                                       or simulator is not None):
+    raise ValueError("custom world/simulator modules need workers=1 and no "
+                     "beam_runner")
+  if beam_options and not beam_runner:
+    raise ValueError(f"Beam pipeline options {list(beam_options)} need "
+                     "beam_runner")
   data_dir = os.path.abspath(data_dir or default_data_dir())
   raw_dir = os.path.join(data_dir, RAW_DIRNAME)
   t0 = time.perf_counter()
@@ -582,7 +661,10 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
         summary["pack_seconds"][n] = _pack_and_clean(p, n, data_dir, raw_dir,
                                                      keep_raw)
         summary["built"].append(n)
-    if workers == 1:
+    if beam_runner:
+      done = _units_in_beam(p, units, raw_dir, beam_runner, beam_options,
+                            bar)
+    elif workers == 1:
       done = _units_in_process(p, units, raw_dir, world, simulator, bar)
     else:
       done = _units_in_workers(p, units, raw_dir, workers, bar)
@@ -638,16 +720,34 @@ def main(argv: Sequence[str] | None = None) -> int:
   ap.add_argument("--workers", type=int, default=1,
                   help="parallel worker processes (2 uses both cores of a "
                        "2-core machine; results are identical)")
-  args = ap.parse_args(argv)
+  ap.add_argument("--beam_runner", default=None,
+                  help="render and simulate as an Apache Beam pipeline on "
+                       "this runner (DirectRunner, DataflowRunner, "
+                       "FlinkRunner, SparkRunner; results are identical); "
+                       "options this parser does not know go to Beam, e.g. "
+                       "--direct_num_workers=4 "
+                       "--direct_running_mode=multi_processing")
+  args, beam_options = ap.parse_known_args(argv)
   try:
     presets_lib.get(args.preset)
     parse_configs(args.configs)
     if args.workers < 1:
       raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if beam_options and not args.beam_runner:
+      raise ValueError(f"unrecognized arguments: {' '.join(beam_options)} "
+                       "(pipeline options need --beam_runner)")
+    if args.beam_runner and args.workers != 1:
+      raise ValueError("--workers is for the local pool; with --beam_runner "
+                       "the runner's own options set the parallelism")
   except ValueError as e:
     ap.error(str(e))  # exits with status 2 and the usage line
-  s = run(args.preset, args.configs, args.data_dir, keep_raw=args.keep_raw,
-          progress=not args.no_progress, workers=args.workers)
+  # The importable module's `run`: under `python -m` this file is __main__,
+  # whose functions Beam workers cannot look up by name when unpickling.
+  gen = importlib.import_module("data_pipeline.generate")
+  s = gen.run(args.preset, args.configs, args.data_dir,
+              keep_raw=args.keep_raw, progress=not args.no_progress,
+              workers=args.workers, beam_runner=args.beam_runner,
+              beam_options=beam_options)
   print(f"built {len(s['built'])} configuration(s) "
         f"{','.join(s['built']) or '-'}; already built: "
         f"{','.join(s['skipped']) or '-'}; {s['seconds']:.1f} s; data_dir="
