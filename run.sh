@@ -34,6 +34,13 @@ fi
 
 export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
 
+# The dataset is made by NumPy; its SIMD dispatch differs by CPU (AVX-512
+# machines take other code paths for some float transcendental functions).
+# Capping dispatch at x86-64-v3 (AVX2) keeps the built bytes the same on
+# every x86 machine (v2 and v3 give identical datasets, measured). Set
+# NPY_DISABLE_CPU_FEATURES yourself to override.
+export NPY_DISABLE_CPU_FEATURES=${NPY_DISABLE_CPU_FEATURES-"X86_V4 AVX512_ICL AVX512_SPR"}
+
 # A caching malloc for XLA:CPU: glibc hands the step's large buffers back to
 # the OS every step (~10^6 page faults per 5 steps); tcmalloc or mimalloc
 # keep them, ~1.5x on a CPU training step, same numbers. EVDG_ALLOCATOR =

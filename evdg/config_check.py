@@ -102,6 +102,18 @@ def _checkpoint(v) -> str | None:
   return "best, last or a step number"
 
 
+def _positions(v) -> str | None:
+  """Sequence positions such as '', '0', '0,3' or '0-2'."""
+  if not isinstance(v, str):
+    return "a string of sequence positions such as '0', '0,3' or '0-2'"
+  from evdg import input_pipeline  # pylint: disable=g-import-not-at-top
+  try:
+    input_pipeline.parse_positions(v)
+  except ValueError:
+    return "a string of sequence positions such as '0', '0,3' or '0-2'"
+  return None
+
+
 def _band(v) -> str | None:
   try:
     lo, hi = v
@@ -136,6 +148,8 @@ RULES: dict[str, Rule] = {
     "data.binning": one_of("window", "rvt"),
     "data.max_boxes": integer(1),
     "data.min_events": integer(1),
+    "data.build_workers": integer(1),
+    "data.train_sequences": _positions,
     "train.batch_size": integer(1),
     "train.seq_len": integer(1),
     "train.sampling": one_of("random", "stream", "mixed"),
@@ -167,6 +181,7 @@ RULES: dict[str, Rule] = {
     "eval.protocol": one_of("gen1", "gen4", "paper"),
     "eval.skip_empty_frames": boolean,
     "eval.engine": one_of("pycocotools", "faster"),
+    "eval.split": one_of("train", "validation", "test"),
 }
 
 

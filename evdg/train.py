@@ -14,6 +14,7 @@ computed over the global batch (SyncBN, as RVT trains with DDP).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import pathlib
@@ -33,6 +34,7 @@ from data_pipeline import generate
 from data_pipeline import reader
 from evdg import augment as augment_lib
 from evdg import checkpoint as ckpt_lib
+from evdg import config_check
 from evdg import evaluate
 from evdg import input_pipeline
 from evdg import losses
@@ -95,8 +97,11 @@ def create_train_state(config, model, tx, rng, height, width) -> TrainState:
   c = 2 * config.data.n_bins
   init_rng, run_rng = jax.random.split(rng)
   x = jnp.zeros((1, 1, height, width, c), jnp.float32)
-  variables = model.init(init_rng, x, model.initial_state(1, height, width),
-                         jnp.ones((1, 1), bool), train=False)
+  # Jitted: one compiled init instead of op-by-op dispatch (~2x faster to
+  # start a run; the parameters are the same).
+  variables = jax.jit(functools.partial(model.init, train=False))(
+      init_rng, x, model.initial_state(1, height, width),
+      jnp.ones((1, 1), bool))
   params = variables["params"]
   return TrainState(
       step=jnp.int32(0), params=params,
@@ -324,6 +329,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
     {"final_step": int, "train": last logged metrics, "results": the
     evaluation results dict (see evdg.evaluate.write_results)}.
   """
+  # The CLI validates too; callers from Python get the same one-line error
+  # before anything is written.
+  config_check.validate(config)
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   log = logging.info if not config.progress else print
@@ -444,7 +452,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict,
   results = evaluate.write_results(workdir, per_config, {
       "name": config.name, "checkpoint": config.eval.checkpoint,
       "preset": config.data.preset, "height": height, "width": width,
-      "train_mixture": list(names), "steps": tc.steps, "split": split})
+      "train_mixture": list(names), "steps": tc.steps, "split": split},
+      matches=per_config.matches)  # the study's bootstrap reads these
   log(evaluate.results_markdown({config.name: results}, config.name))
   ckpt.close()
   return {"final_step": tc.steps, "train": last, "results": results}

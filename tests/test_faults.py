@@ -524,3 +524,19 @@ def test_carla_and_rvt_and_converted_files_name_themselves(tmp_path):
   with pytest.raises(ValueError,
                      match=rf"^{npz}: not a readable converted sequence"):
     prophesee.read_sequence_npz(npz)
+
+
+def test_new_data_and_eval_fields_are_validated():
+  """train_sequences, build_workers and eval.split are checked up front."""
+  from configs import joint
+  from evdg import config_check
+  from evdg import errors as errors_lib
+  c = joint.get_config("smoke")
+  config_check.validate(c)
+  for field, value in (("data.train_sequences", "2-1"),
+                       ("data.build_workers", 0), ("eval.split", "val")):
+    bad = joint.get_config("smoke")
+    section, key = field.split(".")
+    bad[section][key] = value
+    with pytest.raises(errors_lib.ConfigError, match=field.replace(".", r"\.")):
+      config_check.validate(bad)
