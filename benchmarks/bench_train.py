@@ -55,7 +55,13 @@ def synthetic_source(height, width, events_per_window=20_000, frames=12,
   return input_pipeline.InMemorySource(exs)
 
 
-def time_row(arg, height, width, steps):
+def build_row(arg, height, width):
+  """The real jitted train step of a row on synthetic data.
+
+  Returns:
+    (step, state, batches, mesh, config): the jitted step, its sharded
+    initial state, the batch iterator and the mesh of `sharding.shard_batch`.
+  """
   config = joint.get_config(arg)
   config.mixture.names, config.mixture.weights = "base", "1.0"
   tc = config.train
@@ -75,6 +81,12 @@ def time_row(arg, height, width, steps):
   step = train.jit_train_step(
       train.make_train_step(config, model, tx, schedule, height, width),
       mesh, shardings)
+  return step, state, batches, mesh, config
+
+
+def time_row(arg, height, width, steps):
+  step, state, batches, mesh, config = build_row(arg, height, width)
+  tc = config.train
   t0 = time.perf_counter()
   _, b = next(batches)
   state, m = step(state, sharding.shard_batch(b, mesh))
