@@ -71,7 +71,7 @@ RAW_DIRNAME = "evdg_raw"
 SHARD_FORMAT = 2  # bump when the raw shard layout changes
 # Bump when the world renders differently (textures, shading, traffic): raw
 # shards of another world version are rendered again, never reused.
-WORLD_VERSION = 2
+WORLD_VERSION = 3
 # Formats `read_shard` still reads: 1 lacks `fine_labels` (read back as -1),
 # so a build resumed across the change keeps its finished sequences.
 READABLE_SHARD_FORMATS = (1, 2)

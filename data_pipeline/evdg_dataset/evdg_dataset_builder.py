@@ -43,7 +43,7 @@ from evdg import errors
 from evdg import sensors as sensors_lib
 
 BUILDER_NAME = "evdg_dataset"
-_VERSION = "1.3.0"
+_VERSION = "1.4.0"
 
 
 def builder_config_name(preset: str, sensor: str) -> str:
@@ -142,6 +142,9 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
                "densities of real driving data (~0.1 events per pixel per "
                "50 ms at E_base instead of ~0.01).",
       "1.3.0": "small preset: 8 training towns (from 4).",
+      "1.4.0": "Parked cars along the kerbs of most towns; small preset: "
+               "all 9 training towns x 2 routes, 2 validation towns, 2 test "
+               "towns x 2 routes, 1.5 s sequences.",
   }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,

@@ -3,7 +3,8 @@
 A town is one long straight street along +Z (Z in [Z_MIN, Z_MAX] metres):
 `n_lanes` lanes per direction (right-hand traffic: the ego direction +Z uses
 X > 0, oncoming traffic X < 0), painted lane lines (solid centre and edge
-lines, dashed lane dividers), kerbs, sidewalks with street lamps and trees,
+lines, dashed lane dividers), in most towns a parking strip outside each edge
+line where cars stand at the kerb (`traffic` fills it), kerbs, sidewalks with street lamps and trees,
 and blocks of buildings of varying length, height, depth and set-back with
 gaps (side streets) between them; the sky beyond. Textures are defined in
 world metres so that they move with the scene (events come from motion, not
@@ -35,7 +36,10 @@ class Town:
     seed: the town seed.
     n_lanes: lanes per direction (1-3).
     lane_w: lane width, metres.
-    road_half: half width of the carriageway (lane area + shoulder), metres.
+    road_half: half width of the carriageway (lane area + parking strip or
+      shoulder), metres.
+    park_w: width of the parking strip outside each edge line (0: none).
+    park_occupancy: probability that a parking place holds a car, [0, 1].
     kerb_w, sidewalk_w: kerb and sidewalk widths, metres.
     dash_period, dash_on: lane-divider dash period and painted length, m.
     lat_base, lat_solid, lat_dash: float32 [LAT_LEVELS * n] pre-filtered
@@ -55,6 +59,8 @@ class Town:
   n_lanes: int
   lane_w: float
   road_half: float
+  park_w: float
+  park_occupancy: float
   kerb_w: float
   sidewalk_w: float
   dash_period: float
@@ -75,6 +81,17 @@ class Town:
   @property
   def lat_n(self) -> int:
     return self.lat_base.shape[0] // LAT_LEVELS
+
+  def park_x(self, direction: int) -> float:
+    """Centre X of the parking strip beside the lanes of a direction.
+
+    Args:
+      direction: +1 (the ego's side, X > 0) or -1 (the oncoming side).
+    """
+    if direction not in (1, -1) or self.park_w <= 0:
+      raise ValueError(f"town {self.seed} has no parking strip on side "
+                       f"{direction}")
+    return direction * (self.n_lanes * self.lane_w + self.park_w / 2)
 
   def lane_x(self, direction: int, lane: int) -> float:
     """Centre X of lane `lane` (0 = next to the centre line) of a direction.
@@ -228,7 +245,13 @@ def make_town(seed: int) -> Town:
   rng = np.random.default_rng([0x70E7, int(seed)])
   n_lanes = int(rng.choice([1, 2, 3], p=[0.3, 0.45, 0.25]))
   lane_w = float(rng.uniform(3.2, 3.7))
-  road_half = n_lanes * lane_w + 0.4
+  # Parking strips come from a stream of their own, so adding them left the
+  # rest of each town's draws (layout, scenery, textures) as they were.
+  prng = np.random.default_rng([0x9A4C, int(seed)])
+  has_parking = bool(prng.random() < 0.8)
+  park_w = float(prng.uniform(2.1, 2.5)) if has_parking else 0.0
+  park_occupancy = float(prng.uniform(0.35, 0.85)) if has_parking else 0.0
+  road_half = n_lanes * lane_w + (park_w if has_parking else 0.4)
   kerb_w = 0.3
   sidewalk_w = float(rng.uniform(2.0, 5.0))
   lamp_spacing = float(rng.uniform(25, 40))
@@ -241,6 +264,7 @@ def make_town(seed: int) -> Town:
   x_head = road_half + kerb_w + 0.4 - 0.8
   return Town(
       seed=int(seed), n_lanes=n_lanes, lane_w=lane_w, road_half=road_half,
+      park_w=park_w, park_occupancy=park_occupancy,
       kerb_w=kerb_w, sidewalk_w=sidewalk_w,
       dash_period=float(rng.choice([6.0, 9.0, 12.0])), dash_on=3.0,
       lat_base=base, lat_solid=solid, lat_dash=dash, tex=tex,

@@ -11,6 +11,7 @@ with S the smoothstep 3u^2 - 2u^3 clamped to [0, 1] (a lane change). Vehicles
 in a lane never catch up with the one ahead within the sequence (speeds are
 capped front to back), a lane change is only kept if it stays clear of every
 other vehicle, and vehicles that would touch the ego's path are removed.
+Parked cars (speed 0) line the kerbs of towns with a parking strip.
 
 Kinds (fine class ids): 0 car, 1 bus, 2 truck; each is two cuboids in its own
 frame (origin on the ground under the centre of its footprint).
@@ -35,7 +36,8 @@ class Trajectories:
 
   Attributes (all float64 [V] unless noted):
     direction: +1 along +Z, -1 oncoming.
-    z0: Z at t = 0 (metres); speed: m/s (> 0).
+    z0: Z at t = 0 (metres); speed: m/s (> 0 for moving vehicles, 0 for
+      parked ones).
     x_from, x_to: lateral position before / after the lane change (metres).
     t_change: start of the lane change (s); change_s: its duration (s, > 0).
     length, width: footprint, metres (for clearance checks).
@@ -317,11 +319,83 @@ def make_traffic(town, ego: Trajectories, duration_s: float,
                  np.int32).reshape(v, 2)
   alb = np.array([[p[3] for p in bodies[i]] for i in idx],
                  np.float32).reshape(v, 2)
+  kind = np.array([kinds[i] for i in idx], np.int32).reshape(v)
+  seed = rng.integers(0, 2 ** 31 - 1, (v, 2)).astype(np.int32)
+  # Parked cars are drawn last, so the moving traffic of a route is the
+  # same with or without them.
+  parked = _parked(town, ego, d, rng)
+  if parked is not None:
+    p_traj, p_kind, p_lc, p_half, p_mat, p_alb, p_seed = parked
+    traj = _concat_traj([traj, p_traj])
+    kind = np.concatenate([kind, p_kind])
+    lc, half = np.concatenate([lc, p_lc]), np.concatenate([half, p_half])
+    mat, alb = np.concatenate([mat, p_mat]), np.concatenate([alb, p_alb])
+    seed = np.concatenate([seed, p_seed])
+  n = len(kind)
   return Traffic(
-      traj=traj, kind=np.array([kinds[i] for i in idx], np.int32).reshape(v),
-      track=np.arange(1, v + 1, dtype=np.int32), local_center=lc, half=half,
-      material=mat, albedo=alb,
-      seed=rng.integers(0, 2 ** 31 - 1, (v, 2)).astype(np.int32))
+      traj=traj, kind=kind, track=np.arange(1, n + 1, dtype=np.int32),
+      local_center=lc, half=half, material=mat, albedo=alb, seed=seed)
+
+
+PARKED_KIND_PROBS = (0.9, 0.0, 0.1)  # cars, and some vans/trucks
+
+
+def _parked(town, ego: Trajectories, duration_s: float,
+            rng: np.random.Generator):
+  """Vehicles standing in the town's parking strips along the ego's route.
+
+  Parking places are 5.5-7 m slots on both sides from just behind the ego's
+  start to well past where it ends (the camera sees ~150 m ahead); each is
+  taken with the town's occupancy. A parked car is a vehicle with speed 0
+  facing its side's driving direction, set slightly off the slot centre.
+  Relative to the moving camera they pass at the ego's speed, which is why
+  kerbside cars are among the most visible objects of real driving
+  recordings.
+
+  Returns:
+    None when the town has no parking strip, else (Trajectories, kind int32
+    [P], local_center [P, 2, 3], half [P, 2, 3], material int32 [P, 2],
+    albedo float32 [P, 2], seed int32 [P, 2]).
+  """
+  if town.park_w <= 0:
+    return None
+  z_e0, v_ego = float(ego.z0[0]), float(ego.speed[0])
+  lo, hi = z_e0 - 30.0, z_e0 + v_ego * duration_s + 160.0
+  trajs, kinds, bodies = [], [], []
+  for direction in (1, -1):
+    x_slot = town.park_x(direction)
+    z = lo + rng.uniform(0.0, 6.0)
+    while z < hi:
+      slot = rng.uniform(5.5, 7.0)
+      if rng.random() < town.park_occupancy:
+        kind = int(rng.choice(3, p=PARKED_KIND_PROBS))
+        length, width, body = _vehicle_body(kind, rng)
+        slot = max(slot, length + 0.8)
+        zc = z + slot / 2 + rng.uniform(-0.3, 0.3)
+        # The kerb-side edge of a wide vehicle stays inside the strip.
+        xc = x_slot + direction * min(rng.uniform(-0.15, 0.15),
+                                      (town.park_w - width) / 2)
+        a = lambda val: np.array([float(val)])
+        trajs.append(Trajectories(
+            direction=a(direction), z0=a(zc), speed=a(0.0), x_from=a(xc),
+            x_to=a(xc), t_change=a(0.0), change_s=a(1.0), length=a(length),
+            width=a(width)))
+        kinds.append(kind)
+        bodies.append(body)
+      z += slot
+  if not trajs:
+    return None
+  p = len(trajs)
+  return (_concat_traj(trajs), np.array(kinds, np.int32),
+          np.array([[b[0] for b in body] for body in bodies],
+                   float).reshape(p, 2, 3),
+          np.array([[b[1] for b in body] for body in bodies],
+                   float).reshape(p, 2, 3),
+          np.array([[b[2] for b in body] for body in bodies],
+                   np.int32).reshape(p, 2),
+          np.array([[b[3] for b in body] for body in bodies],
+                   np.float32).reshape(p, 2),
+          rng.integers(0, 2 ** 31 - 1, (p, 2)).astype(np.int32))
 
 
 def make_ego(town, duration_s: float, rng: np.random.Generator
