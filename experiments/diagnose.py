@@ -63,6 +63,10 @@ def diagnose(workdir, configs, split="validation", checkpoint="best"):
   return out
 
 
+def _pct(v) -> str:
+  return "-" if v is None else f"{100 * v:.1f} %"
+
+
 def _bars(result, key, bins, path, title):
   import matplotlib  # pylint: disable=g-import-not-at-top
   matplotlib.use("Agg")
@@ -126,9 +130,9 @@ def main(argv):
     print(f"{name}: {r['n_gt']} GT boxes, "
           f"{100 * r['share_gt_lt10_events']:.1f} % with < 10 events")
     for key in ("size", "events"):
-      print("  " + "  ".join(
-          f"{b}: {'-' if v['AP'] is None else f'{100 * v['AP']:.1f}'}"
-          f" ({v['n_gt']})" for b, v in r[key].items()))
+      print("  AP by " + key + ": " + "  ".join(
+          f"{b}: {_pct(v['AP'])} ({v['n_gt']} GT)"
+          for b, v in r[key].items()))
   print(f"wrote {out}")
 
 
