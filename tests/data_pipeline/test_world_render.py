@@ -72,8 +72,12 @@ def test_fov_changes_frame_and_object_scale(scene):
       np.testing.assert_allclose(bn[2:] / bw[2:], ratio, rtol=1e-3)
       n_inside += 1
   assert n_inside > 0
-  # Over all labelled vehicles, the wide FoV gives smaller boxes.
-  area = lambda g: np.median(g["boxes"][:, 2] * g["boxes"][:, 3])
+  # The same vehicles look smaller through the wide FoV. (Over all labelled
+  # vehicles this need not hold: the wide view also takes in the parked
+  # cars right beside the camera, which the narrow one does not see.)
+  def area(g):
+    keep = np.isin(g["track_ids"], common)
+    return np.median(g["boxes"][keep, 2] * g["boxes"][keep, 3])
   assert area(gw) < area(gn)
 
 
@@ -84,11 +88,14 @@ def test_vehicles_and_ego_move(scene):
   x0, z0, _ = scene.ego_pose([2.0])
   x1, z1, _ = scene.ego_pose([2.05])
   assert z1[0] > z0[0]
-  # Other vehicles move in the world on their own.
+  # Other vehicles move in the world on their own; parked ones stand.
   tr = scene.traffic.traj
   _, za, _ = tr.pose([2.0])
   _, zb, _ = tr.pose([2.05])
-  assert np.all(np.abs(zb - za) > 0)
+  moving = tr.speed > 0
+  assert moving.any()
+  assert np.all(np.abs(zb - za)[:, moving] > 0)
+  np.testing.assert_array_equal(zb[:, ~moving], za[:, ~moving])
   # Their pixels change between the frames.
   veh = (f0.instance > 0) | (f1.instance > 0)
   assert veh.any() and np.any(f0.gray[veh] != f1.gray[veh])

@@ -68,3 +68,42 @@ def test_weather_drawn_from_seeds_is_deterministic():
   kinds = {world.Scene.create(town=4, route=r, duration_s=3.0).weather.kind
            for r in range(12)}
   assert len(kinds) >= 3
+
+
+def test_parked_cars_stand_in_the_parking_strip():
+  from data_pipeline.world import scene as scene_lib
+  from data_pipeline.world import town as town_lib
+  with_parking = next(t for t in range(13)
+                      if town_lib.make_town(t).park_w > 0)
+  without = next(t for t in range(13) if town_lib.make_town(t).park_w == 0)
+  s = scene_lib.Scene.create(with_parking, 0, duration_s=2.0)
+  tr, town = s.traffic.traj, s.town
+  parked = tr.speed == 0
+  assert parked.sum() > 5
+  x, z, yaw = tr.pose([0.0, 1.5])
+  np.testing.assert_array_equal(z[0, parked], z[1, parked])
+  # At the kerb, facing the side's traffic; a car fits the strip, a van
+  # wider than it sticks out towards the lane by < 0.3 m.
+  ax, w = np.abs(x[0, parked]), tr.width[parked]
+  assert np.all(ax + w / 2 <= town.road_half + 1e-9)
+  inner = ax - w / 2 - town.n_lanes * town.lane_w
+  assert np.all(inner[w <= town.park_w] >= -1e-9)
+  assert np.all(inner >= -0.3)
+  # ... and no moving vehicle (nor the ego) ever touches a parked one.
+  times = np.arange(0.0, 2.0, 0.05)
+  assert not _footprints_overlap(tr.take(np.flatnonzero(parked)),
+                                 tr.take(np.flatnonzero(~parked)),
+                                 times).any()
+  assert not _footprints_overlap(tr.take(np.flatnonzero(parked)), s.ego,
+                                 times).any()
+  np.testing.assert_allclose(np.cos(yaw[0, parked]),
+                             np.sign(x[0, parked]), atol=1e-12)
+  # Parked cars never overlap each other along their side of the street.
+  for side in (1, -1):
+    sel = parked & (np.sign(tr.x_from) == side)
+    zs = np.sort(tr.z0[sel])
+    lengths = tr.length[sel][np.argsort(tr.z0[sel])]
+    assert np.all(np.diff(zs) >= (lengths[1:] + lengths[:-1]) / 2)
+  assert not np.any(
+      scene_lib.Scene.create(without, 0, duration_s=2.0).traffic.traj.speed
+      == 0)
