@@ -87,8 +87,8 @@ def build(row: str):
   return step, state, batches, mesh
 
 
-def thunk_times(trace_dir: str) -> tuple[dict[str, float], float]:
-  """Busy microseconds per executed HLO op, and the traced wall span (us)."""
+def thunk_times(trace_dir: str) -> dict[str, float]:
+  """Busy microseconds per executed HLO instruction in a written trace."""
   files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"),
                     recursive=True)
   if not files:
@@ -97,17 +97,11 @@ def thunk_times(trace_dir: str) -> tuple[dict[str, float], float]:
     tr = json.load(f)
   events = tr["traceEvents"] if isinstance(tr, dict) else tr
   busy = collections.Counter()
-  lo, hi = float("inf"), 0.0
   for e in events:
-    if e.get("ph") != "X":
-      continue
     args = e.get("args") or {}
-    if "hlo_op" in args:
+    if e.get("ph") == "X" and "hlo_op" in args:
       busy[args["hlo_op"]] += float(e.get("dur", 0.0))
-    if e.get("name", "").startswith("PjitFunction"):
-      lo = min(lo, float(e["ts"]))
-      hi = max(hi, float(e["ts"]) + float(e.get("dur", 0.0)))
-  return dict(busy), (hi - lo if hi > lo else 0.0)
+  return dict(busy)
 
 
 def main():
@@ -140,7 +134,7 @@ def main():
       jax.block_until_ready(m)
     wall = (time.perf_counter() - t0) / args.steps
     jax.profiler.stop_trace()
-    busy, _ = thunk_times(trace_dir)
+    busy = thunk_times(trace_dir)
   finally:
     shutil.rmtree(trace_dir, ignore_errors=True)
   per = collections.Counter()

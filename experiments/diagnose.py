@@ -28,6 +28,7 @@ from evdg import eval_protocol
 from evdg import evaluate
 from evdg import metrics_log
 from evdg import train as train_lib
+from experiments import figures
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir.")
 _CONFIGS = flags.DEFINE_string("configs", "base", "Comma-separated names.")
@@ -68,9 +69,7 @@ def _pct(v) -> str:
 
 
 def _bars(result, key, bins, path, title):
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  plt = figures._plt()  # pylint: disable=protected-access
   names = list(result["configs"])
   fig, ax = plt.subplots(figsize=(6.4, 3.6))
   width = 0.8 / max(len(names), 1)
@@ -88,14 +87,11 @@ def _bars(result, key, bins, path, title):
   ax.set_title(title + " (numbers: GT boxes)", fontsize=9)
   ax.legend(fontsize=8)
   fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  figures._save(fig, path)  # pylint: disable=protected-access
 
 
 def _val_curve(result, path):
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  plt = figures._plt()  # pylint: disable=protected-access
   fig, ax = plt.subplots(figsize=(5, 3.2))
   if result["val_ap"]:
     s, ap = zip(*result["val_ap"])
@@ -104,8 +100,7 @@ def _val_curve(result, path):
   ax.set_ylabel("validation AP (%)")
   ax.grid(alpha=0.3)
   fig.tight_layout()
-  fig.savefig(path, dpi=110)
-  plt.close(fig)
+  figures._save(fig, path)  # pylint: disable=protected-access
 
 
 def main(argv):

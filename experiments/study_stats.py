@@ -51,8 +51,7 @@ _TABLE2 = {
     "e12": (34.08, 37.30, 35.79, 40.86), "e13": (27.09, 31.03, 30.88, 37.26),
 }
 PAPER_AP: dict[str, dict[str, float]] = {
-    m: {c: v[j] for c, v in _TABLE2.items()} for j, m in enumerate(
-        ("rvt_static", "rvt_joint", "ssms_static", "ssms_joint"))}
+    m: {c: v[j] for c, v in _TABLE2.items()} for j, m in enumerate(MODELS)}
 
 DROP_CONFIGS = ("e3", "e7", "e9")  # threshold 1.0, FoV 45 deg, FoV 160 deg
 FLAT_CONFIGS = ("e4", "e5", "e6")  # refractory 10 / 25 / 50 ms
