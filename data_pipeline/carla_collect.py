@@ -48,7 +48,7 @@ import numpy as np
 
 from data_pipeline import schema
 from evdg import errors
-from evdg import eval_protocol
+from evdg import boxes as boxes_lib
 from evdg import sensors
 from evdg.events import io as evio
 
@@ -164,13 +164,6 @@ def boxes_from_instance_seg(seg_bgra: np.ndarray,
           (uniq[keep] // 256).astype(np.int32))
 
 
-def paper_box_mask(boxes_xywh: np.ndarray, height: int) -> np.ndarray:
-  """The paper's filter (side >= 20 and diagonal >= 60 px at 720 rows,
-  scaled by height / 720): bool [M] of boxes kept."""
-  proto = eval_protocol.get_protocol("paper", height=height)
-  return eval_protocol.filter_boxes(boxes_xywh, 0, proto)
-
-
 def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
                         frame_boxes: Sequence[tuple[np.ndarray, np.ndarray,
                                                     np.ndarray]], *,
@@ -197,7 +190,7 @@ def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
     window_us: window length; the window of label time t is
       [t - window_us, t).
     merge_classes: car/bus/truck -> one 'vehicle' class (the paper).
-    filter_boxes: apply `paper_box_mask`.
+    filter_boxes: apply the paper's size filter (`evdg.boxes.paper_mask`).
     sequence_id: default "carla/town{town}/route{route}/{config}".
     source: what error messages call the records (the `.bin` file); default
       "DVS records of {config}".
@@ -247,7 +240,7 @@ def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
     else:
       lab = fine
     if filter_boxes:
-      keep = paper_box_mask(bx, height)
+      keep = boxes_lib.paper_mask(bx, height)
       bx, lab, inst, fine = bx[keep], lab[keep], inst[keep], fine[keep]
     out.append(schema.make_example(
         events=ev[starts[k]:ends[k]], boxes=bx, labels=lab, track_ids=inst,

@@ -31,22 +31,9 @@ from typing import Sequence
 
 import numpy as np
 
+from evdg import boxes as boxes_lib
+
 METRIC_NAMES = ("AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L")
-
-
-def box_filter_mask(boxes: np.ndarray, min_side: float = 0.0,
-                    min_diag: float = 0.0) -> np.ndarray:
-  """Keep mask for (x, y, w, h) boxes: w, h >= min_side and diag >= min_diag.
-
-  Args:
-    boxes: float [K, 4] (x, y, w, h) pixels.
-    min_side, min_diag: thresholds in pixels.
-  Returns:
-    bool [K].
-  """
-  boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-  w, h = boxes[:, 2], boxes[:, 3]
-  return (w >= min_side) & (h >= min_side) & (w * w + h * h >= min_diag ** 2)
 
 
 def _engine(name):
@@ -117,7 +104,7 @@ def coco_metrics_and_matches(
     images.append({"id": i, "height": int(height), "width": int(width)})
     gb = np.asarray(gb, np.float64).reshape(-1, 4)
     gl = np.asarray(gl).reshape(-1)
-    keep = box_filter_mask(gb, min_side, min_diag)
+    keep = boxes_lib.size_mask(gb, min_side, min_diag)
     for b, l in zip(gb[keep], gl[keep]):
       annotations.append({
           "id": len(annotations) + 1, "image_id": i,
@@ -126,7 +113,7 @@ def coco_metrics_and_matches(
     db = np.asarray(db, np.float64).reshape(-1, 4)
     ds = np.asarray(ds, np.float64).reshape(-1)
     dl = np.asarray(dl).reshape(-1)
-    keep = box_filter_mask(db, min_side, min_diag)
+    keep = boxes_lib.size_mask(db, min_side, min_diag)
     for b, s, l in zip(db[keep], ds[keep], dl[keep]):
       results.append({"image_id": i, "category_id": int(l) + 1,
                       "bbox": [float(v) for v in b], "score": float(s),

@@ -18,7 +18,10 @@ resolution.
 from __future__ import annotations
 
 import dataclasses
+
 import numpy as np
+
+from evdg import boxes as boxes_lib
 
 TIME_TOL_US = 50_000
 
@@ -84,7 +87,9 @@ def get_protocol(name: str, *, half_resolution: bool = False,
   elif name == "gen4":
     p = EvalProtocol("gen4", 500_000, 60.0, 20.0, 720, 1280)
   elif name == "paper":
-    p = EvalProtocol("paper", -1, 60.0, 20.0, 720, 1280)
+    p = EvalProtocol("paper", -1, boxes_lib.PAPER_MIN_DIAG_PX,
+                     boxes_lib.PAPER_MIN_SIDE_PX, boxes_lib.PAPER_HEIGHT,
+                     1280)
   else:
     raise ValueError(f"unknown evaluation protocol {name!r}; known: gen1, "
                      "gen4, paper")
@@ -96,8 +101,9 @@ def get_protocol(name: str, *, half_resolution: bool = False,
     h = p.height if height is None else int(height)
     w = p.width if width is None else int(width)
     if name == "paper":
-      s = h / p.height
-      p = p.replace(min_diag=p.min_diag * s, min_side=p.min_side * s)
+      # The paper's limits at h rows (evdg.boxes.paper_limits).
+      min_side, min_diag = boxes_lib.paper_limits(h)
+      p = p.replace(min_diag=min_diag, min_side=min_side)
     p = p.replace(height=h, width=w)
   if skip_us is not None:
     p = p.replace(skip_us=int(skip_us))
@@ -115,11 +121,9 @@ def filter_boxes(boxes_xywh, t_us, cfg: EvalProtocol) -> np.ndarray:
   Returns:
     bool [M]: True for boxes kept.
   """
-  b = np.asarray(boxes_xywh, np.float64).reshape(-1, 4)
-  t = np.broadcast_to(np.asarray(t_us, np.int64), (b.shape[0],))
-  w, h = b[:, 2], b[:, 3]
-  return ((t > cfg.skip_us) & (w * w + h * h >= cfg.min_diag ** 2)
-          & (w >= cfg.min_side) & (h >= cfg.min_side))
+  size_ok = boxes_lib.size_mask(boxes_xywh, cfg.min_side, cfg.min_diag)
+  t = np.broadcast_to(np.asarray(t_us, np.int64), size_ok.shape)
+  return (t > cfg.skip_us) & size_ok
 
 
 def match_detections(gt_t, det_t, time_tol_us: int = TIME_TOL_US

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evdg import boxes as boxes_lib
 from evdg import coco
 from evdg import eval_protocol
 from evdg import input_pipeline
@@ -120,8 +121,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
           out.append({
               "sequence_id": s, "frame_index": i, "t_end_us": f["t_end_us"],
               "gt_boxes": f["boxes"], "gt_labels": f["labels"],
-              "det_boxes": np.stack([d[:, 0], d[:, 1], d[:, 2] - d[:, 0],
-                                     d[:, 3] - d[:, 1]], 1),
+              "det_boxes": boxes_lib.xyxy_to_xywh(d[:, :4]),
               "det_scores": d[:, 5], "det_labels": d[:, 6].astype(np.int32)})
   return out, eval_step
 

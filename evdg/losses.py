@@ -17,12 +17,10 @@ GTs are padded to a fixed M per frame with a validity mask, so a frame
 without boxes is just an all-False row and gives a finite loss.
 """
 
-from typing import Sequence
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from evdg import boxes as boxes_lib
 from evdg.models.yolox_head import decode_boxes
 
 CENTER_RADIUS = 1.5
@@ -33,75 +31,7 @@ IOU_LOSS_WEIGHT = 5.0
 
 
 # --------------------------------------------------------------------------
-# Target formatting (host side).
-
-
-def xywh_to_cxcywh(boxes):
-  """Top-left (x, y, w, h) -> centre (cx, cy, w, h), any float [..., 4].
-
-  Works on NumPy and JAX arrays (returns the same kind).
-  """
-  xp = jnp if isinstance(boxes, jax.Array) else np
-  boxes = xp.asarray(boxes)
-  return xp.concatenate([boxes[..., :2] + boxes[..., 2:4] / 2,
-                         boxes[..., 2:4]], axis=-1)
-
-
-def pad_targets(boxes: Sequence[np.ndarray], labels: Sequence[np.ndarray],
-                max_boxes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """Packs per-frame dataset boxes into the loss's padded target format.
-
-  Args:
-    boxes: per frame float [M_i, 4] (x, y, w, h), top-left, in input pixels
-      (`data_pipeline.schema` examples).
-    labels: per frame int [M_i] class indices.
-    max_boxes: M, the padded box count.
-  Returns:
-    gt_boxes: float32 [N, M, 4] (cx, cy, w, h), zeros where padded.
-    gt_labels: int32 [N, M], zeros where padded.
-    gt_valid: bool [N, M].
-  Raises:
-    ValueError: on mismatched lengths or a frame with more than M boxes.
-  """
-  if len(boxes) != len(labels):
-    raise ValueError(f"{len(boxes)} box arrays but {len(labels)} label "
-                     "arrays")
-  n = len(boxes)
-  gt_boxes = np.zeros((n, max_boxes, 4), np.float32)
-  gt_labels = np.zeros((n, max_boxes), np.int32)
-  gt_valid = np.zeros((n, max_boxes), bool)
-  for f, (b, l) in enumerate(zip(boxes, labels)):
-    b = np.asarray(b, np.float32).reshape(-1, 4)
-    l = np.asarray(l, np.int32).reshape(-1)
-    if len(b) != len(l):
-      raise ValueError(f"frame {f}: {len(b)} boxes but {len(l)} labels")
-    if len(b) > max_boxes:
-      raise ValueError(f"frame {f} has {len(b)} boxes > max_boxes "
-                       f"{max_boxes}")
-    gt_boxes[f, :len(b)] = xywh_to_cxcywh(b)
-    gt_labels[f, :len(b)] = l
-    gt_valid[f, :len(b)] = True
-  return gt_boxes, gt_labels, gt_valid
-
-
-# --------------------------------------------------------------------------
 # Assignment.
-
-
-def pairwise_iou_cxcywh(a: jax.Array, b: jax.Array) -> jax.Array:
-  """YOLOX `bboxes_iou(a, b, xyxy=False)`: float [G, 4] x [A, 4] -> [G, A].
-
-  No epsilon, as the reference; callers keep both areas positive.
-  """
-  tl = jnp.maximum(a[:, None, :2] - a[:, None, 2:] / 2,
-                   b[None, :, :2] - b[None, :, 2:] / 2)
-  br = jnp.minimum(a[:, None, :2] + a[:, None, 2:] / 2,
-                   b[None, :, :2] + b[None, :, 2:] / 2)
-  area_a = a[:, 2] * a[:, 3]
-  area_b = b[:, 2] * b[:, 3]
-  inside = jnp.all(tl < br, axis=-1)
-  inter = jnp.where(inside, jnp.prod(br - tl, axis=-1), 0.0)
-  return inter / (area_a[:, None] + area_b[None, :] - inter)
 
 
 def simota_assign(pred_boxes: jax.Array, obj_logits: jax.Array,
@@ -150,7 +80,7 @@ def simota_assign(pred_boxes: jax.Array, obj_logits: jax.Array,
   cand = jnp.any(geom, axis=0)                                    # [A]
   pair = cand[None, :] & gt_valid[:, None]
 
-  iou = pairwise_iou_cxcywh(safe_gt, pred_boxes)                  # [M, A]
+  iou = boxes_lib.pairwise_iou_cxcywh(safe_gt, pred_boxes)        # [M, A]
   iou_cost = -jnp.log(iou + 1e-8)
   # sum_c BCE(sqrt(sig(cls_c) sig(obj)), onehot_c), logs clamped at -100
   # as torch's binary_cross_entropy, without materialising [M, A, C].
@@ -213,16 +143,6 @@ def _bce_with_logits(x: jax.Array, y: jax.Array) -> jax.Array:
   return jnp.maximum(x, 0.0) - x * y + jnp.log1p(jnp.exp(-jnp.abs(x)))
 
 
-def _iou_elementwise(a: jax.Array, b: jax.Array) -> jax.Array:
-  """YOLOX `IOUloss` IoU of matching rows, float [..., 4] cxcywh -> [...]."""
-  tl = jnp.maximum(a[..., :2] - a[..., 2:] / 2, b[..., :2] - b[..., 2:] / 2)
-  br = jnp.minimum(a[..., :2] + a[..., 2:] / 2, b[..., :2] + b[..., 2:] / 2)
-  inside = jnp.all(tl < br, axis=-1)
-  inter = jnp.where(inside, jnp.prod(br - tl, axis=-1), 0.0)
-  union = a[..., 2] * a[..., 3] + b[..., 2] * b[..., 3] - inter
-  return inter / (union + 1e-16)
-
-
 def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
                gt_boxes: jax.Array, gt_labels: jax.Array,
                gt_valid: jax.Array,
@@ -233,8 +153,8 @@ def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
     raw: float32 [N, A, 5 + C] undecoded head outputs (`YOLOXHead`).
     grids: float32 [A, 2] cell indices (j, i) from `make_grids`.
     strides: float32 [A] anchor strides from `make_grids`.
-    gt_boxes: float32 [N, M, 4] (cx, cy, w, h) in input pixels (see
-      `xywh_to_cxcywh` / `pad_targets`).
+    gt_boxes: float32 [N, M, 4] (cx, cy, w, h) in input pixels (a
+      dataset's xywh boxes through `evdg.boxes.xywh_to_cxcywh`).
     gt_labels: int32 [N, M] class indices in [0, C).
     gt_valid: bool [N, M], False for padding.
     iou_weight: weight of the IoU term (5.0 in YOLOX).
@@ -283,7 +203,7 @@ def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
   # keeps their masked-out gradients finite.
   target = jnp.where(fg[..., None], assign["box_target"],
                      jax.lax.stop_gradient(pred_boxes))
-  iou = _iou_elementwise(pred_boxes, target)
+  iou = boxes_lib.iou_cxcywh(pred_boxes, target, eps=1e-16)
   iou_loss = jnp.sum(jnp.where(fg, 1.0 - iou ** 2, 0.0)) / denom
   conf_loss = jnp.sum(_bce_with_logits(obj, fg.astype(raw.dtype))) / denom
   cls_bce = _bce_with_logits(cls, assign["cls_target"])

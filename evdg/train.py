@@ -33,6 +33,7 @@ import tqdm
 from data_pipeline import generate
 from data_pipeline import reader
 from evdg import augment as augment_lib
+from evdg import boxes as boxes_lib
 from evdg import checkpoint as ckpt_lib
 from evdg import config_check
 from evdg import evaluate
@@ -147,7 +148,7 @@ def make_train_step(config, model, tx, schedule, height, width):
     x = jnp.swapaxes(x, 0, 1)  # [L, B, H, W, C]
     reset = reset_mask(batch["reset"], seq_len)
     # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
-    gt = losses.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
+    gt = boxes_lib.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
         (-1,) + boxes.shape[2:])
     gt_labels = jnp.swapaxes(batch["labels"], 0, 1).reshape(
         (-1, boxes.shape[2]))

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from evdg import boxes
 from evdg import coco
 
 
@@ -47,7 +48,7 @@ def test_filter_applies_to_both():
       0.5, abs=0.01)
   assert coco.coco_metrics(gt, det, 100, 100, min_side=10)["AP50"] == 0.0
   np.testing.assert_array_equal(
-      coco.box_filter_mask(np.array([[0, 0, 30, 30], [0, 0, 9, 50],
+      boxes.size_mask(np.array([[0, 0, 30, 30], [0, 0, 9, 50],
                                      [0, 0, 20, 20]]), 10, 30),
       [True, False, False])
 

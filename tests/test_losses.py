@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evdg import boxes as boxes_lib
 from evdg import losses
 from evdg.models import yolox_head as yh
 
@@ -168,7 +169,21 @@ def _targets(rng, n=3):
     xy = rng.uniform(4, 36, (k, 2))
     boxes.append(np.concatenate([xy, rng.uniform(10, 24, (k, 2))], 1))
     labels.append(rng.integers(0, _C, k))
-  return losses.pad_targets(boxes, labels, _M)
+  return _pad_targets(boxes, labels, _M)
+
+
+def _pad_targets(boxes, labels, max_boxes):
+  """Per-frame xywh boxes -> the loss's padded cxcywh targets."""
+  n = len(boxes)
+  gt_boxes = np.zeros((n, max_boxes, 4), np.float32)
+  gt_labels = np.zeros((n, max_boxes), np.int32)
+  gt_valid = np.zeros((n, max_boxes), bool)
+  for f, (b, l) in enumerate(zip(boxes, labels)):
+    b = np.asarray(b, np.float32).reshape(-1, 4)
+    gt_boxes[f, :len(b)] = boxes_lib.xywh_to_cxcywh(b)
+    gt_labels[f, :len(b)] = l
+    gt_valid[f, :len(b)] = True
+  return gt_boxes, gt_labels, gt_valid
 
 
 def _good_raw(gt_boxes, gt_labels, gt_valid):
@@ -279,23 +294,7 @@ def test_one_trace_and_determinism():
   assert float(outs[0]["loss"]) != float(outs[1]["loss"])
 
 
-def test_target_helpers():
-  np.testing.assert_allclose(
-      losses.xywh_to_cxcywh(np.array([[10., 20., 4., 6.]])),
-      [[12., 23., 4., 6.]])
-  j = losses.xywh_to_cxcywh(jnp.array([[0., 0., 2., 2.]]))
-  assert isinstance(j, jax.Array)
-  np.testing.assert_allclose(j, [[1., 1., 2., 2.]])
-  boxes, labels, valid = losses.pad_targets(
-      [np.zeros((0, 4)), np.array([[0., 0., 2., 4.]])],
-      [np.zeros(0), np.array([0])], 3)
-  assert boxes.shape == (2, 3, 4) and labels.dtype == np.int32
-  np.testing.assert_array_equal(valid, [[0, 0, 0], [1, 0, 0]])
-  np.testing.assert_allclose(boxes[1, 0], [1., 2., 2., 4.])
-  with pytest.raises(ValueError, match="max_boxes"):
-    losses.pad_targets([np.zeros((4, 4))], [np.zeros(4)], 3)
-  with pytest.raises(ValueError, match="labels"):
-    losses.pad_targets([np.zeros((2, 4))], [np.zeros(1)], 3)
+def test_bad_target_shapes():
   with pytest.raises(ValueError, match="grids"):
     losses.yolox_loss(jnp.zeros((1, _A, 7)), _GRIDS[:-1], _ASTRIDES[:-1],
                       jnp.zeros((1, 2, 4)), jnp.zeros((1, 2), jnp.int32),

@@ -22,13 +22,10 @@ import numpy as np
 
 from data_pipeline.world import parts as parts_lib
 from data_pipeline.world import renderer as render_lib
+from evdg import boxes as boxes_lib
 
 MIN_VISIBLE_FRACTION = 0.1
 MIN_VISIBLE_PX = 4
-# The paper's filter at 720 x 1280 (Prophesee gen4 / RVT values).
-MIN_BOX_SIDE_PX = 20.0
-MIN_BOX_DIAG_PX = 60.0
-REF_HEIGHT, REF_WIDTH = 720, 1280
 
 
 def vehicle_boxes(scene, camera, t_s: float):
@@ -150,10 +147,11 @@ def ground_truth(scene, camera, t_s: float, instance=None) -> dict:
 
 
 def filter_boxes(boxes, height: int, width: int) -> np.ndarray:
-  """The paper's box filter, scaled to the image resolution.
+  """The paper's box filter at the image resolution (`evdg.boxes`).
 
   Keeps a box iff both sides are >= 20 s px and the diagonal is >= 60 s px,
-  with s = sqrt(H W / (720 * 1280)) (the linear scale for the same aspect).
+  with s = H / 720 (for the presets' 16:9 images, the same as
+  sqrt(H W / (720 * 1280))).
 
   Args:
     boxes: float [M, 4] (x, y, w, h) pixels.
@@ -170,7 +168,4 @@ def filter_boxes(boxes, height: int, width: int) -> np.ndarray:
     if b.size == 0:
       return np.zeros((0,), bool)
     raise ValueError(f"boxes must have shape [M, 4], got {b.shape}")
-  s = math.sqrt(height * width / (REF_HEIGHT * REF_WIDTH))
-  side, diag = MIN_BOX_SIDE_PX * s, MIN_BOX_DIAG_PX * s
-  bw, bh = b[:, 2], b[:, 3]
-  return (bw >= side) & (bh >= side) & (bw * bw + bh * bh >= diag * diag)
+  return boxes_lib.paper_mask(b, height)

@@ -11,27 +11,7 @@ shapes, so the candidates are the top `pre_nms_topk` anchors by score (a
 import jax
 import jax.numpy as jnp
 
-
-def cxcywh_to_xyxy(boxes: jax.Array) -> jax.Array:
-  """float [..., 4] (cx, cy, w, h) -> (x1, y1, x2, y2), same units."""
-  half = boxes[..., 2:4] / 2
-  return jnp.concatenate([boxes[..., 0:2] - half, boxes[..., 0:2] + half],
-                         axis=-1)
-
-
-def pairwise_iou_xyxy(a: jax.Array, b: jax.Array) -> jax.Array:
-  """IoU of every pair, float [K, 4] x [L, 4] xyxy -> [K, L] (torchvision).
-
-  Degenerate pairs (zero union) give IoU 0.
-  """
-  lt = jnp.maximum(a[:, None, :2], b[None, :, :2])
-  rb = jnp.minimum(a[:, None, 2:], b[None, :, 2:])
-  wh = jnp.clip(rb - lt, 0.0)
-  inter = wh[..., 0] * wh[..., 1]
-  area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-  area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-  union = area_a[:, None] + area_b[None, :] - inter
-  return jnp.where(union > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+from evdg import boxes as boxes_lib
 
 
 def greedy_nms_mask(boxes: jax.Array, classes: jax.Array, valid: jax.Array,
@@ -52,7 +32,7 @@ def greedy_nms_mask(boxes: jax.Array, classes: jax.Array, valid: jax.Array,
   k = boxes.shape[0]
   rank = jnp.arange(k)
   # suppress[a, b]: a would suppress b if a is kept.
-  suppress = ((pairwise_iou_xyxy(boxes, boxes) > iou_thre)
+  suppress = ((boxes_lib.pairwise_iou_xyxy(boxes, boxes) > iou_thre)
               & (classes[:, None] == classes[None, :])
               & (rank[:, None] < rank[None, :]))
 
@@ -74,7 +54,7 @@ def _postprocess_one(dec, conf_thre, nms_thre, pre_nms_topk, max_det):
   passed = score >= conf_thre
   # Failed anchors rank below every passing one (scores are >= 0).
   _, idx = jax.lax.top_k(jnp.where(passed, score, -1.0), pre_nms_topk)
-  boxes = cxcywh_to_xyxy(dec[idx, :4])
+  boxes = boxes_lib.cxcywh_to_xyxy(dec[idx, :4])
   keep = greedy_nms_mask(boxes, class_pred[idx], passed[idx], nms_thre)
   # Pack the kept candidates to the front, preserving score order.
   order = jnp.argsort(~keep, stable=True)[:max_det]
