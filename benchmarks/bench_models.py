@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from evdg import boxes as boxes_lib
 from evdg import losses
 from evdg import runtime
 from evdg.models import presets
@@ -98,15 +99,19 @@ def bench_inference(name: str, repeats: int, height=256, width=320):
   return _median_ms(run, repeats), compile_s
 
 
-def _targets(batch, height, width, rng):
+def _targets(batch, height, width, rng, max_boxes=8):
   """Three random boxes per frame, padded to 8 (cx, cy, w, h, pixels)."""
-  boxes, labels = [], []
-  for _ in range(batch):
+  gt_boxes = np.zeros((batch, max_boxes, 4), np.float32)
+  gt_labels = np.zeros((batch, max_boxes), np.int32)
+  gt_valid = np.zeros((batch, max_boxes), bool)
+  for f in range(batch):
     wh = rng.uniform(20, 60, (3, 2))
     xy = rng.uniform(0, 1, (3, 2)) * ([width, height] - wh)
-    boxes.append(np.concatenate([xy, wh], -1).astype(np.float32))
-    labels.append(rng.integers(0, NUM_CLASSES, 3))
-  return losses.pad_targets(boxes, labels, 8)
+    gt_boxes[f, :3] = boxes_lib.xywh_to_cxcywh(
+        np.concatenate([xy, wh], -1).astype(np.float32))
+    gt_labels[f, :3] = rng.integers(0, NUM_CLASSES, 3)
+    gt_valid[f, :3] = True
+  return gt_boxes, gt_labels, gt_valid
 
 
 def bench_train(name: str, height: int, width: int, repeats: int,
