@@ -127,28 +127,6 @@ def rebuild_command(preset: str, config: str,
   return f"rm -r {shlex.quote(root)} && {build}"
 
 
-def parse_configs(spec: str | Sequence[str]) -> list[str]:
-  """"all" or a comma-separated list of names -> canonical config names.
-
-  Raises:
-    ValueError: on an empty list, an unknown or a repeated name.
-  """
-  if isinstance(spec, str):
-    if spec.strip().lower() == "all":
-      return list(sensors_lib.ALL_CONFIGS)
-    names = [s.strip() for s in spec.split(",")]
-  else:
-    names = list(spec)
-  if not names or any(not n for n in names):
-    raise ValueError(f"--configs must be 'all' or a comma-separated list of "
-                     f"configuration names, got {spec!r}")
-  out = [sensors_lib.get(n).name for n in names]  # raises on unknown names
-  dup = sorted({n for n in out if out.count(n) > 1})
-  if dup:
-    raise ValueError(f"--configs names {dup} more than once")
-  return out
-
-
 # ---------------------------------------------------------------------------
 # Producing the examples of one sequence for the configurations of one FoV.
 
@@ -630,7 +608,7 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
     "timings": {"render" | "ground_truth" | "simulate/<config>": s}}.
   """
   p = presets_lib.get(preset)
-  names = parse_configs(configs)
+  names = sensors_lib.parse_names(configs)
   if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
     raise ValueError(f"workers must be an int >= 1, got {workers!r}")
   if (workers > 1 or beam_runner) and (world is not None
@@ -730,7 +708,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   args, beam_options = ap.parse_known_args(argv)
   try:
     presets_lib.get(args.preset)
-    parse_configs(args.configs)
+    sensors_lib.parse_names(args.configs)
     if args.workers < 1:
       raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if beam_options and not args.beam_runner:

@@ -122,7 +122,7 @@ def dataset_stats(preset: str, configs: Sequence[str], split: str,
              (boxes depend on the FoV only)}}.
   """
   out = {"preset": preset, "split": split, "configs": {}, "fov": {}}
-  for name in generate.parse_configs(configs):
+  for name in sensors_lib.parse_names(configs):
     ds = reader_lib.open_split(preset, name, split, data_dir)
     st = example_stats(ds[i] for i in range(len(ds)))
     sc = sensors_lib.get(name)
@@ -185,7 +185,7 @@ def dataset_checksums(preset: str, configs: Sequence[str],
     {config name: hex digest over the train, validation and test splits}.
   """
   out = {}
-  for name in generate.parse_configs(configs):
+  for name in sensors_lib.parse_names(configs):
     h = hashlib.sha256()
     for split in presets_lib.SPLITS:
       ds = reader_lib.open_split(preset, name, split, data_dir)

@@ -125,7 +125,7 @@ def visualize(preset: str, configs: Sequence[str], split: str, sequence: int,
     out_path.
   """
   p = presets_lib.get(preset)
-  names = generate.parse_configs(configs)
+  names = sensors_lib.parse_names(configs)
   rows = []
   for name in names:
     ds = reader_lib.open_split(p.name, name, split, data_dir)

@@ -220,14 +220,11 @@ def _cross_checks(config) -> Iterable[str]:
     except (ValueError, TypeError, KeyError) as e:
       yield f"mixture: {e}"
   if not real_data and has("eval.configs") and isinstance(
-      config.eval.configs, str) and config.eval.configs != "all":
-    names = [n.strip() for n in config.eval.configs.split(",")]
-    for n in names:
-      try:
-        sensors.get(n)
-      except ValueError:
-        yield (f"eval.configs names {n!r}, not a sensor configuration "
-               f"({', '.join(sensors.ALL_CONFIGS)}, or all)")
+      config.eval.configs, str):
+    try:
+      sensors.parse_names(config.eval.configs)
+    except ValueError as e:
+      yield f"eval.configs={config.eval.configs!r}: {e}"
   for kind in ("random", "stream"):
     for z in ("in", "out"):
       lo, hi = f"augment.{kind}.zoom_{z}_min", f"augment.{kind}.zoom_{z}_max"

@@ -369,9 +369,7 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   if train_lib.is_real_data(config):
     names = train_lib.eval_config_names(config)
   else:
-    names = (list(sensors.ALL_CONFIGS) if configs == "all" else
-             [sensors.get(n.strip()).name for n in configs.split(",")
-              if n.strip()])
+    names = sensors.parse_names(configs)
   data_dir = config.data.data_dir or generate.default_data_dir()
   with config.unlocked():
     config.eval.configs = ",".join(names)

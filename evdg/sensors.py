@@ -178,6 +178,32 @@ def get(name_or_config: str | SensorConfig | Mapping) -> SensorConfig:
   return SensorConfig.from_mapping(name_or_config)
 
 
+def parse_names(spec: str | Sequence[str]) -> list[str]:
+  """A list of configurations: "all", "base,e3,..." or a sequence of names.
+
+  Names resolve as `get` does (case-insensitive, "E_base" for "base") and
+  come back canonical, in the order given.
+
+  Raises:
+    ValueError: an empty list or name, an unknown name, or a name given
+      twice.
+  """
+  if isinstance(spec, str):
+    if spec.strip().lower() == "all":
+      return list(ALL_CONFIGS)
+    names = [s.strip() for s in spec.split(",")]
+  else:
+    names = list(spec)
+  if not names or any(not n for n in names):
+    raise ValueError("a configuration list must be 'all' or comma-separated "
+                     f"configuration names, got {spec!r}")
+  out = [get(n).name for n in names]  # raises on unknown names
+  dup = sorted({n for n in out if out.count(n) > 1})
+  if dup:
+    raise ValueError(f"the configuration list names {dup} more than once")
+  return out
+
+
 def distinct_fovs(names: Sequence[str] = ALL_CONFIGS) -> tuple[float, ...]:
   """The distinct fields of view among `names`: only these need rendering."""
   return tuple(sorted({get(n).fov_deg for n in names}))

@@ -223,10 +223,7 @@ def eval_config_names(config) -> list[str]:
   """
   if is_real_data(config):
     return list(mixture_of(config)[0])
-  spec = config.eval.configs
-  if spec == "all":
-    return list(sensors.ALL_CONFIGS)
-  return [sensors.get(n.strip()).name for n in spec.split(",") if n.strip()]
+  return sensors.parse_names(config.eval.configs)
 
 
 def open_source(config, split: str, names: Sequence[str], data_dir: str):

@@ -78,3 +78,14 @@ def test_mixture():
     sensors.mixture_config_dict(["base"], [1, 2])
   with pytest.raises(ValueError):
     sensors.mixture_config_dict(["nope"])
+
+
+def test_parse_names():
+  assert sensors.parse_names("all") == list(sensors.ALL_CONFIGS)
+  assert sensors.parse_names("base, E3,e7") == ["base", "e3", "e7"]
+  with pytest.raises(ValueError, match="unknown sensor configuration"):
+    sensors.parse_names("base,e99")
+  with pytest.raises(ValueError, match="more than once"):
+    sensors.parse_names("e1,e1")
+  with pytest.raises(ValueError, match="comma-separated"):
+    sensors.parse_names("base,,e1")

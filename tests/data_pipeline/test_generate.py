@@ -51,17 +51,6 @@ def _assert_examples_equal(a, b):
       np.testing.assert_array_equal(x["fine_labels"], y["fine_labels"])
 
 
-def test_parse_configs():
-  assert generate.parse_configs("all") == list(sensors.ALL_CONFIGS)
-  assert generate.parse_configs("base, E3,e7") == ["base", "e3", "e7"]
-  with pytest.raises(ValueError, match="unknown sensor configuration"):
-    generate.parse_configs("base,e99")
-  with pytest.raises(ValueError, match="more than once"):
-    generate.parse_configs("e1,e1")
-  with pytest.raises(ValueError, match="comma-separated"):
-    generate.parse_configs("base,,e1")
-
-
 @pytest.mark.parametrize("argv, message", [
     (["--preset=huge"], "unknown preset 'huge'"),
     (["--preset=smoke", "--configs=e14"], "unknown sensor configuration"),
@@ -142,7 +131,7 @@ def test_renders_once_per_fov():
 
 
 def test_plan_groups_by_fov(tmp_path):
-  units = generate.plan(SMOKE, generate.parse_configs("all"), str(tmp_path))
+  units = generate.plan(SMOKE, sensors.parse_names("all"), str(tmp_path))
   # 6 distinct FoVs x 3 sequences, the 8-config 90 deg group first.
   assert len(units) == 6 * 3
   assert units[0].fov_deg == 90.0 and len(units[0].configs) == 8
