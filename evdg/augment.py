@@ -248,14 +248,3 @@ def augment_sequence(key: jax.Array, hist: jax.Array, boxes: jax.Array,
   _, height, width, _ = hist.shape
   params = sample_params(key, boxes, valid, height, width, config)
   return apply_params(hist, boxes, valid, params, config.min_box_size)
-
-
-def augment_batch(key: jax.Array, hist: jax.Array, boxes: jax.Array,
-                  valid: jax.Array, config: AugmentConfig = RANDOM_CONFIG):
-  """`augment_sequence` over a batch: hist [B, L, H, W, C], boxes
-  [B, L, M, 4], valid [B, L, M]; one independent transform per sequence."""
-  if not config.enabled:
-    return hist, boxes, valid
-  keys = jax.random.split(key, hist.shape[0])
-  return jax.vmap(lambda k, h, b, v: augment_sequence(k, h, b, v, config))(
-      keys, hist, boxes, valid)

@@ -56,7 +56,12 @@ def _on_border(box, tol=1e-3):
 
 @functools.lru_cache(maxsize=None)
 def _batched(config):
-  return jax.jit(lambda k, h, b, v: augment.augment_batch(k, h, b, v, config))
+  """`augment_sequence` over a batch, one transform per sequence."""
+  def batch(key, hist, boxes, valid):
+    keys = jax.random.split(key, hist.shape[0])
+    return jax.vmap(lambda k, h, b, v: augment.augment_sequence(
+        k, h, b, v, config))(keys, hist, boxes, valid)
+  return jax.jit(batch)
 
 
 @pytest.mark.parametrize("config", [augment.RANDOM_CONFIG, ZOOM_IN, ZOOM_OUT])
@@ -187,11 +192,10 @@ def test_zoom_in_window_contains_a_latest_box():
 def test_disabled_is_identity():
   rng = np.random.default_rng(10)
   boxes, valid = _boxes(rng)
-  hist = rng.integers(0, 11, (2, L, H, W, 2)).astype(np.uint8)
-  b2, v2 = np.stack([boxes] * 2), np.stack([valid] * 2)
-  out = augment.augment_batch(jax.random.key(0), hist, b2, v2,
-                              augment.EVAL_CONFIG)
-  assert out[0] is hist and out[1] is b2 and out[2] is v2
+  hist = rng.integers(0, 11, (L, H, W, 2)).astype(np.uint8)
+  out = augment.augment_sequence(jax.random.key(0), hist, boxes, valid,
+                                 augment.EVAL_CONFIG)
+  assert out[0] is hist and out[1] is boxes and out[2] is valid
 
 
 def test_bad_config():

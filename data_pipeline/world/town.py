@@ -78,10 +78,6 @@ class Town:
   lamp_y: float
   mean_gap_m: float
 
-  @property
-  def lat_n(self) -> int:
-    return self.lat_base.shape[0] // LAT_LEVELS
-
   def park_x(self, direction: int) -> float:
     """Centre X of the parking strip beside the lanes of a direction.
 
