@@ -52,7 +52,6 @@ import glob
 import importlib
 import json
 import os
-import shlex
 import shutil
 import sys
 import time
@@ -61,70 +60,15 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
-from evdg import errors
 from evdg import sensors as sensors_lib
-from evdg.events.types import EVENT_DTYPE, empty_events
+from evdg.events.types import empty_events
 
-RAW_DIRNAME = "evdg_raw"
-SHARD_FORMAT = 2  # bump when the raw shard layout changes
 # Bump when the world renders differently (textures, shading, traffic): raw
 # shards of another world version are rendered again, never reused.
 WORLD_VERSION = 3
-# Formats `read_shard` still reads: 1 lacks `fine_labels` (read back as -1),
-# so a build resumed across the change keeps its finished sequences.
-READABLE_SHARD_FORMATS = (1, 2)
-
-
-def default_data_dir() -> str:
-  """`$EVDG_DATA_DIR`, else `<repo>/data` (git-ignored)."""
-  env = os.environ.get("EVDG_DATA_DIR")
-  if env:
-    return env
-  return os.path.join(os.path.dirname(os.path.dirname(
-      os.path.abspath(__file__))), "data")
-
-
-def sequence_id(preset: str, config: str, town: int, route: int) -> str:
-  """Unique id of a sequence: e.g. "evdg-small-e3-t00r01"."""
-  return f"evdg-{preset}-{config}-t{town:02d}r{route:02d}"
-
-
-def shard_path(raw_dir: str, preset: str, config: str, split: str, town: int,
-               route: int) -> str:
-  """Final path of the raw shard of one (config, split, sequence)."""
-  return os.path.join(raw_dir, preset, config, split,
-                      f"t{town:02d}r{route:02d}.npz")
-
-
-def build_command(preset: str, configs: Sequence[str] | str = "all",
-                  data_dir: str | None = None) -> str:
-  """The shell command that builds (preset, configs) into data_dir."""
-  cfg = configs if isinstance(configs, str) else ",".join(configs)
-  cmd = f"python -m data_pipeline.generate --preset={preset} --configs={cfg}"
-  if data_dir is not None and os.path.abspath(data_dir) != os.path.abspath(
-      default_data_dir()):
-    cmd += f" --data_dir={data_dir}"
-  return cmd
-
-
-def built_dir(preset: str, config: str, data_dir: str) -> str:
-  """The folder TFDS builds (preset, config) into (the version folder)."""
-  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
-  return os.path.join(os.path.abspath(data_dir), evdg_dataset.BUILDER_NAME,
-                      evdg_dataset.builder_config_name(preset, config),
-                      str(evdg_dataset.EvdgDataset.VERSION))
-
-
-def rebuild_command(preset: str, config: str,
-                    data_dir: str | None = None) -> str:
-  """The shell command that deletes a built (preset, config) and builds it
-  again: a damaged configuration still reads as built, so `build_command`
-  alone would skip it."""
-  root = built_dir(preset, config, data_dir or default_data_dir())
-  build = build_command(preset, config, data_dir)
-  return f"rm -r {shlex.quote(root)} && {build}"
 
 
 # ---------------------------------------------------------------------------
@@ -242,7 +186,7 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
           events=np.ascontiguousarray(window), boxes=boxes, labels=labels,
           track_ids=tids, fine_labels=fine, config=s.name, town=int(town),
           route=int(route),
-          sequence_id=sequence_id(preset.name, s.name, town, route),
+          sequence_id=layout.sequence_id(preset.name, s.name, town, route),
           frame_index=k, t_start_us=t_start, t_end_us=t_end, height=h,
           width=w))
     if on_frame is not None:
@@ -275,98 +219,6 @@ def _filter_gt(world, gt: dict, height: int, width: int):
 
 
 # ---------------------------------------------------------------------------
-# Raw shards: one sequence of one configuration, written atomically.
-
-
-def write_shard(path: str, examples: Sequence[dict[str, Any]],
-                meta: dict[str, Any]) -> None:
-  """Writes one sequence's examples to `path` atomically (temp + rename).
-
-  Args:
-    path: final `.npz` path; exists only once the write is complete.
-    examples: schema examples of one sequence, frame order.
-    meta: JSON-able metadata stored alongside (preset, split, sensor, ...).
-  """
-  ev = [e["events"] for e in examples]
-  ev_off = np.cumsum([0] + [len(e) for e in ev]).astype(np.int64)
-  nb = [len(e["labels"]) for e in examples]
-  box_off = np.cumsum([0] + nb).astype(np.int64)
-  cat = np.concatenate(ev) if ev else empty_events()
-  first = examples[0]
-  meta = dict(meta, shard_format=SHARD_FORMAT, world_version=WORLD_VERSION,
-              **{k: first[k] for k in ("config", "town", "route",
-                                       "sequence_id", "height", "width")})
-  arrays = dict(
-      events_t=cat["t"], events_x=cat["x"], events_y=cat["y"],
-      events_p=cat["p"], event_offsets=ev_off,
-      boxes=np.concatenate([e["boxes"] for e in examples]).reshape(-1, 4),
-      labels=np.concatenate([e["labels"] for e in examples]),
-      track_ids=np.concatenate([e["track_ids"] for e in examples]),
-      fine_labels=np.concatenate([e["fine_labels"] for e in examples]),
-      box_offsets=box_off,
-      frame_index=np.array([e["frame_index"] for e in examples], np.int64),
-      t_start_us=np.array([e["t_start_us"] for e in examples], np.int64),
-      t_end_us=np.array([e["t_end_us"] for e in examples], np.int64),
-      meta=np.array(json.dumps(meta, sort_keys=True)))
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  tmp = f"{path}.tmp-{os.getpid()}.npz"
-  with open(tmp, "wb") as f:
-    np.savez(f, **arrays)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
-
-
-def read_shard(path: str) -> list[dict[str, Any]]:
-  """Reads a raw shard back into validated schema examples (frame order).
-
-  Shards of format 1 (before `fine_labels`) read with `fine_labels` -1.
-
-  Raises:
-    DataFileError: a damaged or foreign shard; the message names it and
-      says to delete it and build again (which renders it anew).
-  """
-  try:
-    return _read_shard(path)
-  except errors.EvdgError:
-    raise
-  except (OSError, ValueError, KeyError, IndexError, EOFError,
-          zipfile.BadZipFile) as e:
-    raise errors.DataFileError(
-        f"{path}: damaged raw shard ({errors.brief(e)}); delete it and run "
-        "the build again (python -m data_pipeline.generate with the same "
-        "--preset and --configs), which renders it anew") from e
-
-
-def _read_shard(path: str) -> list[dict[str, Any]]:
-  with np.load(path, allow_pickle=False) as z:
-    meta = json.loads(str(z["meta"]))
-    if meta.get("shard_format") not in READABLE_SHARD_FORMATS:
-      raise errors.DataFileError(
-          f"{path}: shard format {meta.get('shard_format')} is not one of "
-          f"{READABLE_SHARD_FORMATS}; delete it and regenerate")
-    cols = {c: z[f"events_{c}"] for c in "txyp"}
-    eo, bo = z["event_offsets"], z["box_offsets"]
-    boxes, labels, tids = z["boxes"], z["labels"], z["track_ids"]
-    fine = (z["fine_labels"] if "fine_labels" in z.files
-            else np.full(labels.shape, -1, np.int32))
-    fi, ts, te = z["frame_index"], z["t_start_us"], z["t_end_us"]
-  out = []
-  for i in range(len(fi)):
-    ev = np.empty((eo[i + 1] - eo[i],), EVENT_DTYPE)
-    for c in "txyp":
-      ev[c] = cols[c][eo[i]:eo[i + 1]]
-    sl = slice(bo[i], bo[i + 1])
-    out.append(schema.make_example(
-        events=ev, boxes=boxes[sl], labels=labels[sl], track_ids=tids[sl],
-        fine_labels=fine[sl], config=meta["config"], town=int(meta["town"]),
-        route=int(meta["route"]), sequence_id=meta["sequence_id"],
-        frame_index=int(fi[i]), t_start_us=int(ts[i]), t_end_us=int(te[i]),
-        height=int(meta["height"]), width=int(meta["width"])))
-  return out
-
-
-# ---------------------------------------------------------------------------
 # The resumable driver.
 
 
@@ -380,12 +232,6 @@ class WorkUnit:
   configs: tuple[str, ...]
 
 
-def is_built(preset: str, config: str, data_dir: str) -> bool:
-  """Whether TFDS has finalised (preset, config) under data_dir."""
-  return os.path.isfile(os.path.join(built_dir(preset, config, data_dir),
-                                     "dataset_info.json"))
-
-
 def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:
   """Whether the raw shard at `path` exists and is this world's and preset's.
 
@@ -396,12 +242,11 @@ def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:
   if not os.path.exists(path):
     return False
   try:
-    with np.load(path, allow_pickle=False) as z:
-      meta = json.loads(str(z["meta"]))
-      return (meta.get("world_version") == WORLD_VERSION
-              and len(z["frame_index"]) == preset.frames_per_sequence)
+    meta, frames = layout.shard_meta(path)
   except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
     return False
+  return (meta.get("world_version") == WORLD_VERSION
+          and frames == preset.frames_per_sequence)
 
 
 def plan(preset: presets_lib.Preset, configs: Sequence[str],
@@ -422,7 +267,8 @@ def plan(preset: presets_lib.Preset, configs: Sequence[str],
     for split in presets_lib.SPLITS:
       for town, route in preset.sequences(split):
         missing = tuple(n for n in names if not shard_is_current(
-            shard_path(raw_dir, preset.name, n, split, town, route), preset))
+            layout.shard_path(raw_dir, preset.name, n, split, town, route),
+            preset))
         if missing:
           units.append(WorkUnit(split, town, route, fov, missing))
   return units
@@ -433,8 +279,7 @@ def _clean_stale(raw_dir: str, preset: str, data_dir: str) -> None:
   for p in glob.glob(os.path.join(raw_dir, preset, "*", "*", "*.tmp-*")):
     with contextlib.suppress(FileNotFoundError):
       os.remove(p)
-  from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
-  for p in glob.glob(os.path.join(data_dir, evdg_dataset.BUILDER_NAME,
+  for p in glob.glob(os.path.join(data_dir, layout.BUILDER_NAME,
                                   f"{preset}_*", "incomplete.*")):
     shutil.rmtree(p, ignore_errors=True)
 
@@ -470,9 +315,11 @@ def _do_unit(preset: str, u: WorkUnit, raw_dir: str, world=None,
                            simulator=simulator, on_frame=on_frame,
                            timings=timings)
   for n in u.configs:
-    write_shard(shard_path(raw_dir, p.name, n, u.split, u.town, u.route),
-                examples[n], {"preset": p.name, "split": u.split,
-                              "sensor": sensors_lib.get(n).to_dict()})
+    layout.write_shard(
+        layout.shard_path(raw_dir, p.name, n, u.split, u.town, u.route),
+        examples[n], {"preset": p.name, "split": u.split,
+                      "sensor": sensors_lib.get(n).to_dict(),
+                      "world_version": WORLD_VERSION})
   return u, time.perf_counter() - tu, timings
 
 
@@ -586,7 +433,7 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
   Args:
     preset: preset name or `Preset`.
     configs: "all", a comma-separated string or a list of config names.
-    data_dir: dataset root (default `default_data_dir()`).
+    data_dir: dataset root (default `layout.default_data_dir()`).
     keep_raw: keep the raw shards after packing.
     progress: show a tqdm progress bar with an ETA (stderr).
     workers: processes rendering/simulating work units in parallel (1 = in
@@ -618,12 +465,12 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
   if beam_options and not beam_runner:
     raise ValueError(f"Beam pipeline options {list(beam_options)} need "
                      "beam_runner")
-  data_dir = os.path.abspath(data_dir or default_data_dir())
-  raw_dir = os.path.join(data_dir, RAW_DIRNAME)
+  data_dir = os.path.abspath(data_dir or layout.default_data_dir())
+  raw_dir = layout.raw_dir(data_dir)
   t0 = time.perf_counter()
   os.makedirs(data_dir, exist_ok=True)
   _clean_stale(raw_dir, p.name, data_dir)
-  built = [n for n in names if is_built(p.name, n, data_dir)]
+  built = [n for n in names if layout.is_built(p.name, n, data_dir)]
   units = plan(p, names, raw_dir, built)
   todo = [n for n in names if n not in built]
   remaining = {n: sum(n in u.configs for u in units) for n in todo}
@@ -729,7 +576,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   print(f"built {len(s['built'])} configuration(s) "
         f"{','.join(s['built']) or '-'}; already built: "
         f"{','.join(s['skipped']) or '-'}; {s['seconds']:.1f} s; data_dir="
-        f"{os.path.abspath(args.data_dir or default_data_dir())}")
+        f"{os.path.abspath(args.data_dir or layout.default_data_dir())}")
   return 0
 
 

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from data_pipeline import generate
+from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
 from evdg import errors
@@ -60,7 +60,7 @@ class EventSplit:
       preset: size preset name ("smoke", "small", "paper").
       config: sensor configuration name ("base", "e1", ... "e13").
       split: "train", "validation" or "test".
-      data_dir: dataset root (default `generate.default_data_dir()`).
+      data_dir: dataset root (default `layout.default_data_dir()`).
 
     Raises:
       ValueError: unknown preset, config or split.
@@ -74,16 +74,16 @@ class EventSplit:
     if split not in presets_lib.SPLITS:
       raise ValueError(f"unknown split {split!r}; known: "
                        f"{', '.join(presets_lib.SPLITS)}")
-    data_dir = os.path.abspath(data_dir or generate.default_data_dir())
-    if not generate.is_built(p.name, name, data_dir):
+    data_dir = os.path.abspath(data_dir or layout.default_data_dir())
+    if not layout.is_built(p.name, name, data_dir):
       raise DatasetNotBuiltError(
           f"dataset preset={p.name!r} config={name!r} is not built under "
           f"{data_dir}; build it with: "
-          f"{generate.build_command(p.name, name, data_dir)}")
+          f"{layout.build_command(p.name, name, data_dir)}")
     from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
     self.preset, self.config, self.split = p.name, name, split
-    self.directory = generate.built_dir(p.name, name, data_dir)
-    self._rebuild = generate.rebuild_command(p.name, name, data_dir)
+    self.directory = layout.built_dir(p.name, name, data_dir)
+    self._rebuild = layout.rebuild_command(p.name, name, data_dir)
     self._shards: list[str] = []
     self._shard_ends = np.zeros(0, np.int64)
     try:
@@ -139,8 +139,7 @@ class EventSplit:
       return self._shards[min(k, len(self._shards) - 1)]
     if len(self._shards) == 1:
       return self._shards[0]
-    from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
-    return os.path.join(self.directory, f"{evdg_dataset.BUILDER_NAME}-"
+    return os.path.join(self.directory, f"{layout.BUILDER_NAME}-"
                         f"{self.split}.array_record-*")
 
   def _corrupt(self, index: int | None, e: Exception) -> DatasetCorruptError:

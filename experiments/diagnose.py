@@ -42,8 +42,8 @@ def diagnose(workdir, configs, split="validation", checkpoint="best"):
   """Breakdown per configuration (see the module docstring)."""
   config, model, variables, step, (h, w) = train_lib.load_trained(
       workdir, checkpoint)
-  from data_pipeline import generate  # pylint: disable=g-import-not-at-top
-  data_dir = config.data.data_dir or generate.default_data_dir()
+  from data_pipeline import layout  # pylint: disable=g-import-not-at-top
+  data_dir = config.data.data_dir or layout.default_data_dir()
   source = train_lib.open_source(config, split, configs, data_dir)
   protocol = eval_protocol.get_protocol(config.eval.protocol, height=h,
                                         width=w)

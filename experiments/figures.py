@@ -291,7 +291,7 @@ def predictions_figure(workdirs: Sequence[str], out_path,
   Returns:
     out_path, or None when no configuration has data.
   """
-  from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+  from data_pipeline import layout  # pylint: disable=g-import-not-at-top
   from data_pipeline import reader  # pylint: disable=g-import-not-at-top
   from data_pipeline import visualize  # pylint: disable=g-import-not-at-top
   from evdg import train  # pylint: disable=g-import-not-at-top
@@ -306,10 +306,10 @@ def predictions_figure(workdirs: Sequence[str], out_path,
   for wd in workdirs:
     config, model, variables, step, (h, w) = train.load_trained(wd,
                                                                 checkpoint)
-    data_dir = config.data.data_dir or generate.default_data_dir()
+    data_dir = config.data.data_dir or layout.default_data_dir()
     if shown is None:
       have = [n for n in names
-              if generate.is_built(config.data.preset, n, data_dir)]
+              if layout.is_built(config.data.preset, n, data_dir)]
       for n in names:
         if n not in have:
           log(f"[figures] {sensors.DISPLAY_NAMES[n]}: no "

@@ -36,6 +36,7 @@ import pytest
 from data_pipeline import carla_collect
 from data_pipeline import evdg_dataset
 from data_pipeline import generate
+from data_pipeline import layout
 from data_pipeline import prophesee
 from data_pipeline import reader
 from data_pipeline import rvt_format
@@ -281,7 +282,7 @@ def test_2_damaged_metadata_and_raw_shard_are_named(fake_dataset, tmp_path):
   raw.write_bytes(b"PK\x03\x04 not a zip")
   with pytest.raises(ValueError,
                      match=rf"^{raw}: damaged raw shard .*delete it") as e:
-    generate.read_shard(str(raw))
+    layout.read_shard(str(raw))
   _user_error(e.value, "DataFileError")
 
 

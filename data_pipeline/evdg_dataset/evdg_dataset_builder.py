@@ -16,7 +16,8 @@ The record index of each sequence (first record, length) is stored in the
 dataset metadata, so readers get ordered access without scanning.
 
 On disk: `<data_dir>/evdg_dataset/<preset>_<sensor>/<version>/
-evdg_dataset-<split>.array_record-0000X-of-0000N`.
+evdg_dataset-<split>.array_record-0000X-of-0000N` (`data_pipeline.layout`
+owns the paths, the names and the raw shard format).
 
 Versioning. `fine_labels` (the unmerged car/bus/truck class) was added to the
 features without a version bump: it is purely additive, and a bump would make
@@ -37,19 +38,14 @@ import pathlib
 import numpy as np
 import tensorflow_datasets as tfds
 
+from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
 from evdg import errors
 from evdg import sensors as sensors_lib
 
-BUILDER_NAME = "evdg_dataset"
-_VERSION = "1.4.0"
-
-
-def builder_config_name(preset: str, sensor: str) -> str:
-  """The TFDS config name of (preset, sensor), e.g. "small_e3"."""
-  presets_lib.get(preset)
-  return f"{preset}_{sensors_lib.get(sensor).name}"
+BUILDER_NAME = layout.BUILDER_NAME
+builder_config_name = layout.builder_config_name
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -133,7 +129,7 @@ def _stored_feature_names(version_dir, fix: str = "") -> set[str] | None:
 class EvdgDataset(tfds.core.GeneratorBasedBuilder):
   """Procedural driving sequences seen by 14 DVS configurations."""
 
-  VERSION = tfds.core.Version(_VERSION)
+  VERSION = tfds.core.Version(layout.DATASET_VERSION)
   RELEASE_NOTES = {
       "1.0.0": "Procedural world, CARLA-semantics DVS.",
       "1.1.0": "small preset: 4 training towns whose weathers cover the "
@@ -164,12 +160,10 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
     # Decode a configuration built before `fine_labels` with the features it
     # was built with, rather than rely on how TFDS decodes a missing key
     # (today: None).
-    # Imported here: generate imports this package (for building).
-    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
     cfg = self.builder_config
     # data_dir is <root>/evdg_dataset/<preset>_<sensor>/<version>.
     root = pathlib.Path(os.fspath(self.data_dir)).parents[2]
-    stored = _stored_feature_names(self.data_dir, generate.rebuild_command(
+    stored = _stored_feature_names(self.data_dir, layout.rebuild_command(
         cfg.preset, cfg.sensor, str(root)))
     return self.dataset_info_from_configs(
         features=features(fine_labels=stored is None
@@ -181,8 +175,6 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
 
   def _split_generators(self, dl_manager):
     del dl_manager  # nothing to download: the raw shards are local
-    # Imported here: generate imports this package (for building).
-    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
     if self._raw_dir is None:
       raise ValueError("EvdgDataset needs raw_dir to build; build with "
                        "`python -m data_pipeline.generate`")
@@ -194,8 +186,8 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
       start = 0
       index[split] = []
       for town, route in preset.sequences(split):
-        path = generate.shard_path(self._raw_dir, preset.name, sensor, split,
-                                   town, route)
+        path = layout.shard_path(self._raw_dir, preset.name, sensor, split,
+                                 town, route)
         if not os.path.exists(path):
           raise FileNotFoundError(
               f"raw shard {path} is missing: run `python -m "
@@ -204,7 +196,7 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
         paths.append(path)
         n = preset.frames_per_sequence
         index[split].append(
-            [generate.sequence_id(preset.name, sensor, town, route), start,
+            [layout.sequence_id(preset.name, sensor, town, route), start,
              n])
         start += n
       shards[split] = paths
@@ -216,8 +208,7 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
             for split, paths in shards.items()}
 
   def _generate_examples(self, paths):
-    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
     for si, path in enumerate(paths):
-      for ex in generate.read_shard(path):
+      for ex in layout.read_shard(path):
         # Zero-padded keys sort in generation order (shuffling is disabled).
         yield f"{si:06d}_{ex['frame_index']:06d}", schema.to_record(ex)

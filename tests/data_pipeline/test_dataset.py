@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import generate
+from data_pipeline import layout
 from data_pipeline import presets
 from data_pipeline import reader
 from data_pipeline import schema
@@ -31,12 +32,12 @@ def smoke_dir(tmp_path_factory):
 def test_smoke_builds_all_configs_in_sequence_order(smoke_dir):
   fine, merged = [], []
   for name in sensors.ALL_CONFIGS:
-    assert generate.is_built("smoke", name, smoke_dir)
+    assert layout.is_built("smoke", name, smoke_dir)
     for split in presets.SPLITS:
       ds = reader.open_split("smoke", name, split, smoke_dir)
       seqs = SMOKE.sequences(split)
       assert len(ds) == len(seqs) * SMOKE.frames_per_sequence
-      assert ds.sequence_ids == [generate.sequence_id("smoke", name, t, r)
+      assert ds.sequence_ids == [layout.sequence_id("smoke", name, t, r)
                                  for t, r in seqs]
       for sid, (town, route) in zip(ds.sequence_ids, seqs):
         frames = ds.__getitems__(ds.sequence_indices(sid).tolist())
@@ -58,7 +59,7 @@ def test_smoke_builds_all_configs_in_sequence_order(smoke_dir):
   np.testing.assert_array_equal(
       merged, [schema.FINE_TO_MERGED[int(c)] for c in fine])
   # No raw shards remain once packed.
-  assert not os.listdir(os.path.join(smoke_dir, generate.RAW_DIRNAME,
+  assert not os.listdir(os.path.join(smoke_dir, layout.RAW_DIRNAME,
                                      "smoke"))
   # Windows of L consecutive frames for the [B, L] sampler.
   ds = reader.open_split("smoke", "base", "train", smoke_dir)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import generate
+from data_pipeline import layout
 from data_pipeline import presets
 from data_pipeline import reader
 from data_pipeline import schema
@@ -142,7 +143,7 @@ def test_half_written_shard_never_reads_as_complete(tmp_path, monkeypatch):
   ex = generate.produce_group(SMOKE, 0, 0, [sensors.get("base")],
                               world=fakes.World(),
                               simulator=fakes.simulator)["base"]
-  path = generate.shard_path(str(tmp_path), "smoke", "base", "train", 0, 0)
+  path = layout.shard_path(str(tmp_path), "smoke", "base", "train", 0, 0)
 
   def crash(f, **arrays):
     f.write(b"PK partial")
@@ -150,12 +151,12 @@ def test_half_written_shard_never_reads_as_complete(tmp_path, monkeypatch):
 
   monkeypatch.setattr(np, "savez", crash)
   with pytest.raises(OSError, match="disk full"):
-    generate.write_shard(path, ex, {})
+    layout.write_shard(path, ex, {})
   assert not os.path.exists(path)
   assert generate.plan(SMOKE, ["base"], str(tmp_path))[0].configs == ("base",)
   monkeypatch.undo()
-  generate.write_shard(path, ex, {})
-  back = generate.read_shard(path)
+  layout.write_shard(path, ex, {})
+  back = layout.read_shard(path)
   _assert_examples_equal({0: back}, {0: ex})
 
 
@@ -163,8 +164,8 @@ def test_shards_of_another_world_or_duration_are_rendered_again(tmp_path):
   ex = generate.produce_group(SMOKE, 2, 0, [sensors.get("base")],
                               world=fakes.World(),
                               simulator=fakes.simulator)["base"]
-  path = generate.shard_path(str(tmp_path), "smoke", "base", "train", 2, 0)
-  generate.write_shard(path, ex, {})
+  path = layout.shard_path(str(tmp_path), "smoke", "base", "train", 2, 0)
+  layout.write_shard(path, ex, {"world_version": generate.WORLD_VERSION})
   assert generate.shard_is_current(path, SMOKE)
   done = lambda: ("train", 2, 0) not in [
       (u.split, u.town, u.route)
@@ -206,13 +207,13 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path):
   part = tmp_path / "part"
   with pytest.raises(_Killed):
     _run(part, configs, after_unit=kill)
-  assert generate.is_built("smoke", "base", str(part))
-  assert not generate.is_built("smoke", "e7", str(part))
+  assert layout.is_built("smoke", "base", str(part))
+  assert not layout.is_built("smoke", "e7", str(part))
   with pytest.raises(reader.DatasetNotBuiltError):
     reader.open_split("smoke", "e7", "train", str(part))
   # Leftovers of a kill mid-write must not count as complete.
   town, route = SMOKE.sequences("train")[0]
-  stale = generate.shard_path(str(part / "evdg_raw"), "smoke", "e7",
+  stale = layout.shard_path(str(part / "evdg_raw"), "smoke", "e7",
                               "train", town, route) + ".tmp-999.npz"
   with open(stale, "wb") as f:
     f.write(b"garbage")
@@ -291,9 +292,9 @@ def test_shards_carry_fine_labels_and_read_format_1(tmp_path):
   ex = generate.produce_group(SMOKE, 0, 2, [sensors.get("base")],
                               world=fakes.World(),
                               simulator=fakes.simulator)["base"]
-  path = generate.shard_path(str(tmp_path), "smoke", "base", "train", 0, 2)
-  generate.write_shard(path, ex, {})
-  back = generate.read_shard(path)
+  path = layout.shard_path(str(tmp_path), "smoke", "base", "train", 0, 2)
+  layout.write_shard(path, ex, {})
+  back = layout.read_shard(path)
   assert all(b["fine_labels"].tolist() == [2] for b in back)
   _assert_examples_equal({0: back}, {0: ex})
   # A shard written before `fine_labels` (format 1) still reads, as -1.
@@ -302,13 +303,13 @@ def test_shards_carry_fine_labels_and_read_format_1(tmp_path):
   meta = json.loads(str(arrays["meta"]))
   arrays["meta"] = np.array(json.dumps(dict(meta, shard_format=1)))
   np.savez(path, **arrays)
-  old = generate.read_shard(path)
+  old = layout.read_shard(path)
   assert all(o["fine_labels"].tolist() == [-1] for o in old)
   np.testing.assert_array_equal(old[3]["labels"], ex[3]["labels"])
   arrays["meta"] = np.array(json.dumps(dict(meta, shard_format=99)))
   np.savez(path, **arrays)
   with pytest.raises(ValueError, match="shard format 99"):
-    generate.read_shard(path)
+    layout.read_shard(path)
 
 
 def test_dataset_built_before_fine_labels_still_reads(tmp_path,

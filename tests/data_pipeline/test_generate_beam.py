@@ -12,6 +12,7 @@ import time
 import pytest
 
 from data_pipeline import generate
+from data_pipeline import layout
 from data_pipeline import stats
 from tests.data_pipeline.test_generate import _assert_examples_equal
 from tests.data_pipeline.test_generate import _read_all
@@ -56,7 +57,7 @@ def test_beam_and_process_pool_write_identical_records(tmp_path, monkeypatch):
       stats.dataset_checksums("smoke", CONFIGS, str(pool)))
   _assert_examples_equal(_read_all(beam, CONFIGS), _read_all(pool, CONFIGS))
   # Nothing of the pipeline is left beside the dataset.
-  assert not list((beam / generate.RAW_DIRNAME).glob("smoke/beam-*"))
+  assert not list((beam / layout.RAW_DIRNAME).glob("smoke/beam-*"))
   # A second run finds everything built and starts no pipeline.
   again = generate.run("smoke", CONFIGS, str(beam), progress=False,
                        beam_runner="DirectRunner")
