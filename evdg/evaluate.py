@@ -33,6 +33,7 @@ from evdg import boxes as boxes_lib
 from evdg import coco
 from evdg import eval_protocol
 from evdg import input_pipeline
+from evdg import model_input
 from evdg import sensors
 from evdg.models import postprocess as post_lib
 from evdg.models import yolox_head
@@ -48,17 +49,15 @@ def make_eval_step(model, *, height, width, n_bins, clip, binning,
   dets: float32 [L, B, max_det, 7] rows (x1, y1, x2, y2, obj, cls_conf,
   cls) in input pixels; valid bool [L, B, max_det].
   """
-  # Imported here: evdg.train imports this module's users, not vice versa.
-  from evdg import train as train_lib  # pylint: disable=g-import-not-at-top
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
                                                                width))
 
   def step(variables, rnn, batch):
-    x = train_lib.event_histograms(batch, height=height, width=width,
+    x = model_input.event_histograms(batch, height=height, width=width,
                                    n_bins=n_bins, clip=clip, binning=binning)
     x = jnp.swapaxes(x, 0, 1)
     seq_len, b = x.shape[:2]
-    reset = train_lib.reset_mask(batch["reset"], seq_len)
+    reset = model_input.reset_mask(batch["reset"], seq_len)
     raw, new_rnn = model.apply(variables, x, rnn, reset, train=False)
     dec = yolox_head.decode_outputs(raw.reshape((-1,) + raw.shape[2:]),
                                     grids, strides)
@@ -107,8 +106,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
       batch = input_pipeline.collate(frames, max_boxes=1, config_index={
           config_name: 0}, min_events=data_cfg.min_events)
       batch["reset"] = np.full((slots,), c == 0)
-      batch = {k: v for k, v in batch.items()
-               if k.startswith("ev_") or k in ("window_s", "reset")}
+      batch = {k: batch[k] for k in ("events", "window_us", "reset")}
       dets, valid, rnn = eval_step(variables, rnn, batch)
       dets, valid = np.asarray(dets), np.asarray(valid)
       for b, s in enumerate(group):
@@ -362,7 +360,7 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
                      split="test", log=print) -> dict:
   """Restores `checkpoint` of a training workdir and evaluates it on every
   configuration in `configs` (names or 'all'); writes results.json/.md."""
-  from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+  from data_pipeline import layout  # pylint: disable=g-import-not-at-top
   from evdg import train as train_lib  # pylint: disable=g-import-not-at-top
   config, model, variables, step, (h, w) = train_lib.load_trained(
       workdir, checkpoint)
@@ -370,7 +368,7 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
     names = train_lib.eval_config_names(config)
   else:
     names = sensors.parse_names(configs)
-  data_dir = config.data.data_dir or generate.default_data_dir()
+  data_dir = config.data.data_dir or layout.default_data_dir()
   with config.unlocked():
     config.eval.configs = ",".join(names)
   train_lib.ensure_dataset(config, names, log)

@@ -27,7 +27,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from evdg.events.types import EVENT_DTYPE
+from evdg.events import histogram
 
 
 class FrameSource(Protocol):
@@ -138,46 +138,43 @@ class MixtureSampler:
       raise ValueError("sampler state does not match the batch layout")
 
 
-def bucket_size(n: int, minimum: int = 4096) -> int:
-  """The padded event count for `n` events: the next power of two."""
-  return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
-
-
 def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
             config_index: dict[str, int], min_events: int = 4096,
-            max_events: int | None = None) -> dict[str, np.ndarray]:
+            max_events: int | None = None) -> dict[str, Any]:
   """Pads a [B][L] grid of schema examples into fixed-shape arrays.
 
   Args:
     frames: frames[b][l] = schema example (all of one resolution).
     max_boxes: M, boxes per frame are padded (or, if more, the largest kept).
     config_index: configuration name -> integer id (for per-config logging).
-    min_events: the smallest event bucket.
+    min_events: the smallest event bucket (`histogram.bucket_size`).
     max_events: if set, a hard cap on the bucket; a window with more events
       raises (nothing is ever dropped silently).
   Returns:
     dict with
-      ev_t      float32 [B, L, N] seconds since the window start,
-      ev_x, ev_y int32 [B, L, N], ev_p int32 [B, L, N],
-      ev_valid  bool [B, L, N],
-      window_s  float32 [B, L] window lengths in seconds,
+      events    {t int32 us since the window start, x, y uint16, p uint8,
+                 valid bool}, each [B, L, N] (`histogram.pad_events` rows),
+      window_us int32 [B, L] window lengths in microseconds,
       boxes     float32 [B, L, M, 4] (x, y, w, h) top-left pixels,
       labels    int32 [B, L, M], box_valid bool [B, L, M],
       config_id int32 [B], frame_index int32 [B, L].
   """
   B, L = len(frames), len(frames[0])
-  counts = [[f["events"].shape[0] for f in row] for row in frames]
-  n = bucket_size(max(max(c) for c in counts), min_events)
+  most = max(f["events"].shape[0] for row in frames for f in row)
+  n = histogram.bucket_size(most, min_events)
   if max_events is not None and n > max_events:
-    raise ValueError(f"a window holds {max(max(c) for c in counts)} events, "
-                     f"more than max_events={max_events}")
+    raise ValueError(f"a window holds {most} events, more than "
+                     f"max_events={max_events}")
+  events = {
+      "t": np.zeros((B, L, n), np.int32),
+      "x": np.zeros((B, L, n), np.uint16),
+      "y": np.zeros((B, L, n), np.uint16),
+      "p": np.zeros((B, L, n), np.uint8),
+      "valid": np.zeros((B, L, n), bool),
+  }
   out = {
-      "ev_t": np.zeros((B, L, n), np.float32),
-      "ev_x": np.zeros((B, L, n), np.int32),
-      "ev_y": np.zeros((B, L, n), np.int32),
-      "ev_p": np.zeros((B, L, n), np.int32),
-      "ev_valid": np.zeros((B, L, n), bool),
-      "window_s": np.zeros((B, L), np.float32),
+      "events": events,
+      "window_us": np.zeros((B, L), np.int32),
       "boxes": np.zeros((B, L, max_boxes, 4), np.float32),
       "labels": np.zeros((B, L, max_boxes), np.int32),
       "box_valid": np.zeros((B, L, max_boxes), bool),
@@ -187,17 +184,9 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
   for b, row in enumerate(frames):
     out["config_id"][b] = config_index[row[0]["config"]]
     for l, f in enumerate(row):
-      ev = f["events"]
-      k = ev.shape[0]
-      assert ev.dtype == EVENT_DTYPE
-      # Relative int64 us first, then float32 s: exact to well below 1 us
-      # inside a window of <= 1 s.
-      out["ev_t"][b, l, :k] = (ev["t"] - f["t_start_us"]) * 1e-6
-      out["ev_x"][b, l, :k] = ev["x"]
-      out["ev_y"][b, l, :k] = ev["y"]
-      out["ev_p"][b, l, :k] = ev["p"]
-      out["ev_valid"][b, l, :k] = True
-      out["window_s"][b, l] = (f["t_end_us"] - f["t_start_us"]) * 1e-6
+      histogram.pad_events(f["events"], n, f["t_start_us"],
+                           out={k: v[b, l] for k, v in events.items()})
+      out["window_us"][b, l] = f["t_end_us"] - f["t_start_us"]
       out["frame_index"][b, l] = f["frame_index"]
       m = f["boxes"].shape[0]
       boxes, labels = f["boxes"], f["labels"]
@@ -258,10 +247,10 @@ class BatchIterator:
     bucket = self.bucket
     if self.agree is not None:
       most = max(f["events"].shape[0] for row in frames for f in row)
-      bucket = self.agree(bucket_size(most, bucket))
+      bucket = self.agree(histogram.bucket_size(most, bucket))
     batch = collate(frames, self.max_boxes, self.config_index,
                     bucket, self.max_events)
-    self.bucket = batch["ev_t"].shape[-1]
+    self.bucket = batch["events"]["t"].shape[-1]
     batch["reset"] = np.asarray([s.reset for s in slots], bool)
     batch["stream_row"] = np.asarray([s.stream for s in slots], bool)
     batch["aug_seed"] = np.asarray([s.aug_seed for s in slots], np.int32)

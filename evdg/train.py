@@ -31,6 +31,7 @@ import optax
 import tqdm
 
 from data_pipeline import generate
+from data_pipeline import layout
 from data_pipeline import reader
 from evdg import augment as augment_lib
 from evdg import boxes as boxes_lib
@@ -40,10 +41,10 @@ from evdg import evaluate
 from evdg import input_pipeline
 from evdg import losses
 from evdg import metrics_log
+from evdg import model_input
 from evdg import optim
 from evdg import sensors
 from evdg import sharding
-from evdg.events import histogram
 from evdg.models import detector
 from evdg.models import h2 as h2_lib
 
@@ -74,22 +75,6 @@ def build_model(model_config: ml_collections.ConfigDict):
 
 def uses_s5(model_config) -> bool:
   return model_config.backbone.temporal == "s5"
-
-
-def event_histograms(batch, *, height, width, n_bins, clip, binning):
-  """Padded events [B, L, N] -> float32 model input [B, L, H, W, 2*n_bins]."""
-  hist = histogram.stacked_histogram_batch(
-      {"t": batch["ev_t"], "x": batch["ev_x"], "y": batch["ev_y"],
-       "p": batch["ev_p"], "valid": batch["ev_valid"]},
-      batch["window_s"], height=height, width=width, n_bins=n_bins,
-      clip=clip, binning=binning)
-  return jnp.moveaxis(hist, 2, -1).astype(jnp.float32)
-
-
-def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:
-  """bool [B] 'reset before the chunk' -> bool [L, B] (True only at l=0)."""
-  first = jnp.arange(seq_len)[:, None] == 0
-  return first & reset_rows[None, :]
 
 
 def create_train_state(config, model, tx, rng, height, width) -> TrainState:
@@ -126,8 +111,8 @@ def make_train_step(config, model, tx, schedule, height, width):
   use_h2 = lc.h2_weight > 0 and uses_s5(config.model)
 
   def step_fn(state: TrainState, batch):
-    seq_len = batch["ev_t"].shape[1]
-    x = event_histograms(batch, height=height, width=width,
+    seq_len = batch["window_us"].shape[1]
+    x = model_input.event_histograms(batch, height=height, width=width,
                          n_bins=dc.n_bins, clip=dc.clip, binning=dc.binning)
     boxes, box_valid = batch["boxes"], batch["box_valid"]
     if aug_random.enabled:
@@ -146,7 +131,7 @@ def make_train_step(config, model, tx, schedule, height, width):
       x, boxes, box_valid = jax.vmap(augment_row)(
           batch["aug_seed"], batch["stream_row"], x, boxes, box_valid)
     x = jnp.swapaxes(x, 0, 1)  # [L, B, H, W, C]
-    reset = reset_mask(batch["reset"], seq_len)
+    reset = model_input.reset_mask(batch["reset"], seq_len)
     # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
     gt = boxes_lib.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
         (-1,) + boxes.shape[2:])
@@ -265,16 +250,16 @@ def ensure_dataset(config, names: Sequence[str], log=print) -> str:
   The default run trains on the built-in `small` preset and builds it
   first if needed (a killed build resumes where it stopped).
   """
-  data_dir = config.data.data_dir or generate.default_data_dir()
+  data_dir = config.data.data_dir or layout.default_data_dir()
   if is_real_data(config):
     return data_dir
   missing = [n for n in dict.fromkeys(names)
-             if not generate.is_built(config.data.preset, n, data_dir)]
+             if not layout.is_built(config.data.preset, n, data_dir)]
   if missing:
     if not config.data.build_if_missing:
       raise reader.DatasetNotBuiltError(
           f"dataset {config.data.preset!r} lacks {missing}; build it with "
-          f"{generate.build_command(config.data.preset, missing)}")
+          f"{layout.build_command(config.data.preset, missing)}")
     log(f"Building dataset {config.data.preset!r} for {missing} in "
         f"{data_dir} ...")
     generate.run(config.data.preset, missing, data_dir,
@@ -487,7 +472,7 @@ def load_trained(workdir, which: str = "best"):
   """
   config = load_config(workdir)
   names, _ = mixture_of(config)
-  data_dir = config.data.data_dir or generate.default_data_dir()
+  data_dir = config.data.data_dir or layout.default_data_dir()
   src = open_source(config, "train", names[:1], data_dir)
   f = src.frame(names[0], src.sequences(names[0])[0], 0)
   height, width = f["height"], f["width"]

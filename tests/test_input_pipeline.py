@@ -87,16 +87,21 @@ def test_collate_shapes_and_padding(source):
                           seq_len=4, mode="random")
   it = ip.BatchIterator(source, smp, max_boxes=2, min_events=16)
   slots, batch = next(it)
-  n = batch["ev_t"].shape[-1]
+  ev = batch["events"]
+  n = ev["t"].shape[-1]
   assert n >= 16 and n & (n - 1) == 0
   assert batch["boxes"].shape == (3, 4, 2, 4) and batch["reset"].all()
   f = source.frame(slots[1].config, slots[1].sequence_id, slots[1].start + 2)
   k = f["events"].shape[0]
-  assert batch["ev_valid"][1, 2].sum() == k
-  np.testing.assert_array_equal(batch["ev_x"][1, 2, :k], f["events"]["x"])
-  t_rel = batch["ev_t"][1, 2, :k]
-  assert np.all((t_rel >= 0) & (t_rel < batch["window_s"][1, 2]))
-  assert batch["window_s"][1, 2] == pytest.approx(0.05)
+  assert ev["valid"][1, 2].sum() == k
+  np.testing.assert_array_equal(ev["x"][1, 2, :k], f["events"]["x"])
+  # Whole microseconds from the window start, exactly.
+  np.testing.assert_array_equal(ev["t"][1, 2, :k],
+                                f["events"]["t"] - f["t_start_us"])
+  assert ev["t"].dtype == np.int32
+  assert np.all((ev["t"][1, 2, :k] >= 0)
+                & (ev["t"][1, 2, :k] < batch["window_us"][1, 2]))
+  assert batch["window_us"][1, 2] == 50_000
 
 
 def test_collate_caps_boxes_and_events():

@@ -16,21 +16,22 @@ outside the image or a polarity other than 0/1 are ignored. Counts never wrap
 afterwards, or, faster on CPU, uint8 saturating increments `c + (c < clip)`,
 which give the identical result.
 
-Time and exactness. Inside jit, times are float32 seconds relative to the
-window start (the project convention). Event times are whole microseconds, and
-`round(t * 1e6)` recovers the integer microsecond exactly for |t| < 8 s
-(float32 seconds carry ~2^-24 relative error; tested exhaustively over
-[0, 2^22) us). Bins are then computed in integer arithmetic: a float32
-estimate of `dt * n_bins / span` followed by an exact int32 correction of
-+-1. The correction is needed because XLA rewrites `a / s` into
-`a * (1 / s)`, which is not correctly rounded and moves events that sit
+Time and exactness. Event times stay whole microseconds everywhere: inside
+jit they are int32 microseconds relative to the window start (the project
+convention; `pad_events` makes them from int64 absolute times), so no float
+round trip can move an event. Bins are computed in integer arithmetic: a
+float32 estimate of `dt * n_bins / span` followed by an exact int32
+correction of +-1. The correction is needed because XLA rewrites `a / s`
+into `a * (1 / s)`, which is not correctly rounded and moves events that sit
 exactly on a bin edge. The result equals the integer rule for every event of
-a window with `span_us * n_bins < 2^31` (and |t| < 8 s).
+a window with `span_us * n_bins < 2^31` (and |dt| < 2^22 us, where the
+float32 estimate is within one of the exact quotient).
 
 Host side: `stacked_histogram` takes an `EVENT_DTYPE` array and int64
 microsecond window edges, pads the events to a power-of-two bucket so that one
 trace serves every window of similar size, and returns a NumPy array.
-`pad_events` is the padding step on its own, for data loaders.
+`pad_events` is the padding step on its own, for data loaders, and
+`bucket_size` the one rule for padded lengths.
 """
 
 from __future__ import annotations
@@ -47,18 +48,13 @@ from evdg.events.types import EVENT_DTYPE
 BINNINGS = ("window", "rvt")
 ACCUMULATE = ("auto", "saturate", "int32")
 
-# Relative times beyond this many microseconds no longer survive the
-# float32-seconds round trip exactly (measured: the first failure is at
-# 8 000 007 us); keep a safety margin.
+# Relative times (us) must stay below this: int32 products `dt * n_bins` do
+# not overflow and the float32 estimate of a bin stays within one of the
+# exact quotient (4.19 s, far beyond a detector window).
 MAX_ABS_REL_US = 1 << 22
 # int32 products `dt * n_bins` must not overflow.
 _MAX_SPAN_TIMES_BINS = (1 << 31) - 1
 _MIN_BUCKET = 1024
-
-
-def _to_us(t: jax.Array) -> jax.Array:
-  """float32 seconds -> int32 whole microseconds (exact for |t| < 8 s)."""
-  return jnp.round(t.astype(jnp.float32) * jnp.float32(1e6)).astype(jnp.int32)
 
 
 def _floor_div_bins(num_dt: jax.Array, span: jax.Array,
@@ -78,7 +74,7 @@ def _floor_div_bins(num_dt: jax.Array, span: jax.Array,
 
 def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
                           p: jax.Array, valid: jax.Array, t_end: jax.Array,
-                          t_start: jax.Array | float = 0.0, *, height: int,
+                          t_start: jax.Array | int = 0, *, height: int,
                           width: int, n_bins: int = 10, clip: int = 10,
                           binning: str = "window",
                           accumulate: str = "auto") -> jax.Array:
@@ -86,18 +82,18 @@ def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
 
   Shapes are fixed by the padding, and the window edges are traced, so one
   trace serves every window and every number of valid events. For a batch
-  [B, L, N], `jax.vmap` twice (window edges [B, L] or broadcast scalars).
+  [B, L, N], see `stacked_histogram_batch`.
 
   Args:
-    t: float32 [N], event times in seconds relative to the window start
-      origin (whole microseconds, |t| < 8 s; see the module docstring).
+    t: int32 [N], event times in whole microseconds relative to an origin
+      (usually the window start, as `pad_events` gives them; |t| < 2^22).
     x: int [N] pixel column in [0, width); others are dropped.
     y: int [N] pixel row in [0, height); others are dropped.
     p: int [N] polarity, 0 = OFF, 1 = ON; other values are dropped.
     valid: bool [N], False for padding.
-    t_end: float32 scalar, window end in seconds (exclusive), same origin as
-      `t`; must be > t_start (not checked inside jit).
-    t_start: float32 scalar, window start in seconds (inclusive).
+    t_end: int32 scalar, window end in microseconds (exclusive), same origin
+      as `t`; must be > t_start (not checked inside jit).
+    t_start: int32 scalar, window start in microseconds (inclusive).
     height: image height H in pixels (static).
     width: image width W in pixels (static).
     n_bins: number of time bins per polarity (static, >= 1).
@@ -114,9 +110,10 @@ def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
   if accumulate not in ACCUMULATE:
     raise ValueError(f"accumulate must be one of {ACCUMULATE}, got "
                      f"{accumulate!r}")
-  ts_us = _to_us(jnp.asarray(t_start))
-  te_us = _to_us(jnp.asarray(t_end))
-  return _histogram_us(_to_us(t) - ts_us, x, y, p, valid, te_us - ts_us,
+  t = jnp.asarray(t).astype(jnp.int32)
+  t_start = jnp.asarray(t_start).astype(jnp.int32)
+  t_end = jnp.asarray(t_end).astype(jnp.int32)
+  return _histogram_us(t - t_start, x, y, p, valid, t_end - t_start,
                        height=height, width=width, n_bins=n_bins, clip=clip,
                        binning=binning, accumulate=accumulate)
 
@@ -196,8 +193,8 @@ def _host_histogram_jit(dt, x, y, p, n_valid, span, *, height, width, n_bins,
                         clip, binning):
   """The host wrapper's entry: the first n_valid of [N] entries are events.
 
-  Integer microseconds and a count instead of float seconds and a mask: the
-  host then prepares the window with one subtraction and three copies.
+  A count instead of a mask: the host then prepares the window with one
+  subtraction and three copies.
   """
   valid = jnp.arange(dt.shape[0]) < n_valid
   return _histogram_us(dt, x, y, p, valid, span, height=height, width=width,
@@ -205,9 +202,13 @@ def _host_histogram_jit(dt, x, y, p, n_valid, span, *, height, width, n_bins,
                        accumulate="auto")
 
 
-def bucket_size(n: int) -> int:
-  """The padded length for `n` events: the next power of two, >= 1024."""
-  return max(_MIN_BUCKET, 1 << max(int(n) - 1, 0).bit_length())
+def bucket_size(n: int, minimum: int = _MIN_BUCKET) -> int:
+  """The padded length for `n` events: the next power of two, >= minimum.
+
+  The one rule for padded event counts (the host histogram and the
+  training / evaluation batches, whose `minimum` is `data.min_events`).
+  """
+  return max(int(minimum), 1 << max(int(n) - 1, 0).bit_length())
 
 
 def _check_events(events: np.ndarray) -> None:
@@ -219,8 +220,9 @@ def _check_events(events: np.ndarray) -> None:
     raise ValueError(f"events must be 1-D, got shape {events.shape}")
 
 
-def pad_events(events: np.ndarray, n: int,
-               t_start_us: int) -> dict[str, np.ndarray]:
+def pad_events(events: np.ndarray, n: int, t_start_us: int,
+               out: dict[str, np.ndarray] | None = None
+               ) -> dict[str, np.ndarray]:
   """Pads an event array to a fixed length with a validity mask.
 
   Args:
@@ -228,15 +230,17 @@ def pad_events(events: np.ndarray, n: int,
       (4.19 s) of `t_start_us`.
     n: padded length.
     t_start_us: int, the origin of the relative times (the window start).
+    out: optional arrays to fill instead of new ones (e.g. rows of a
+      batch): 't', 'x', 'y', 'p', 'valid', each of length n and zero.
 
   Returns:
-    A dict of NumPy arrays of length n: 't' float32 seconds relative to
-    `t_start_us`, 'x', 'y' uint16, 'p' uint8, 'valid' bool (True for the
-    first K entries). Padded entries are zero.
+    A dict of NumPy arrays of length n (`out` when given): 't' int32
+    microseconds relative to `t_start_us`, 'x', 'y' uint16, 'p' uint8,
+    'valid' bool (True for the first K entries). Padded entries are zero.
 
   Raises:
-    ValueError: on a wrong dtype, K > n, or times too far from the origin to
-      be exact in float32 seconds.
+    ValueError: on a wrong dtype, K > n, or times too far from the origin
+      (see MAX_ABS_REL_US).
   """
   _check_events(events)
   k = events.shape[0]
@@ -246,17 +250,17 @@ def pad_events(events: np.ndarray, n: int,
   if k and np.abs(rel).max() >= MAX_ABS_REL_US:
     raise ValueError(
         f"event times must lie within {MAX_ABS_REL_US} us of t_start_us "
-        f"(float32 seconds are exact only there), got offsets in "
+        f"(int32 binning is exact only there), got offsets in "
         f"[{rel.min()}, {rel.max()}] us")
-  out = {
-      "t": np.zeros((n,), np.float32),
-      "x": np.zeros((n,), np.uint16),
-      "y": np.zeros((n,), np.uint16),
-      "p": np.zeros((n,), np.uint8),
-      "valid": np.zeros((n,), bool),
-  }
-  # int64 -> float64 seconds is exact to ~1e-16; one rounding to float32.
-  out["t"][:k] = (rel * 1e-6).astype(np.float32)
+  if out is None:
+    out = {
+        "t": np.zeros((n,), np.int32),
+        "x": np.zeros((n,), np.uint16),
+        "y": np.zeros((n,), np.uint16),
+        "p": np.zeros((n,), np.uint8),
+        "valid": np.zeros((n,), bool),
+    }
+  out["t"][:k] = rel
   out["x"][:k] = events["x"]
   out["y"][:k] = events["y"]
   out["p"][:k] = events["p"]
@@ -355,26 +359,26 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
   return np.asarray(hist)
 
 
-def stacked_histogram_batch(batch: Mapping[str, jax.Array], t_end: jax.Array,
-                            *, height: int, width: int, n_bins: int = 10,
-                            clip: int = 10,
+def stacked_histogram_batch(events: Mapping[str, jax.Array],
+                            t_end: jax.Array, *, height: int, width: int,
+                            n_bins: int = 10, clip: int = 10,
                             binning: str = "window") -> jax.Array:
   """`stacked_histogram_jax` over leading batch axes (e.g. [B, L, N]).
 
   Args:
-    batch: dict with 't', 'x', 'y', 'p', 'valid', each [..., N] (as from
-      `pad_events`, stacked); times relative to each window's start.
-    t_end: float32 [...] (or scalar) window lengths in seconds.
+    events: dict with 't' (int32 us from each window's start), 'x', 'y',
+      'p', 'valid', each [..., N] (`pad_events` rows, stacked).
+    t_end: int32 [...] (or scalar) window lengths in microseconds.
     height, width, n_bins, clip, binning: as in `stacked_histogram_jax`.
 
   Returns:
     uint8 [..., 2 * n_bins, H, W].
   """
-  lead = batch["t"].shape[:-1]
-  t_end = jnp.broadcast_to(jnp.asarray(t_end, jnp.float32), lead)
+  lead = events["t"].shape[:-1]
+  t_end = jnp.broadcast_to(jnp.asarray(t_end, jnp.int32), lead)
   fn = functools.partial(stacked_histogram_jax, height=height, width=width,
                          n_bins=n_bins, clip=clip, binning=binning)
   for _ in lead:
     fn = jax.vmap(fn)
-  return fn(batch["t"], batch["x"], batch["y"], batch["p"], batch["valid"],
-            t_end)
+  return fn(events["t"], events["x"], events["y"], events["p"],
+            events["valid"], t_end)

@@ -63,7 +63,7 @@ def test_accumulators_agree(binning):
   ev = histogram.pad_events(_random_events(rng, 3000, 0, 20_000), n, 0)
   f = functools.partial(histogram.stacked_histogram_jax, height=H, width=W,
                         binning=binning)
-  args = (ev["t"], ev["x"], ev["y"], ev["p"], ev["valid"], np.float32(0.02))
+  args = (ev["t"], ev["x"], ev["y"], ev["p"], ev["valid"], np.int32(20_000))
   sat = jax.jit(functools.partial(f, accumulate="saturate"))(*args)
   add = jax.jit(functools.partial(f, accumulate="int32"))(*args)
   np.testing.assert_array_equal(np.asarray(sat), np.asarray(add))
@@ -92,16 +92,6 @@ def test_window_edges_exact():
   assert got[8, k // W % H, k % W] == 1
 
 
-def test_float_seconds_round_trip_exact():
-  # Every whole microsecond in [0, 2^22) survives us -> float32 s -> us.
-  dt = np.arange(histogram.MAX_ABS_REL_US, dtype=np.int64)
-  t = (dt * 1e-6).astype(np.float32)
-  back = np.asarray(jax.jit(histogram._to_us)(t))
-  np.testing.assert_array_equal(back, dt)
-  np.testing.assert_array_equal(np.asarray(jax.jit(histogram._to_us)(-t)),
-                                -dt)
-
-
 @pytest.mark.parametrize("clip", [10, 255])
 def test_no_wrap_in_one_cell(clip):
   # 300 events in one cell: a uint8 accumulator would wrap to 44 (and 256
@@ -115,7 +105,7 @@ def test_no_wrap_in_one_cell(clip):
         histogram.stacked_histogram_jax, height=H, width=W, n_bins=2,
         clip=clip, accumulate=accumulate))(
             padded["t"], padded["x"], padded["y"], padded["p"],
-            padded["valid"], np.float32(1e-3))
+            padded["valid"], np.int32(1000))
     got = np.asarray(got)
     assert got[2, 2, 3] == clip
     assert got.sum() == clip
@@ -139,7 +129,7 @@ def test_one_trace_for_every_window_and_count():
     ev = _random_events(rng, k, 0, span)
     p = histogram.pad_events(ev, n, 0)
     got = fn(p["t"], p["x"], p["y"], p["p"], p["valid"],
-             np.float32(span * 1e-6), height=H, width=W, binning="rvt")
+             np.int32(span), height=H, width=W, binning="rvt")
     np.testing.assert_array_equal(
         np.asarray(got), _reference(ev, H, W, 0, span, 10, 10, "rvt"))
   # The host wrapper reuses its trace within a bucket, too.
@@ -163,7 +153,7 @@ def test_vmap_over_batch_and_steps():
            for k in pads[0][0]}
   got = np.asarray(jax.jit(functools.partial(
       histogram.stacked_histogram_batch, height=H, width=W, n_bins=4))(
-          batch, (spans * 1e-6).astype(np.float32)))
+          batch, spans.astype(np.int32)))
   assert got.shape == (b, l, 8, H, W)
   for i in range(b):
     for j in range(l):
@@ -173,12 +163,12 @@ def test_vmap_over_batch_and_steps():
 
 
 def test_jax_drops_out_of_image_and_bad_polarity():
-  t = jnp.zeros(4, jnp.float32)
+  t = jnp.zeros(4, jnp.int32)
   got = jax.jit(functools.partial(
       histogram.stacked_histogram_jax, height=H, width=W))(
       t, jnp.array([W, 1, 1, 0]), jnp.array([0, H, 1, 0]),
       jnp.array([0, 0, 2, 1]), jnp.array([True, True, True, False]),
-      jnp.float32(1e-3))
+      jnp.int32(1000))
   assert not np.asarray(got).any()
 
 
@@ -186,10 +176,15 @@ def test_pad_events():
   ev = make_events([100, 250, 40], [1, 2, 3], [4, 5, 6], [1, 0, 1])
   out = histogram.pad_events(ev, 8, 50)
   assert {k: v.dtype for k, v in out.items()} == {
-      "t": np.float32, "x": np.uint16, "y": np.uint16, "p": np.uint8,
+      "t": np.int32, "x": np.uint16, "y": np.uint16, "p": np.uint8,
       "valid": np.bool_}
   np.testing.assert_array_equal(out["valid"], [1, 1, 1, 0, 0, 0, 0, 0])
-  np.testing.assert_allclose(out["t"][:3], [50e-6, 200e-6, -10e-6])
+  np.testing.assert_array_equal(out["t"], [50, 200, -10, 0, 0, 0, 0, 0])
+  # Into given arrays (a batch row), without a copy.
+  row = {k: np.zeros_like(v) for k, v in out.items()}
+  assert histogram.pad_events(ev, 8, 50, out=row) is row
+  for k in out:
+    np.testing.assert_array_equal(row[k], out[k])
   np.testing.assert_array_equal(out["x"], [1, 2, 3, 0, 0, 0, 0, 0])
   with pytest.raises(ValueError, match="do not fit"):
     histogram.pad_events(ev, 2, 0)
@@ -197,6 +192,8 @@ def test_pad_events():
     histogram.pad_events(ev, 8, -(1 << 23))
   assert histogram.bucket_size(0) == 1024
   assert histogram.bucket_size(1025) == 2048
+  assert histogram.bucket_size(10, 4096) == 4096
+  assert histogram.bucket_size(5000, 4096) == 8192
 
 
 def test_bad_input():

@@ -1,0 +1,39 @@
+"""What the detector sees, made inside jit from a collated batch.
+
+Training and evaluation share these two steps:
+
+* `event_histograms`: the padded events of every (row, step) of a batch
+  (`input_pipeline.collate`: int32 microseconds from each window's start)
+  -> stacked histograms, float32 [B, L, H, W, 2 * n_bins] (NHWC per step);
+* `reset_mask`: which rows start a new sequence -> the per-step reset flags
+  the recurrent detector takes.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from evdg.events import histogram
+
+
+def event_histograms(batch, *, height: int, width: int, n_bins: int,
+                     clip: int, binning: str) -> jax.Array:
+  """Padded events [B, L, N] -> float32 model input [B, L, H, W, 2*n_bins].
+
+  Args:
+    batch: a collated batch with `events` ({t, x, y, p, valid}, each
+      [B, L, N]) and `window_us` (int32 [B, L] window lengths).
+    height, width: the input size in pixels.
+    n_bins, clip, binning: the histogram settings (`config.data`).
+  """
+  hist = histogram.stacked_histogram_batch(
+      batch["events"], batch["window_us"], height=height, width=width,
+      n_bins=n_bins, clip=clip, binning=binning)
+  return jnp.moveaxis(hist, 2, -1).astype(jnp.float32)
+
+
+def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:
+  """bool [B] 'reset before the chunk' -> bool [L, B] (True only at l=0)."""
+  first = jnp.arange(seq_len)[:, None] == 0
+  return first & reset_rows[None, :]
