@@ -37,7 +37,7 @@ def _events(n, height, width, seed=0):
   t_us = np.sort(rng.integers(0, SPAN_US, n))
   return {
       "t_us": t_us,
-      "t": (t_us * 1e-6).astype(np.float32),
+      "t": t_us.astype(np.int32),  # whole us from the window start
       "x": rng.integers(0, width, n).astype(np.uint16),
       "y": rng.integers(0, height, n).astype(np.uint16),
       "p": rng.integers(0, 2, n).astype(np.uint8),
@@ -62,8 +62,8 @@ def _variant_fns(height, width):
   size = 2 * N_BINS * height * width
 
   def flat_index(t, x, y, p):
-    b = jnp.clip(jnp.floor(histogram._to_us(t).astype(jnp.float32)
-                           * (N_BINS / SPAN_US)), 0, N_BINS - 1)
+    b = jnp.clip(jnp.floor(t.astype(jnp.float32) * (N_BINS / SPAN_US)), 0,
+                 N_BINS - 1)
     return ((p.astype(jnp.int32) * N_BINS + b.astype(jnp.int32)) * height
             + y.astype(jnp.int32)) * width + x.astype(jnp.int32)
 
@@ -99,7 +99,7 @@ def run(n_events: int, shapes, repeats: int) -> None:
 
     dev = {k: jax.device_put(ev[k]) for k in ("t", "x", "y", "p")}
     dev["valid"] = jax.device_put(np.ones(n_events, bool))
-    span = jax.device_put(np.float32(SPAN_US * 1e-6))
+    span = jax.device_put(np.int32(SPAN_US))
     fns = {}
     for binning, acc in (("window", "saturate"), ("rvt", "saturate"),
                          ("window", "int32"), ("rvt", "int32")):
