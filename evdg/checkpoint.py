@@ -20,6 +20,11 @@ restores and verifies is used, each newer bad one is moved aside to
 one-line warning, and only when no step is readable does it raise
 `CheckpointError`, changing nothing.
 
+Restoring a trained model. `load_trained(workdir, which)` rebuilds the
+model and the state's structure from `<workdir>/config.json` (the resolved
+config the run wrote, with the input size it trained at as `data.height`
+and `data.width`) and restores the chosen step; it needs no dataset.
+
 Several processes (multi-host training). Every process calls `save` and the
 restores with the same arguments: orbax writes each array shard once (the
 replicated leaves from the primary host, process 0) and coordinates the
@@ -32,6 +37,7 @@ is unverified (orbax's own checks still apply).
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import pathlib
@@ -40,12 +46,15 @@ import zlib
 
 from absl import logging
 import jax
+import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import multihost
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 from evdg import errors
+from evdg import optim
+from evdg import train_state as train_state_lib
 
 CheckpointError = errors.CheckpointError
 
@@ -285,3 +294,76 @@ class Checkpointer:
 
   def close(self) -> None:
     self.manager.close()
+
+
+# ---------------------------------------------------------------------------
+# Trained models.
+
+
+def with_input_size(config: ml_collections.ConfigDict, height: int,
+                    width: int) -> ml_collections.ConfigDict:
+  """A copy of `config` that records the input size (`data.height`,
+  `data.width`), as a run saves it to config.json."""
+  out = copy.deepcopy(config)
+  with out.unlocked():
+    out.data.height = int(height)
+    out.data.width = int(width)
+  return out
+
+
+def input_size(config) -> tuple[int, int] | None:
+  """(height, width) recorded in a saved config, or None (a run from before
+  the size was saved)."""
+  data = config.get("data", {})
+  if "height" in data and "width" in data:
+    return int(data["height"]), int(data["width"])
+  return None
+
+
+def load_config(workdir) -> ml_collections.ConfigDict:
+  """The resolved config a run wrote to `<workdir>/config.json`."""
+  path = pathlib.Path(workdir) / "config.json"
+  if not path.exists():
+    raise FileNotFoundError(f"{path} not found: is {workdir} a training "
+                            "workdir of python -m evdg.main?")
+  return ml_collections.ConfigDict(json.loads(path.read_text()))
+
+
+def load_trained(workdir, which: str | int = "best",
+                 frame_size: tuple[int, int] | None = None):
+  """Restores a trained model for evaluation.
+
+  Args:
+    workdir: a training workdir.
+    which: "best" (validation AP), "last" or a step number.
+    frame_size: (height, width) for a workdir whose config.json does not
+      record the input size (runs from before it was saved); ignored
+      otherwise.
+
+  Returns:
+    (config, model, variables, step, (height, width)).
+
+  Raises:
+    CheckpointError: no such step, or it is unreadable.
+    ValueError: the input size is neither saved nor given.
+  """
+  config = load_config(workdir)
+  size = input_size(config) or frame_size
+  if size is None:
+    raise ValueError(f"{workdir}/config.json does not record the input size "
+                     "(data.height, data.width); pass frame_size")
+  height, width = (int(v) for v in size)
+  model = train_state_lib.build_model(config.model)
+  tx, _ = optim.make_optimizer(config.optim, config.train.steps)
+  ckpt = Checkpointer(workdir, keep=config.train.keep_checkpoints)
+  try:
+    step = ckpt.resolve(which)
+    abstract = jax.eval_shape(lambda: train_state_lib.create_train_state(
+        config, model, tx, jax.random.key_data(jax.random.key(0)), height,
+        width))
+    state, _ = ckpt.restore(step, abstract)
+  finally:
+    ckpt.close()
+  return (config, model, {"params": state.params,
+                          "batch_stats": state.batch_stats}, step,
+          (height, width))

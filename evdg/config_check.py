@@ -11,6 +11,8 @@
   optim / augment / loss / eval fields. `--config.train.steps=-5` used to
   train nothing and then fail at evaluation with "no checkpoints"; now it
   is refused before the first step, with every bad field in one message.
+  The data source's own checks (a known preset, a recordings folder) come
+  in through `extra` from `data_pipeline.sources.validate`.
 
 Only fields this module knows are checked; fields it does not know (new
 ones, the model block, which `evdg.models` validates when it builds) pass.
@@ -138,7 +140,8 @@ RULES: dict[str, Rule] = {
     "seed": integer(),
     "num_devices": integer(0),
     "progress": boolean,
-    "data.source": one_of("synthetic", "npz"),
+    # Which sources exist is data_pipeline.sources' business (`extra`).
+    "data.source": text,
     "data.npz_dir": text,
     "data.preset": text,
     "data.data_dir": text,
@@ -195,7 +198,7 @@ def _get(config, path: str):
   return node
 
 
-def _cross_checks(config) -> Iterable[str]:
+def _cross_checks(config, sensor_names: bool) -> Iterable[str]:
   """Rules between fields, and names that must resolve."""
   def has(path):
     try:
@@ -204,22 +207,13 @@ def _cross_checks(config) -> Iterable[str]:
     except KeyError:
       return False
 
-  real_data = has("data.source") and config.data.source == "npz"
-  if real_data and has("data.npz_dir") and not config.data.npz_dir:
-    yield ("data.npz_dir must name the converted recordings when "
-           "data.source=npz")
-  if not real_data and has("data.preset"):
-    from data_pipeline import presets  # pylint: disable=g-import-not-at-top
-    if config.data.preset not in presets.PRESETS:
-      yield (f"data.preset={config.data.preset!r} must be one of "
-             f"{', '.join(presets.PRESETS)}")
   from evdg import sensors  # pylint: disable=g-import-not-at-top
   if has("mixture.names"):
     try:
-      sensors.parse_mixture(config.mixture, validate_names=not real_data)
+      sensors.parse_mixture(config.mixture, validate_names=sensor_names)
     except (ValueError, TypeError, KeyError) as e:
       yield f"mixture: {e}"
-  if not real_data and has("eval.configs") and isinstance(
+  if sensor_names and has("eval.configs") and isinstance(
       config.eval.configs, str):
     try:
       sensors.parse_names(config.eval.configs)
@@ -234,8 +228,17 @@ def _cross_checks(config) -> Iterable[str]:
           yield f"{lo}={a!r} must be <= {hi}={b!r}"
 
 
-def problems(config: ml_collections.ConfigDict) -> list[str]:
-  """Every rule the config breaks, one short sentence each."""
+def problems(config: ml_collections.ConfigDict, *,
+             sensor_names: bool = True,
+             extra: Iterable[str] = ()) -> list[str]:
+  """Every rule the config breaks, one short sentence each.
+
+  Args:
+    config: a training config.
+    sensor_names: whether the mixture and `eval.configs` name sensor
+      configurations of `evdg.sensors` (False for recordings).
+    extra: further problems to report with these (the data source's).
+  """
   out = []
   for path, rule in RULES.items():
     try:
@@ -245,18 +248,21 @@ def problems(config: ml_collections.ConfigDict) -> list[str]:
     need = rule(value)
     if need is not None:
       out.append(f"{path}={value!r} must be {need}")
-  out.extend(_cross_checks(config))
+  out.extend(_cross_checks(config, sensor_names))
+  out.extend(extra)
   return out
 
 
-def validate(config: ml_collections.ConfigDict) -> None:
+def validate(config: ml_collections.ConfigDict, *,
+             sensor_names: bool = True, extra: Iterable[str] = ()) -> None:
   """Raises ConfigError (one line, every problem) unless the config is fine.
 
   Args:
     config: a training config (configs/joint.py, configs/static.py, with
       any overrides applied).
+    sensor_names, extra: as in `problems`.
   """
-  bad = problems(config)
+  bad = problems(config, sensor_names=sensor_names, extra=extra)
   if bad:
     raise ConfigError(f"invalid config: {'; '.join(bad)} (fix the "
                       "--config.* overrides or the config file)")

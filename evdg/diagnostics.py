@@ -135,7 +135,7 @@ def breakdown(frames: Sequence[dict], events: Sequence[np.ndarray], *,
   """AP by box size and by events per box for predicted frames.
 
   Args:
-    frames: `evaluate.predict_split` output (gt_boxes, det_boxes, ...).
+    frames: `evaluation.predict_split` output (gt_boxes, det_boxes, ...).
     events: per frame, its window's events (EVENT_DTYPE, x/y in pixels).
     height, width: image size.
     protocol: the evaluation protocol (box filter), as `evaluate` uses.

@@ -43,6 +43,27 @@ class FrameSource(Protocol):
     """One schema example (see data_pipeline/schema.py)."""
 
 
+class Dataset(Protocol):
+  """What training and evaluation need from a dataset: its frame size and
+  a `FrameSource` per split (`data_pipeline.sources` has the built-in
+  ones, `InMemoryDataset` is the smallest).
+
+  Attributes:
+    names_are_sensors: True when the configuration names are the sensor
+      configurations of `evdg.sensors` (the generated dataset); False for
+      recordings, whose "configuration" is their source (e.g. "gen1").
+  """
+
+  names_are_sensors: bool
+
+  def frame_size(self) -> tuple[int, int]:
+    """(height, width) of every frame, in pixels."""
+
+  def split(self, split: str, names: Sequence[str]) -> FrameSource:
+    """The frames of `split` ("train", "validation", "test") of the
+    configurations `names`."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Slot:
   """Where one batch row is: configuration, sequence, first frame of the
@@ -288,6 +309,45 @@ class InMemorySource:
 
   def frame(self, config, sequence_id, index):
     return self._frames[(config, sequence_id)][index]
+
+
+class InMemoryDataset:
+  """A `Dataset` over schema examples held in memory, per split."""
+
+  def __init__(self, splits: dict[str, Sequence[dict]],
+               names_are_sensors: bool = True):
+    """Args:
+      splits: {split: schema examples} (any order; see `InMemorySource`).
+      names_are_sensors: as the `Dataset` attribute.
+    """
+    if not any(splits.values()):
+      raise ValueError("InMemoryDataset needs at least one example")
+    self._splits = {k: list(v) for k, v in splits.items()}
+    self.names_are_sensors = names_are_sensors
+
+  def frame_size(self) -> tuple[int, int]:
+    first = next(ex for v in self._splits.values() for ex in v)
+    return int(first["height"]), int(first["width"])
+
+  def split(self, split: str, names: Sequence[str]) -> InMemorySource:
+    examples = [ex for ex in self._splits.get(split, ())
+                if ex["config"] in set(names)]
+    if not examples:
+      raise ValueError(f"no {split} examples of {list(names)}")
+    return InMemorySource(examples)
+
+
+def open_split(data: Dataset, split: str, names: Sequence[str],
+               train_sequences: str = "") -> FrameSource:
+  """`data.split(split, names)`, restricted on the training split to the
+  sequence positions of `train_sequences` (`config.data.train_sequences`:
+  '' = all, '0', '0,3', '0-2'; the overfit check trains and evaluates on
+  one sequence)."""
+  src = data.split(split, names)
+  positions = parse_positions(train_sequences)
+  if split == "train" and positions:
+    src = SubsetSource(src, positions)
+  return src
 
 
 class SubsetSource:

@@ -76,6 +76,23 @@ def parse_flags(argv):
   return rest
 
 
+def prepare_data(config):
+  """The run's data source, with every configuration it trains or is
+  evaluated on built (a missing one is built first, or refused with the
+  build command when `data.build_if_missing` is off)."""
+  from data_pipeline import sources  # pylint: disable=g-import-not-at-top
+  from evdg import evaluation  # pylint: disable=g-import-not-at-top
+  from evdg import sensors  # pylint: disable=g-import-not-at-top
+  data = sources.from_config(config)
+  mixture, _ = sensors.parse_mixture(
+      config.mixture, validate_names=data.names_are_sensors)
+  names = list(mixture) + evaluation.config_names(config,
+                                                  data.names_are_sensors)
+  sources.ensure(data, config, names,
+                 log=print if config.progress else logging.info)
+  return data
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
@@ -87,8 +104,9 @@ def main(argv):
   if config is None:
     raise app.UsageError("--config is required, e.g. "
                          "--config=configs/joint.py")
+  from data_pipeline import sources  # pylint: disable=g-import-not-at-top
   try:
-    config_check.validate(config)  # before anything is written
+    sources.validate(config)  # before anything is written
   except errors.ConfigError as e:
     fail(str(e))
   # Set up JAX before any computation happens.
@@ -116,7 +134,7 @@ def main(argv):
   workdir = FLAGS.workdir or os.path.join("workdirs", config.name)
   logging.info("workdir: %s", workdir)
   try:
-    train.train_and_evaluate(config, workdir)
+    train.train_and_evaluate(config, workdir, prepare_data(config))
   except (errors.EvdgError, train.NonFiniteLossError) as e:
     # The message is the whole story (file, step, fix); the traceback of a
     # damaged file adds nothing.

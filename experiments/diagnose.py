@@ -23,11 +23,12 @@ from absl import app
 from absl import flags
 from absl import logging
 
+from data_pipeline import sources
 from evdg import diagnostics
 from evdg import eval_protocol
-from evdg import evaluate
+from evdg import evaluation
+from evdg import input_pipeline
 from evdg import metrics_log
-from evdg import train as train_lib
 from experiments import figures
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir.")
@@ -40,18 +41,18 @@ _OUT = flags.DEFINE_string("out", None, "Output dir (default W/diagnostics).")
 
 def diagnose(workdir, configs, split="validation", checkpoint="best"):
   """Breakdown per configuration (see the module docstring)."""
-  config, model, variables, step, (h, w) = train_lib.load_trained(
+  config, model, variables, step, (h, w) = sources.load_trained(
       workdir, checkpoint)
-  from data_pipeline import layout  # pylint: disable=g-import-not-at-top
-  data_dir = config.data.data_dir or layout.default_data_dir()
-  source = train_lib.open_source(config, split, configs, data_dir)
+  source = input_pipeline.open_split(sources.from_config(config), split,
+                                     configs,
+                                     config.data.get("train_sequences", ""))
   protocol = eval_protocol.get_protocol(config.eval.protocol, height=h,
                                         width=w)
   out = {"workdir": str(workdir), "split": split, "step": int(step),
          "configs": {}}
   eval_step = None
   for name in configs:
-    frames, eval_step = evaluate.predict_split(
+    frames, eval_step = evaluation.predict_split(
         model, variables, source, name, eval_cfg=config.eval,
         data_cfg=config.data, height=h, width=w, eval_step=eval_step)
     events = [source.frame(name, f["sequence_id"], f["frame_index"])["events"]

@@ -276,15 +276,16 @@ def load_study(groups: dict[str, dict[int, str]]):
   """(ap, records) of grouped runs: ap {model: {seed: {config: AP}}} from
   results.json, records {model: {seed: {config: MatchRecords}}} from
   <workdir>/matches/ (a configuration without a record file is absent)."""
-  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  from evdg import results as results_lib  # pylint: disable=g-import-not-at-top
   ap, records = {}, {}
   for model, by_seed in groups.items():
     ap[model], records[model] = {}, {}
     for seed, wd in sorted(by_seed.items()):
-      res = evaluate.load_results(wd)
+      res = results_lib.load_results(wd)
       ap[model][seed] = {c: m.get("AP") for c, m in
                          res["per_config"].items()}
-      records[model][seed] = evaluate.load_matches(wd, list(ap[model][seed]))
+      records[model][seed] = results_lib.load_matches(
+          wd, list(ap[model][seed]))
   return ap, records
 
 
@@ -346,12 +347,12 @@ def write_study(workdirs: Sequence[str], base, preset: str,
   Returns:
     The markdown written.
   """
-  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  from evdg import results as results_lib  # pylint: disable=g-import-not-at-top
   base = pathlib.Path(base)
   groups = group_runs(workdirs)
   n_seeds = max(len(v) for v in groups.values())
   first = [by_seed[min(by_seed)] for by_seed in groups.values()]
-  columns = evaluate.load_columns(first)
+  columns = results_lib.load_columns(first)
   meta = next(iter(columns.values())).get("meta", {})
   steps = meta.get("steps", meta.get("step"))
   scale = f"preset `{preset}`"
@@ -362,7 +363,7 @@ def write_study(workdirs: Sequence[str], base, preset: str,
     scale += f", {steps} training steps per model"
   ap, records = load_study(groups)
   if n_seeds == 1:
-    md = evaluate.results_markdown(columns, f"The paper's study ({preset} "
+    md = results_lib.results_markdown(columns, f"The paper's study ({preset} "
                                    "scale)")
     md += (f"\n## Findings (computed from the numbers above)\n\nScale: "
            f"{scale}.\n\n{findings(columns)}\n")

@@ -17,7 +17,8 @@ import pytest
 
 from configs import static
 from data_pipeline import generate
-from evdg import evaluate
+from data_pipeline import sources
+from evdg import results
 from evdg import sensors
 from evdg import train
 
@@ -42,7 +43,7 @@ def _paper_columns():
   for j, m in enumerate(MODELS):
     per_config = {c: {"AP": v[j] / 100} for c, v in TABLE2.items()}
     cols[m] = {"per_config": per_config,
-               "test_sets": evaluate.test_set_scores(per_config)}
+               "test_sets": results.test_set_scores(per_config)}
   return cols
 
 
@@ -52,12 +53,12 @@ def _table_rows(md):
 
 
 def test_mean_std_is_the_sample_std():
-  s = evaluate.mean_std([0.3392, 0.3422])
+  s = results.mean_std([0.3392, 0.3422])
   assert s["n"] == 2
   assert round(100 * s["mean"], 2) == 34.07
   assert round(100 * s["std"], 2) == 0.21
-  assert evaluate.mean_std([None, 0.5]) == {"mean": 0.5, "std": 0.0, "n": 1}
-  assert evaluate.mean_std([None]) == {"mean": None, "std": None, "n": 0}
+  assert results.mean_std([None, 0.5]) == {"mean": 0.5, "std": 0.0, "n": 1}
+  assert results.mean_std([None]) == {"mean": None, "std": None, "n": 0}
 
 
 def test_score_k_reproduces_the_papers_table3_ap_cells():
@@ -67,7 +68,7 @@ def test_score_k_reproduces_the_papers_table3_ap_cells():
   assert s["1"]["AP"]["n"] == 7  # S_test^1 includes E_base
   assert 100 * s["1"]["AP"]["mean"] == pytest.approx(34.63, abs=0.01)
   assert 100 * s["1"]["AP"]["std"] == pytest.approx(14.73, abs=0.01)
-  rows = {r[0]: r[1:] for r in _table_rows(evaluate.table3(cols))}
+  rows = {r[0]: r[1:] for r in _table_rows(results.table3(cols))}
   assert list(rows) == ["Score_1", "Score_2", "Score_3", "Score_4"]
   ap = {k: v[:4] for k, v in rows.items()}  # the AP block, one per model
   # Table 3 of the paper (AP columns), the best of the four in bold.
@@ -86,7 +87,7 @@ def test_score_k_reproduces_the_papers_table3_ap_cells():
 def test_table2_groups_by_test_set_with_bold_best_of_two():
   cols = _paper_columns()
   two = {m: cols[m] for m in ("RVT-B/E_base", "RVT-B/S_train")}
-  rows = _table_rows(evaluate.table2(two))
+  rows = _table_rows(results.table2(two))
   assert len(rows) == 14 + 4  # every configuration plus 4 averages
   by = {}
   current = None
@@ -99,7 +100,7 @@ def test_table2_groups_by_test_set_with_bold_best_of_two():
   assert by[("S_test^3", "Avg.")] == ["34.07", "**38.85**"]
   assert by[("S_test^4", "E13")] == ["27.09", "**31.03**"]
   # A single model: no bold anywhere.
-  one = evaluate.table2({"RVT-B/E_base": cols["RVT-B/E_base"]})
+  one = results.table2({"RVT-B/E_base": cols["RVT-B/E_base"]})
   assert "**" not in one and "| S_test^2 | E2 | 35.69 |" in one
 
 
@@ -107,12 +108,12 @@ def test_tables_skip_missing_rows_and_render_none_as_dash():
   per_config = {"base": {"AP": 0.5, "AP50": None},
                 "e3": {"AP": None, "AP50": None}}
   res = {"per_config": per_config,
-         "test_sets": evaluate.test_set_scores(per_config)}
-  t2 = evaluate.table2({"a": res})
+         "test_sets": results.test_set_scores(per_config)}
+  t2 = results.table2({"a": res})
   assert "| S_test^1 | E_base | 50.00 |" in t2
   # A row without any value (E3 here) is left out.
   assert "E3" not in t2 and "E1" not in t2 and "S_test^2" not in t2
-  t3 = evaluate.table3({"a": res})
+  t3 = results.table3({"a": res})
   assert len(_table_rows(t3)) == 1
   assert _table_rows(t3)[0][:3] == ["Score_1", "50.0 ± 0.0", "–"]
 
@@ -126,7 +127,7 @@ def test_write_results_schema(tmp_path):
       "e12": {"AP": 0.3, "AP50": 0.4, "AP75": 0.2, "AP_S": 0.1,
               "AP_M": 0.35, "AP_L": 0.5},
   }
-  evaluate.write_results(tmp_path, per_config, {"name": "m"})
+  results.write_results(tmp_path, per_config, {"name": "m"})
   res = json.loads((tmp_path / "results.json").read_text())
   assert set(res) == {"per_config", "test_sets", "meta"}
   assert res["per_config"] == per_config
@@ -142,13 +143,13 @@ def test_write_results_schema(tmp_path):
   assert res["test_sets"]["4"]["AP_L"] == {"mean": 0.5, "std": 0.0, "n": 1}
   md = (tmp_path / "results.md").read_text()
   assert md.startswith("# Results: m") and "Score_4" in md
-  assert evaluate.load_results(tmp_path) == res
+  assert results.load_results(tmp_path) == res
   with pytest.raises(FileNotFoundError, match="evdg.evaluate"):
-    evaluate.load_results(tmp_path / "nothing")
+    results.load_results(tmp_path / "nothing")
   # Another split's results go beside the test results, never over them.
-  evaluate.write_results(tmp_path, {"base": per_config["base"]},
+  results.write_results(tmp_path, {"base": per_config["base"]},
                          {"name": "m", "split": "train"})
-  assert evaluate.load_results(tmp_path) == res
+  assert results.load_results(tmp_path) == res
   train = json.loads((tmp_path / "results_train.json").read_text())
   assert set(train["per_config"]) == {"base"}
   assert (tmp_path / "results_train.md").exists()
@@ -157,12 +158,12 @@ def test_write_results_schema(tmp_path):
 def test_load_columns_names_and_duplicates(tmp_path):
   for d in ("a", "b"):
     (tmp_path / d).mkdir()
-    evaluate.write_results(tmp_path / d, {"base": {"AP": 0.1}},
+    results.write_results(tmp_path / d, {"base": {"AP": 0.1}},
                            {"name": "same"})
-  cols = evaluate.load_columns([tmp_path / "a", tmp_path / "b"])
+  cols = results.load_columns([tmp_path / "a", tmp_path / "b"])
   assert list(cols) == ["a", "b"]  # repeated config names -> folder names
   with pytest.raises(ValueError, match="same name"):
-    evaluate.load_columns([tmp_path / "a", tmp_path / "a"])
+    results.load_columns([tmp_path / "a", tmp_path / "a"])
 
 
 # ---------------------------------------------------------------------------
@@ -183,7 +184,8 @@ def smoke_workdir(tmp_path_factory):
     c.train.eval_every = 0
     c.eval.configs = "base,e3"
     c.eval.at_end = False  # the CLI evaluates
-    out = train.train_and_evaluate(c, str(d / "wd"))
+    out = train.train_and_evaluate(c, str(d / "wd"),
+                                   sources.from_config(c))
     assert out["final_step"] == 2 and out["results"] is None
   finally:
     jax.config.update("jax_disable_most_optimizations", False)
@@ -218,7 +220,7 @@ def test_cli_evaluates_a_workdir_and_compares(smoke_workdir, tmp_path):
   assert res["meta"]["step"] == 2 and res["meta"]["checkpoint"] == "last"
   assert res["meta"]["train_mixture"] == ["base"]
   # The per-image match records beside the results reproduce their AP.
-  recs = evaluate.load_matches(smoke_workdir, ["base", "e3", "e9"])
+  recs = results.load_matches(smoke_workdir, ["base", "e3", "e9"])
   assert set(recs) == {"base", "e3"}
   for c, r in recs.items():
     assert r.metrics()["AP"] == pytest.approx(res["per_config"][c]["AP"],

@@ -16,7 +16,7 @@ import pytest
 
 from data_pipeline import generate
 from evdg import coco
-from evdg import evaluate
+from evdg import results
 from evdg import sensors
 from experiments import figures
 from experiments import paper_study
@@ -152,7 +152,7 @@ def _synthetic(tmp_path):
                        "AP_L": None if c == "e9" else ap}
     wd = tmp_path / name
     wd.mkdir()
-    evaluate.write_results(wd, per_config, {"name": name,
+    results.write_results(wd, per_config, {"name": name,
                                             "train_mixture": mix})
     wds.append(str(wd))
   return wds
@@ -181,16 +181,16 @@ def test_describe_backbone_and_training_set():
 
 def test_figures_on_synthetic_results(tmp_path):
   wds = _synthetic(tmp_path)
-  cols = evaluate.load_columns(wds)
+  cols = results.load_columns(wds)
   bars = figures.ap_bars(cols, tmp_path / "out" / "bars.png",
                          workdirs=dict(zip(cols, wds)))
   _png_ok(bars)
   # Only some configurations: still a figure, missing points left out.
   for wd in wds[2:]:
-    res = evaluate.load_results(wd)
-    evaluate.write_results(wd, {c: res["per_config"][c] for c in
+    res = results.load_results(wd)
+    results.write_results(wd, {c: res["per_config"][c] for c in
                                 ("base", "e3", "e8")}, res["meta"])
-  cols = evaluate.load_columns(wds)
+  cols = results.load_columns(wds)
   _png_ok(figures.ap_vs_parameter(cols, tmp_path / "out" / "param.png"))
   # The CLI without the model-restoring figure.
   _run("experiments.figures", "--workdirs", *wds, "--out",
@@ -203,7 +203,7 @@ def test_figures_on_synthetic_results(tmp_path):
 
 def test_findings_answer_the_papers_questions(tmp_path):
   wds = _synthetic(tmp_path)
-  cols = evaluate.load_columns(wds)
+  cols = results.load_columns(wds)
   text = paper_study.findings(cols).splitlines()
   assert len(text) == 4
   # joint vs static per backbone, then SSMS vs RVT per training set; each
@@ -268,7 +268,7 @@ def _synthetic_seeded(tmp_path, seeds=2):
             gt, det, 90, 160, sequence_ids=seqs)
       wd = tmp_path / f"{name}_s{k}"
       wd.mkdir()
-      evaluate.write_results(wd, per_config, {"name": name}, matches)
+      results.write_results(wd, per_config, {"name": name}, matches)
       wds.append(str(wd))
   return wds
 
@@ -299,7 +299,7 @@ def test_study_with_seeds_reports_error_bars(tmp_path):
   assert set(meta["runs"]) == set(paper_study_models())
   assert set(meta["runs"]["rvt_joint"]) == {"0", "1"}
   assert meta["runs"]["rvt_joint"]["1"]["AP"]["base"] == pytest.approx(
-      100 * evaluate.load_results(wds[3])["per_config"]["base"]["AP"])
+      100 * results.load_results(wds[3])["per_config"]["base"]["AP"])
   rows = {r["label"]: r for r in meta["findings"]}
   # Joint finds one more sequence everywhere: joint > static agrees
   # wherever the interval clears 0.
@@ -319,8 +319,8 @@ def test_study_with_seeds_reports_error_bars(tmp_path):
   assert "on the set average AP in" in md1 and "## Error bars" in md1
   assert "; one seed per model" in md1
   # Stale records (results rewritten without them) are not used.
-  res = evaluate.load_results(wds[0])
-  evaluate.write_results(wds[0], res["per_config"], res["meta"])
+  res = results.load_results(wds[0])
+  results.write_results(wds[0], res["per_config"], res["meta"])
   assert not list((pathlib.Path(wds[0]) / "matches").iterdir())
   paper_study.write_study(wds, tmp_path, "smoke", figures=False, n_boot=20)
   meta = json.loads((tmp_path / "study.json").read_text())

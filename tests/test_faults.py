@@ -43,6 +43,7 @@ from data_pipeline import rvt_format
 from evdg import checkpoint as ckpt_lib
 from evdg import sensors
 from evdg import train
+from evdg import train_state
 from evdg.events import histogram
 from evdg.events import io as evio
 from evdg.events.types import make_events
@@ -75,10 +76,10 @@ def _tree_bytes(root: pathlib.Path) -> dict[str, bytes]:
 # real resume call site (train.restore_or_init).
 
 
-def _toy_state(step: int) -> train.TrainState:
+def _toy_state(step: int) -> train_state.TrainState:
   params = {"w": jnp.arange(4096, dtype=jnp.float32) * (step + 1),
             "b": jnp.full((4, 3), float(step))}
-  return train.TrainState(
+  return train_state.TrainState(
       step=jnp.int32(step), params=params,
       batch_stats={"mean": jnp.zeros(3) + step},
       opt_state=optax.adam(1e-3).init(params),
@@ -102,7 +103,7 @@ def _save_steps(workdir, steps=(2, 4)):
 
 def _resume(workdir, monkeypatch):
   """train.restore_or_init as the training loop calls it."""
-  monkeypatch.setattr(train, "create_train_state",
+  monkeypatch.setattr(train.train_state_lib, "create_train_state",
                       lambda *a, **k: _toy_state(0))
   ck = ckpt_lib.Checkpointer(workdir, keep=3)
   sampler = _Sampler()

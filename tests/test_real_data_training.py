@@ -9,6 +9,7 @@ import pytest
 
 from configs import joint
 from data_pipeline import prophesee
+from data_pipeline import sources
 from evdg import train
 from tests.data_pipeline.test_prophesee import _gen1_pair
 
@@ -35,7 +36,8 @@ def test_gen1_directory_converts_trains_and_evaluates(tmp_path):
   c.mixture.names, c.mixture.weights = "gen1", "1.0"
   c.model.num_classes = 2  # Gen1: car, pedestrian
   c.eval.protocol = "gen1"  # skip 0.5 s, min diagonal 30, min side 10
-  r = train.train_and_evaluate(c, str(tmp_path / "run"))
+  r = train.train_and_evaluate(c, str(tmp_path / "run"),
+                               sources.from_config(c))
   assert r["final_step"] == 3
   res = json.loads((tmp_path / "run" / "results.json").read_text())
   assert list(res["per_config"]) == ["gen1"]

@@ -1,7 +1,10 @@
-"""End-to-end training tests on the `smoke` dataset preset.
+"""End-to-end training tests on an in-memory dataset.
 
-One session-scoped smoke dataset (built with the real world + simulator)
-serves every test. Each run is a few steps of the tiny model.
+The trainer is handed its data (`input_pipeline.Dataset`); these tests give
+it random examples at the smoke preset's size (tests/in_memory_data.py),
+so no dataset is generated. Each run is a few steps of the tiny model.
+Training on the generated dataset through `data_pipeline.sources` is
+tested by test_evaluate.py and test_distributed.py.
 """
 
 import json
@@ -16,9 +19,10 @@ import numpy as np
 import pytest
 
 from configs import joint, static
-from data_pipeline import generate
+from evdg import checkpoint
 from evdg import metrics_log
 from evdg import train
+from tests import in_memory_data
 
 SMOKE_CONFIGS = ("base", "e1", "e3", "e4", "e6", "e7", "e9")
 TRAIN_KEYS = {
@@ -37,16 +41,14 @@ def _fast_compiles():
   jax.config.update("jax_disable_most_optimizations", False)
 
 
-@pytest.fixture(scope="session")
-def smoke_data(tmp_path_factory):
-  d = tmp_path_factory.mktemp("smoke_data")
-  generate.run("smoke", list(SMOKE_CONFIGS), str(d), progress=False)
-  return str(d)
+@pytest.fixture(scope="module")
+def smoke_data():
+  return in_memory_data.dataset(SMOKE_CONFIGS)
 
 
-def _config(module, arg, data_dir, **overrides):
+def _config(module, arg, data, **overrides):
+  del data  # handed to the trainer, not named by the config
   c = module.get_config(arg)
-  c.data.data_dir = data_dir
   c.data.build_if_missing = False
   c.progress = False
   for k, v in overrides.items():
@@ -81,15 +83,23 @@ def _check_run(workdir, out, expect_keys):
 
 
 def test_smoke_rvt_joint(smoke_data, tmp_path):
-  out = train.train_and_evaluate(_config(joint, "smoke", smoke_data),
-                                 str(tmp_path))
+  cfg = _config(joint, "smoke", smoke_data)
+  out = train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
   _check_run(tmp_path, out, TRAIN_KEYS)
+  # The saved config records the input size: the trained model restores
+  # without its data.
+  saved = checkpoint.load_config(tmp_path)
+  assert checkpoint.input_size(saved) == (in_memory_data.HEIGHT,
+                                          in_memory_data.WIDTH)
+  _, _, variables, step, size = checkpoint.load_trained(tmp_path, "last")
+  assert step == 3 and size == (in_memory_data.HEIGHT, in_memory_data.WIDTH)
+  assert set(variables) == {"params", "batch_stats"}
 
 
 def test_smoke_ssms_static_with_h2(smoke_data, tmp_path):
   cfg = _config(static, "smoke,backbone=ssms", smoke_data)
   assert cfg.mixture.names == "base" and cfg.loss.h2_weight > 0
-  out = train.train_and_evaluate(cfg, str(tmp_path))
+  out = train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
   _check_run(tmp_path, out, TRAIN_KEYS | {"train/h2"})
 
 
@@ -97,7 +107,8 @@ def test_killed_run_resumes_to_the_same_numbers(smoke_data, tmp_path,
                                                  monkeypatch):
   cfg = lambda: _config(joint, "smoke", smoke_data,
                         **{"train.eval_every": 0})
-  ref = train.train_and_evaluate(cfg(), str(tmp_path / "ref"))
+  run = lambda wd: train.train_and_evaluate(cfg(), str(wd), smoke_data)
+  ref = run(tmp_path / "ref")
   # Kill the second run in the middle of step 3 (after the step-2 save).
   calls = {"n": 0}
   orig = train.input_pipeline.BatchIterator.__next__
@@ -111,11 +122,11 @@ def test_killed_run_resumes_to_the_same_numbers(smoke_data, tmp_path,
   monkeypatch.setattr(train.input_pipeline.BatchIterator, "__next__",
                       dying_next)
   with pytest.raises(KeyboardInterrupt):
-    train.train_and_evaluate(cfg(), str(tmp_path / "run"))
+    run(tmp_path / "run")
   monkeypatch.setattr(train.input_pipeline.BatchIterator, "__next__", orig)
   assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints")
                 .iterdir() if p.name.isdigit()) == [2]
-  resumed = train.train_and_evaluate(cfg(), str(tmp_path / "run"))
+  resumed = run(tmp_path / "run")
   # Same numbers exactly (timing figures aside).
   strip = lambda d: {k: v for k, v in d.items() if not k.startswith("perf")}
   assert strip(resumed["train"]) == strip(ref["train"])
@@ -143,7 +154,7 @@ def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
   cfg = _config(joint, "smoke", smoke_data,
                 **{"train.eval_every": 0})
   with pytest.raises(train.NonFiniteLossError, match="step 2"):
-    train.train_and_evaluate(cfg, str(tmp_path))
+    train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
   ck = sorted(p.name for p in (tmp_path / "checkpoints").iterdir()
               if p.name.isdigit())
   assert ck == ["2"]
@@ -156,32 +167,34 @@ import jax
 jax.config.update("jax_platforms", "cpu")
 jax.config.update("jax_disable_most_optimizations", True)
 from configs import joint
+from evdg import sensors
 from evdg import train
+from tests import in_memory_data
 import numpy as np
 assert len(jax.devices()) == 2, jax.devices()
+data = in_memory_data.dataset(sensors.TRAIN_SET)
 out = {}
 for n in (1, 2):
   c = joint.get_config("smoke")
-  c.data.data_dir = sys.argv[1]
   c.data.build_if_missing = False
   c.progress = False
   c.num_devices = n
   c.train.steps = 2
   c.train.eval_every = 0
   c.eval.at_end = False
-  r = train.train_and_evaluate(c, os.path.join(sys.argv[2], str(n)))
+  r = train.train_and_evaluate(c, os.path.join(sys.argv[1], str(n)), data)
   out[n] = r["train"]["train/total_loss"]
 print(json.dumps(out))
 """
 
 
-def test_two_fake_devices_give_the_same_loss(smoke_data, tmp_path):
+def test_two_fake_devices_give_the_same_loss(tmp_path):
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
              JAX_PLATFORMS="cpu")
   repo = pathlib.Path(__file__).resolve().parents[1]
-  p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, smoke_data,
-                      str(tmp_path)], cwd=repo, env=env, capture_output=True,
-                     text=True, timeout=900)
+  p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(tmp_path)],
+                     cwd=repo, env=env, capture_output=True, text=True,
+                     timeout=900)
   assert p.returncode == 0, p.stderr[-3000:]
   out = json.loads(p.stdout.strip().splitlines()[-1])
   assert out["1"] == pytest.approx(out["2"], rel=1e-4)

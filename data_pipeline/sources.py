@@ -1,0 +1,190 @@
+"""Where the frames come from: the data sources, keyed by `config.data.source`.
+
+  data = sources.from_config(config)       # an input_pipeline.Dataset
+  sources.ensure(data, config, names)      # build what is missing
+  train.train_and_evaluate(config, workdir, data)
+
+The entry points (`evdg.main`, `python -m evdg.evaluate`) pick the source
+here and hand it to the trainer or the evaluation, which only see the
+`input_pipeline.Dataset` protocol. A new source is a class here and an
+entry in `SOURCES`; nothing in `evdg` changes.
+
+  synthetic  the procedural dataset of `data.preset` under `data.data_dir`
+             ($EVDG_DATA_DIR or <repo>/data), built by
+             `data_pipeline.generate` (the entry points build a missing
+             configuration first when `data.build_if_missing`).
+  npz        converted recordings, `<data.npz_dir>/<split>/*.npz` as written
+             by `python -m data_pipeline.prophesee`; their configuration
+             names are the recording sources of the mixture (e.g. gen1).
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Callable, Sequence
+
+import numpy as np
+
+from data_pipeline import layout
+from data_pipeline import presets as presets_lib
+from evdg import config_check
+from evdg import errors
+
+# JAX-side modules (evdg.input_pipeline, evdg.checkpoint) are imported where
+# they are used: validating a command line stays a fraction of a second.
+
+
+class SyntheticDataset:
+  """The generated dataset of one size preset (`data.source='synthetic'`)."""
+
+  names_are_sensors = True
+
+  def __init__(self, preset: str, data_dir: str | None = None):
+    self.preset = presets_lib.get(preset)
+    self.data_dir = data_dir or layout.default_data_dir()
+
+  @classmethod
+  def from_config(cls, config) -> "SyntheticDataset":
+    return cls(config.data.preset, config.data.data_dir or None)
+
+  @staticmethod
+  def problems(config) -> list[str]:
+    if config.data.preset not in presets_lib.PRESETS:
+      return [f"data.preset={config.data.preset!r} must be one of "
+              f"{', '.join(presets_lib.PRESETS)}"]
+    return []
+
+  def frame_size(self) -> tuple[int, int]:
+    return self.preset.height, self.preset.width
+
+  def split(self, split: str, names: Sequence[str]):
+    from data_pipeline import reader  # pylint: disable=g-import-not-at-top
+    return reader.FrameSource(self.preset.name, split, names, self.data_dir)
+
+  def missing(self, names: Sequence[str]) -> list[str]:
+    """The configurations of `names` that are not built yet."""
+    return [n for n in dict.fromkeys(names)
+            if not layout.is_built(self.preset.name, n, self.data_dir)]
+
+  def build(self, names: Sequence[str], *, progress: bool = True,
+            workers: int = 1) -> None:
+    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+    generate.run(self.preset.name, list(names), self.data_dir,
+                 progress=progress, workers=workers)
+
+  def build_command(self, names: Sequence[str]) -> str:
+    return layout.build_command(self.preset.name, list(names))
+
+
+class NpzDataset:
+  """Converted recordings (`data.source='npz'`), loaded whole into memory."""
+
+  names_are_sensors = False
+
+  def __init__(self, npz_dir: str):
+    self.root = pathlib.Path(npz_dir)
+
+  @classmethod
+  def from_config(cls, config) -> "NpzDataset":
+    return cls(config.data.npz_dir)
+
+  @staticmethod
+  def problems(config) -> list[str]:
+    if not config.data.get("npz_dir", ""):
+      return ["data.npz_dir must name the converted recordings when "
+              "data.source=npz"]
+    return []
+
+  def _files(self, split: str) -> list[pathlib.Path]:
+    sub = {"validation": ("validation", "val")}.get(split, (split,))
+    files = sorted(f for s in sub for f in (self.root / s).glob("*.npz"))
+    if not files:
+      raise FileNotFoundError(
+          f"no converted sequences in {self.root}/{'|'.join(sub)}/*.npz; "
+          "convert recordings with python -m data_pipeline.prophesee "
+          f"--src ... --out {self.root} --dataset gen1|gen4")
+    return files
+
+  def frame_size(self) -> tuple[int, int]:
+    files = [f for s in ("train", "validation", "test")
+             for f in sorted((self.root / s).glob("*.npz"))]
+    path = files[0] if files else self._files("train")[0]
+    try:
+      with np.load(path, allow_pickle=False) as z:
+        return int(z["height"]), int(z["width"])
+    except (OSError, ValueError, KeyError) as e:
+      raise errors.DataFileError(
+          f"{path}: not a readable converted sequence ({errors.brief(e)}); "
+          "convert the recording again with python -m "
+          "data_pipeline.prophesee") from e
+
+  def split(self, split: str, names: Sequence[str]):
+    from data_pipeline import prophesee  # pylint: disable=g-import-not-at-top
+    from evdg import input_pipeline  # pylint: disable=g-import-not-at-top
+    examples = [ex for f in self._files(split)
+                for ex in prophesee.read_sequence_npz(f)[0]]
+    return input_pipeline.InMemorySource(
+        [ex for ex in examples if ex["config"] in names])
+
+  def missing(self, names: Sequence[str]) -> list[str]:
+    del names  # recordings are converted, not built
+    return []
+
+
+SOURCES = {"synthetic": SyntheticDataset, "npz": NpzDataset}
+
+
+def _kind(config):
+  source = config.data.source
+  if source not in SOURCES:
+    raise errors.ConfigError(
+        f"invalid config: data.source={source!r} must be one of "
+        f"{', '.join(SOURCES)} (fix the --config.* overrides or the config "
+        "file)")
+  return SOURCES[source]
+
+
+def validate(config) -> None:
+  """`config_check.validate` plus the data source's own checks, as one
+  ConfigError listing every problem."""
+  kind = _kind(config)
+  config_check.validate(config, sensor_names=kind.names_are_sensors,
+                        extra=kind.problems(config))
+
+
+def from_config(config):
+  """The dataset `config.data` names (an `input_pipeline.Dataset`)."""
+  return _kind(config).from_config(config)
+
+
+def ensure(data, config, names: Sequence[str],
+           log: Callable[..., object] = print) -> None:
+  """Builds the missing configurations of `names` (`data.build_if_missing`,
+  with `data.build_workers` processes) or, when building is off, raises
+  `reader.DatasetNotBuiltError` with the command that builds them.
+
+  A killed build resumes where it stopped.
+  """
+  missing = data.missing(names)
+  if not missing:
+    return
+  if not config.data.build_if_missing:
+    from data_pipeline import reader  # pylint: disable=g-import-not-at-top
+    raise reader.DatasetNotBuiltError(
+        f"dataset {config.data.preset!r} lacks {missing}; build it with "
+        f"{data.build_command(missing)}")
+  log(f"Building dataset {config.data.preset!r} for {missing} in "
+      f"{data.data_dir} ...")
+  data.build(missing, progress=config.progress,
+             workers=int(config.data.get("build_workers", 1)))
+
+
+def load_trained(workdir, which: str | int = "best"):
+  """`checkpoint.load_trained`, with the input size of runs that did not
+  save it taken from their data source. Returns the same tuple."""
+  from evdg import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  config = ckpt_lib.load_config(workdir)
+  size = ckpt_lib.input_size(config)
+  if size is None:
+    size = from_config(config).frame_size()
+  return ckpt_lib.load_trained(workdir, which, frame_size=size)

@@ -1,0 +1,208 @@
+"""Streaming recurrent evaluation: detections per frame, COCO per configuration.
+
+For every sensor configuration, each sequence of the split is streamed
+whole in chunks of L frames with the recurrent state carried (reset at the
+sequence start), predictions are made at every label frame, and COCO
+metrics are computed over all frames of the configuration (`evdg.coco`),
+after the evaluation protocol's box filter (`evdg.eval_protocol`).
+
+The tables and result files built from these numbers are `evdg.results`;
+the command line is `python -m evdg.evaluate`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evdg import boxes as boxes_lib
+from evdg import coco
+from evdg import eval_protocol
+from evdg import input_pipeline
+from evdg import model_input
+from evdg import sensors
+from evdg.models import postprocess as post_lib
+from evdg.models import yolox_head
+
+
+def config_names(config, sensor_names: bool = True) -> list[str]:
+  """The configurations an evaluation covers.
+
+  For the sensor configurations, `eval.configs` ('all' or a list); for
+  recordings (`sensor_names=False`), the sources of the training mixture
+  (e.g. ['gen1']).
+  """
+  if not sensor_names:
+    return list(sensors.parse_mixture(config.mixture,
+                                      validate_names=False)[0])
+  return sensors.parse_names(config.eval.configs)
+
+
+def make_eval_step(model, *, height, width, n_bins, clip, binning,
+                   conf_thre, nms_thre, max_det, pre_nms_topk=1000):
+  """The jitted streaming step `(variables, rnn, batch) -> (dets, valid,
+  rnn)`: histograms, the detector over the chunk, decoding, NMS.
+
+  dets: float32 [L, B, max_det, 7] rows (x1, y1, x2, y2, obj, cls_conf,
+  cls) in input pixels; valid bool [L, B, max_det].
+  """
+  grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
+                                                               width))
+
+  def step(variables, rnn, batch):
+    x = model_input.event_histograms(batch, height=height, width=width,
+                                   n_bins=n_bins, clip=clip, binning=binning)
+    x = jnp.swapaxes(x, 0, 1)
+    seq_len, b = x.shape[:2]
+    reset = model_input.reset_mask(batch["reset"], seq_len)
+    raw, new_rnn = model.apply(variables, x, rnn, reset, train=False)
+    dec = yolox_head.decode_outputs(raw.reshape((-1,) + raw.shape[2:]),
+                                    grids, strides)
+    dets, valid = post_lib.postprocess(dec, conf_thre, nms_thre,
+                                       pre_nms_topk, max_det)
+    shape = (seq_len, b) + dets.shape[1:]
+    return dets.reshape(shape), valid.reshape(shape[:3]), new_rnn
+
+  return jax.jit(step)
+
+
+def predict_split(model, variables, source, config_name: str, *, eval_cfg,
+                  data_cfg, height: int, width: int, eval_step=None):
+  """Streams every sequence of one configuration; returns per-frame GT and
+  detections in a stable order (sequence id, frame index).
+
+  Returns:
+    (frames, eval_step): frames is a list of dicts with `sequence_id`,
+    `frame_index`, `t_end_us`, `gt_boxes` [M, 4] xywh, `gt_labels` [M],
+    `det_boxes` [K, 4] xywh, `det_scores` [K] (class confidence),
+    `det_labels` [K].
+  """
+  if eval_step is None:
+    eval_step = make_eval_step(
+        model, height=height, width=width, n_bins=data_cfg.n_bins,
+        clip=data_cfg.clip, binning=data_cfg.binning,
+        conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold,
+        max_det=eval_cfg.max_detections)
+  seq_len, slots = eval_cfg.seq_len, eval_cfg.batch_size
+  seqs = list(source.sequences(config_name))
+  out = []
+  for g in range(0, len(seqs), slots):
+    group = seqs[g:g + slots]
+    lengths = [source.num_frames(config_name, s) for s in group]
+    rnn = model.initial_state(slots, height, width)
+    n_chunks = math.ceil(max(lengths) / seq_len)
+    for c in range(n_chunks):
+      # Each frame is read (decoded) once per chunk: rows past the group's
+      # end repeat its first sequence, and a shorter sequence repeats its
+      # last frame; the same decoded frames give the GT below.
+      loaded = {}
+      frames = []
+      for b in range(slots):
+        s, n = (group[b], lengths[b]) if b < len(group) else (group[0],
+                                                               lengths[0])
+        row = []
+        for l in range(seq_len):
+          i = min(c * seq_len + l, n - 1)
+          if (s, i) not in loaded:
+            loaded[s, i] = source.frame(config_name, s, i)
+          row.append(loaded[s, i])
+        frames.append(row)
+      batch = input_pipeline.collate(frames, max_boxes=1, config_index={
+          config_name: 0}, min_events=data_cfg.min_events)
+      batch["reset"] = np.full((slots,), c == 0)
+      batch = {k: batch[k] for k in ("events", "window_us", "reset")}
+      dets, valid, rnn = eval_step(variables, rnn, batch)
+      dets, valid = np.asarray(dets), np.asarray(valid)
+      for b, s in enumerate(group):
+        for l in range(seq_len):
+          i = c * seq_len + l
+          if i >= lengths[b]:
+            continue  # padding past the end of a shorter sequence
+          f = loaded[s, i]
+          d = dets[l, b][valid[l, b]]
+          out.append({
+              "sequence_id": s, "frame_index": i, "t_end_us": f["t_end_us"],
+              "gt_boxes": f["boxes"], "gt_labels": f["labels"],
+              "det_boxes": boxes_lib.xyxy_to_xywh(d[:, :4]),
+              "det_scores": d[:, 5], "det_labels": d[:, 6].astype(np.int32)})
+  return out, eval_step
+
+
+def frame_metrics(frames, *, height, width, num_classes, protocol,
+                  skip_empty_frames=True, engine="pycocotools",
+                  return_matches=False):
+  """COCO metrics of predicted frames under an evaluation protocol.
+
+  The protocol's box filter (and initial skip) applies to GT and
+  detections alike. With `skip_empty_frames`, frames whose filtered GT is
+  empty are not evaluated (RVT/Prophesee: timestamps without GT are not
+  COCO images).
+
+  Args:
+    frames: `predict_split` output.
+    return_matches: also return the evaluation's per-image match records.
+
+  Returns:
+    {AP, AP50, ...} as `evdg.coco.coco_metrics`; with `return_matches`,
+    (metrics, records): records an `evdg.coco_matches.MatchRecords` over the
+    evaluated frames, each image tagged with its `sequence_id` and
+    `frame_index` (None with engine='faster').
+  """
+  gt, det, seqs, idx = [], [], [], []
+  for f in frames:
+    gk = eval_protocol.filter_boxes(f["gt_boxes"], f["t_end_us"], protocol)
+    if skip_empty_frames and not gk.any():
+      continue
+    dk = eval_protocol.filter_boxes(f["det_boxes"], f["t_end_us"], protocol)
+    gt.append((f["gt_boxes"][gk], f["gt_labels"][gk]))
+    det.append((f["det_boxes"][dk], f["det_scores"][dk], f["det_labels"][dk]))
+    seqs.append(f.get("sequence_id", ""))
+    idx.append(int(f.get("frame_index", len(idx))))
+  metrics, records = coco.coco_metrics_and_matches(
+      gt, det, height, width, num_classes, engine=engine, sequence_ids=seqs,
+      frame_indices=idx)
+  return (metrics, records) if return_matches else metrics
+
+
+class ConfigResults(dict):
+  """{configuration: metrics}, as `evaluate_configs` returns it, with the
+  evaluation's match records beside the numbers.
+
+  A plain dict for every existing use (JSON, comparisons); `matches` holds
+  {configuration: MatchRecords or None} and is what `write_results` saves.
+  """
+
+  def __init__(self, *args, matches=None, **kwargs):
+    super().__init__(*args, **kwargs)
+    self.matches = dict(matches or {})
+
+
+def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
+                     data_cfg, height, width, num_classes,
+                     log=print) -> dict[str, dict[str, float | None]]:
+  """Metrics per configuration (streamed prediction + COCO).
+
+  Returns:
+    A `ConfigResults`: {configuration: {AP, AP50, ...}}, with the per-image
+    match records of each configuration in `.matches` (saved by
+    `write_results`; extracting them costs well under 1 % of the COCO
+    evaluation).
+  """
+  protocol = eval_protocol.get_protocol(eval_cfg.protocol, height=height,
+                                        width=width)
+  results, step = ConfigResults(), None
+  for name in config_names:
+    frames, step = predict_split(model, variables, source, name,
+                                 eval_cfg=eval_cfg, data_cfg=data_cfg,
+                                 height=height, width=width, eval_step=step)
+    results[name], results.matches[name] = frame_metrics(
+        frames, height=height, width=width, num_classes=num_classes,
+        protocol=protocol, skip_empty_frames=eval_cfg.skip_empty_frames,
+        engine=eval_cfg.engine, return_matches=True)
+    ap = results[name]["AP"]
+    log(f"  {sensors.DISPLAY_NAMES.get(name, name):>7}: AP "
+        f"{'n/a' if ap is None else f'{ap:.4f}'}")
+  return results

@@ -1,0 +1,198 @@
+"""Evaluation results: Score_k, the paper's tables, and the files on disk.
+
+Per test set k the paper reports Score_k, the mean and sample standard
+deviation (ddof = 1) of a metric over the set's configurations; `table2`
+and `table3` render the paper's Table 2 (AP per configuration) and Table 3
+(Score_k) layouts in markdown.
+
+Files in a workdir: `results.json` / `results.md` for the test split
+(`results_<split>.*` for the others), and the per-image COCO match records
+of each configuration in `matches/<split>_<config>.npz`
+(`evdg.coco_matches`: the AP of any resampled set of sequences, for the
+study's bootstrap intervals).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any, Sequence
+
+import numpy as np
+
+from evdg import coco_matches
+from evdg import sensors
+
+SCORE_METRICS = ("AP", "AP50", "AP75", "AP_L", "AP_M")
+
+
+def mean_std(values: Sequence[float | None]) -> dict[str, float | None]:
+  """Mean and sample std (ddof = 1, as the paper's ±); None-safe."""
+  v = [x for x in values if x is not None]
+  if not v:
+    return {"mean": None, "std": None, "n": 0}
+  std = float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+  return {"mean": float(np.mean(v)), "std": std, "n": len(v)}
+
+
+def test_set_scores(per_config: dict[str, dict]) -> dict[str, dict]:
+  """Score_k per test set k = 1..4 over the configurations present."""
+  scores = {}
+  for k, names in sensors.TEST_SETS.items():
+    present = [n for n in names if n in per_config]
+    if not present:
+      continue
+    metrics = per_config[present[0]].keys()
+    scores[str(k)] = {m: mean_std([per_config[n][m] for n in present])
+                      for m in metrics}
+  return scores
+
+
+def _pct(v):
+  return "–" if v is None else f"{100 * v:.2f}"
+
+
+def table2(columns: dict[str, dict[str, dict]]) -> str:
+  """Table-2 layout: AP (%) per configuration grouped by test set, with the
+  set average; one column per model, bold for the best of each row."""
+  names = list(columns)
+  lines = ["| test set | config | " + " | ".join(names) + " |",
+           "|---|---|" + "---|" * len(names)]
+  for k, cfgs in sensors.TEST_SETS.items():
+    rows = [(sensors.DISPLAY_NAMES[c], [columns[n]["per_config"].get(c, {})
+                                        .get("AP") for n in names])
+            for c in cfgs]
+    avg = [mean_std([columns[n]["per_config"].get(c, {}).get("AP")
+                     for c in cfgs])["mean"] for n in names]
+    rows.append(("Avg.", avg))
+    for i, (label, vals) in enumerate(rows):
+      if all(v is None for v in vals):
+        continue
+      best = max((v for v in vals if v is not None), default=None)
+      cells = [(f"**{_pct(v)}**" if len(vals) > 1 and v == best else _pct(v))
+               for v in vals]
+      lines.append(f"| {'S_test^' + str(k) if i == 0 else ''} | {label} | "
+                   + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def table3(columns: dict[str, dict[str, dict]]) -> str:
+  """Table-3 layout: Score_k (mean ± sample std, %) per metric and model."""
+  names = list(columns)
+  head = " | ".join(f"{m} {n}" for m in SCORE_METRICS for n in names)
+  lines = [f"| Score_k | {head} |",
+           "|---|" + "---|" * (len(SCORE_METRICS) * len(names))]
+  for k in ("1", "2", "3", "4"):
+    cells = []
+    for m in SCORE_METRICS:
+      vals = [columns[n]["test_sets"].get(k, {}).get(m, {}) for n in names]
+      means = [v.get("mean") for v in vals]
+      best = max((x for x in means if x is not None), default=None)
+      for v, mu in zip(vals, means):
+        if mu is None:
+          cells.append("–")
+          continue
+        s = f"{100 * mu:.1f} ± {100 * v['std']:.1f}"
+        cells.append(f"**{s}**" if len(names) > 1 and mu == best else s)
+    if any(c != "–" for c in cells):
+      lines.append(f"| Score_{k} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def results_markdown(columns: dict[str, dict], title: str) -> str:
+  return (f"# {title}\n\n## AP (%) per configuration (Table 2 layout)\n\n"
+          f"{table2(columns)}\n\n## Score_k, mean ± sample std over the "
+          f"test set's configurations (Table 3 layout)\n\n{table3(columns)}\n")
+
+
+def results_stem(split: str = "test") -> str:
+  """File stem of a split's results: `results` for the test split (what
+  `--compare` and the study read), `results_<split>` for the others, so that
+  evaluating a training or validation split never replaces the test
+  results."""
+  return "results" if split == "test" else f"results_{split}"
+
+
+def matches_path(workdir, split: str, config: str) -> pathlib.Path:
+  """Where the match records of one evaluated configuration live:
+  `<workdir>/matches/<split>_<config>.npz`."""
+  return pathlib.Path(workdir) / "matches" / f"{split}_{config}.npz"
+
+
+def write_results(workdir, per_config: dict, meta: dict,
+                  matches: dict | None = None) -> dict:
+  """Writes <stem>.json and <stem>.md into `workdir` (see results_stem;
+  the split is `meta['split']`, default test).
+
+  Also writes the per-image match records, one file per configuration
+  (`matches_path`), from `matches` ({configuration: MatchRecords or None})
+  or, when None, from `per_config.matches` (a `ConfigResults`). The split's
+  older record files are removed first: records on disk always belong to
+  the results beside them.
+  """
+  workdir = pathlib.Path(workdir)
+  split = meta.get("split", "test")
+  if matches is None:
+    matches = getattr(per_config, "matches", None) or {}
+  for old in (workdir / "matches").glob(f"{split}_*.npz"):
+    old.unlink()
+  for name, records in matches.items():
+    if records is not None and name in per_config:
+      coco_matches.save(matches_path(workdir, split, name), records)
+  per_config = dict(per_config)
+  res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
+         "meta": meta}
+  stem = results_stem(split)
+  (workdir / f"{stem}.json").write_text(json.dumps(res, indent=2))
+  (workdir / f"{stem}.md").write_text(results_markdown(
+      {meta.get("name", workdir.name): res},
+      f"Results: {meta.get('name', workdir.name)}"))
+  return res
+
+
+def load_matches(workdir, configs: Sequence[str], split: str = "test"
+                 ) -> dict[str, Any]:
+  """The saved match records of `configs` ({configuration: MatchRecords});
+  configurations without a record file (an evaluation with
+  engine='faster', or one from before records were kept) are left out."""
+  out = {}
+  for name in configs:
+    path = matches_path(workdir, split, name)
+    if path.exists():
+      out[name] = coco_matches.load(path)
+  return out
+
+
+def load_results(workdir) -> dict[str, Any]:
+  path = pathlib.Path(workdir) / "results.json"
+  if not path.exists():
+    raise FileNotFoundError(f"{path} not found: run python -m evdg.evaluate "
+                            f"--workdir={workdir} first")
+  return json.loads(path.read_text())
+
+
+def load_columns(workdirs: Sequence[str]) -> dict[str, dict[str, Any]]:
+  """The results.json of several workdirs, keyed by a unique column name.
+
+  Args:
+    workdirs: evaluated workdirs (each holds results.json).
+
+  Returns:
+    {name: results dict}, in the order given. The name is the run's config
+    name (`meta.name`), or the workdir's folder name when config names
+    repeat (e.g. the runs of one sweep).
+  """
+  loaded = [(pathlib.Path(wd), load_results(wd)) for wd in workdirs]
+  names = [r.get("meta", {}).get("name", p.name) for p, r in loaded]
+  if len(set(names)) < len(names):  # e.g. sweep runs of one config
+    names = [p.name for p, _ in loaded]
+  if len(set(names)) < len(names):
+    raise ValueError(f"workdirs with the same name cannot be compared: "
+                     f"{[str(p) for p, _ in loaded]}")
+  return dict(zip(names, (r for _, r in loaded)))
+
+
+def compare(workdirs: Sequence[str]) -> str:
+  """Tables 2 and 3 side by side for several evaluated workdirs."""
+  columns = load_columns(workdirs)
+  return results_markdown(columns, "Comparison: " + ", ".join(columns))
