@@ -13,7 +13,6 @@ and 720x1280 (`--rates`, a few frames each).
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import sys
@@ -23,10 +22,12 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(
     __file__))))
 
+from absl import flags
 import numpy as np  # pylint: disable=g-import-not-at-top
 
 from data_pipeline import generate  # pylint: disable=g-import-not-at-top
 from data_pipeline import presets  # pylint: disable=g-import-not-at-top
+from evdg import cli
 from evdg import sensors  # pylint: disable=g-import-not-at-top
 
 
@@ -108,20 +109,25 @@ def rates(resolutions, n_frames: int, repeats: int) -> None:
           f"{simulated / (r + s):20.2f}")
 
 
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False, "smoke preset and short rate runs (seconds)",
+                  flag_values=FLAGS)
+flags.DEFINE_string("preset", None, "size preset (default small; smoke with "
+                    "--quick)", flag_values=FLAGS)
+flags.DEFINE_string("configs", "all", "configurations to build",
+                    flag_values=FLAGS)
+flags.DEFINE_bool("no_build", False, "skip the build", flag_values=FLAGS)
+flags.DEFINE_bool("no_rates", False, "skip the per-stage rates",
+                  flag_values=FLAGS)
+flags.DEFINE_bool("progress", False, "show the build's progress bar",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("workers", 1, "generate.run workers (2 = both cores)",
+                     flag_values=FLAGS)
+
+
 def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(
-      description=__doc__,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--quick", action="store_true",
-                  help="smoke preset and short rate runs (seconds)")
-  ap.add_argument("--preset", default=None)
-  ap.add_argument("--configs", default="all")
-  ap.add_argument("--no_build", action="store_true")
-  ap.add_argument("--no_rates", action="store_true")
-  ap.add_argument("--progress", action="store_true")
-  ap.add_argument("--workers", type=int, default=1,
-                  help="generate.run workers (2 = both cores)")
-  args = ap.parse_args(argv)
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_dataset.py", doc=__doc__)
+  args = FLAGS
   preset = args.preset or ("smoke" if args.quick else "small")
   if not args.no_build:
     report_build(preset, build(preset, args.configs, args.progress,

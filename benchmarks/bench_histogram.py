@@ -18,13 +18,14 @@ Targets (issue 2): >= 150 M events/s inside jit, >= 3x np.bincount.
 
 from __future__ import annotations
 
-import argparse
 import time
 
+from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evdg import cli
 from evdg.events import histogram
 from benchmarks import timing
 
@@ -142,13 +143,18 @@ def run(n_events: int, shapes, repeats: int) -> None:
             f"{'identical' if exact else 'DIFFERENT'})")
 
 
-def main():
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--quick", action="store_true",
-                      help="fewer events and repeats, only check it works")
-  parser.add_argument("--events", type=int, default=2_000_000)
-  parser.add_argument("--repeats", type=int, default=20)
-  args = parser.parse_args()
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False,
+                  "fewer events and repeats, only check it works",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("events", 2_000_000, "events per histogram",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("repeats", 20, "timed repeats", flag_values=FLAGS)
+
+
+def main(argv=None):
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_histogram.py", doc=__doc__)
+  args = FLAGS
   if args.quick:
     run(200_000, [(240, 304)], 3)
   else:

@@ -24,13 +24,14 @@ removed at the end.
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import tempfile
 
+from absl import flags
 import numpy as np
 
 from data_pipeline import prophesee
+from evdg import cli
 from evdg.events import io as evio
 from evdg.events.types import EVENT_DTYPE
 from benchmarks import timing
@@ -121,14 +122,21 @@ def bench_convert(tmp, events_per_minute, repeats):
   print(f"  realtime factor         {60.0 / (s_conv + s_write):8.0f} x")
 
 
-def main():
-  ap = argparse.ArgumentParser()
-  ap.add_argument("--quick", action="store_true")
-  ap.add_argument("--events", type=int, default=10_000_000)
-  ap.add_argument("--events-per-minute", type=int, default=20_000_000)
-  ap.add_argument("--repeats", type=int, default=5)
-  a = ap.parse_args()
-  n, epm, rep = a.events, a.events_per_minute, a.repeats
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False, "small sizes, a smoke check",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("events", 10_000_000, "events in the decoded DAT file",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("events-per-minute", 20_000_000,
+                     "event rate of the converted recording",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("repeats", 5, "timed repeats", flag_values=FLAGS)
+
+
+def main(argv=None):
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_io.py", doc=__doc__)
+  a = FLAGS
+  n, epm, rep = a.events, a["events-per-minute"].value, a.repeats
   if a.quick:
     n, epm, rep = 1_000_000, 1_000_000, 2
   with tempfile.TemporaryDirectory(prefix="evdg_bench_io_") as d:

@@ -22,17 +22,18 @@ faster than it) are printed next to each figure.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
 
+from absl import flags
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
 from evdg import boxes as boxes_lib
+from evdg import cli
 from evdg import losses
 from evdg import runtime
 from evdg.models import presets
@@ -172,18 +173,22 @@ def _row(label, ms, compile_s, ref):
         flush=True)
 
 
-def main():
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False, "RVT-T rows only, 2 repeats (a smoke check)",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("repeats", None, "timed repeats (default 7, 2 with "
+                     "--quick)", flag_values=FLAGS)
+flags.DEFINE_bool("json", False, "print one JSON object of all figures last",
+                  flag_values=FLAGS)
+flags.DEFINE_string("platform", None, "force a JAX platform (cpu, gpu)",
+                    flag_values=FLAGS)
+
+
+def main(argv=None):
   # Report real compile times, not persistent-cache loads.
   jax.config.update("jax_enable_compilation_cache", False)
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--quick", action="store_true",
-                      help="RVT-T rows only, 2 repeats (a smoke check)")
-  parser.add_argument("--repeats", type=int, default=None)
-  parser.add_argument("--json", action="store_true",
-                      help="print one JSON object of all figures last")
-  parser.add_argument("--platform", default=None,
-                      help="force a JAX platform (cpu, gpu)")
-  args = parser.parse_args()
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_models.py", doc=__doc__)
+  args = FLAGS
   if args.platform:
     jax.config.update("jax_platforms", args.platform)
   repeats = args.repeats or (2 if args.quick else 7)

@@ -23,12 +23,13 @@ across piece borders, so the sum is an upper bound of the shares).
 
 from __future__ import annotations
 
-import argparse
 
+from absl import flags
 import jax
 import jax.numpy as jnp
 
 from benchmarks import timing
+from evdg import cli
 from evdg.models import attention
 from evdg.models import backbone as backbone_lib
 from evdg.models import presets
@@ -177,17 +178,21 @@ def profile(name: str, height: int, width: int, repeats: int,
   return rows
 
 
-def main():
+FLAGS = flags.FlagValues()
+flags.DEFINE_enum("model", "rvt_t", list(presets.PRESETS), "model preset",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("height", 256, "input height", flag_values=FLAGS)
+flags.DEFINE_integer("width", 320, "input width", flag_values=FLAGS)
+flags.DEFINE_integer("repeats", 7, "timed repeats", flag_values=FLAGS)
+flags.DEFINE_bool("train", False, "forward + backward (bench_models' "
+                  "train-step shape: batch 2, L 5)", flag_values=FLAGS)
+
+
+def main(argv=None):
   jax.config.update("jax_enable_compilation_cache", False)
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--model", default="rvt_t", choices=presets.PRESETS)
-  parser.add_argument("--height", type=int, default=256)
-  parser.add_argument("--width", type=int, default=320)
-  parser.add_argument("--repeats", type=int, default=7)
-  parser.add_argument("--train", action="store_true",
-                      help="forward + backward (bench_models' train-step "
-                           "shape: batch 2, L 5)")
-  args = parser.parse_args()
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_profile_models.py",
+            doc=__doc__)
+  args = FLAGS
   batch, steps = (2, 5) if args.train else (1, 1)
   mode = "forward + backward" if args.train else "inference"
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}: {args.model} "

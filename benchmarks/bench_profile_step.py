@@ -24,7 +24,6 @@ were busy on average (busy time / wall time of the step).
 
 from __future__ import annotations
 
-import argparse
 import collections
 import glob
 import gzip
@@ -35,9 +34,11 @@ import shutil
 import tempfile
 import time
 
+from absl import flags
 import jax
 
 from benchmarks import bench_train
+from evdg import cli
 from evdg import runtime
 from evdg import sharding
 
@@ -104,13 +105,18 @@ def thunk_times(trace_dir: str) -> dict[str, float]:
   return dict(busy)
 
 
-def main():
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--row", default="default", choices=sorted(ROWS))
-  parser.add_argument("--steps", type=int, default=3)
-  parser.add_argument("--top", type=int, default=0,
-                      help="also list the N busiest HLO instructions")
-  args = parser.parse_args()
+FLAGS = flags.FlagValues()
+flags.DEFINE_enum("row", "default", sorted(ROWS), "bench_train row",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("steps", 3, "profiled steps", flag_values=FLAGS)
+flags.DEFINE_integer("top", 0, "also list the N busiest HLO instructions",
+                     flag_values=FLAGS)
+
+
+def main(argv=None):
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_profile_step.py",
+            doc=__doc__)
+  args = FLAGS
   step, state, batches, mesh = build(args.row)
   _, b = next(batches)
   batch = sharding.shard_batch(b, mesh)

@@ -13,12 +13,13 @@ FoV 90 degrees (and 160 degrees, where near objects cover more pixels).
 
 from __future__ import annotations
 
-import argparse
 import time
 
+from absl import flags
 import numpy as np
 
 from data_pipeline import world
+from evdg import cli
 from benchmarks import timing
 
 RESOLUTIONS = ((180, 320), (360, 640), (720, 1280))
@@ -26,12 +27,15 @@ RENDER_HZ = 200.0
 
 
 
-def main():
-  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("--quick", action="store_true", help="few frames only")
-  ap.add_argument("--town", type=int, default=0)
-  ap.add_argument("--weather", type=int, default=0)
-  args = ap.parse_args()
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False, "few frames only", flag_values=FLAGS)
+flags.DEFINE_integer("town", 0, "town index", flag_values=FLAGS)
+flags.DEFINE_integer("weather", 0, "weather index", flag_values=FLAGS)
+
+
+def main(argv=None):
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_render.py", doc=__doc__)
+  args = FLAGS
   n_frames = 8 if args.quick else 40
   repeats = 1 if args.quick else 3
   resolutions = RESOLUTIONS[:2] if args.quick else RESOLUTIONS

@@ -26,14 +26,15 @@ Target (issue 2): events + histogram <= 0.4 s at 720x1280 on 2 cores.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
+from absl import flags
 import jax
 import numpy as np
 from scipy import ndimage
 
+from evdg import cli
 from evdg import sensors
 from evdg.events import simulator
 from evdg.events.types import EVENT_DTYPE
@@ -151,11 +152,14 @@ def breakdown(frames, times, sensor, repeats):
   return {k: statistics.median(v) for k, v in phases.items()}
 
 
-def main():
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  parser.add_argument("--quick", action="store_true",
-                      help="small sizes and few repeats: a smoke check")
-  args = parser.parse_args()
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False, "small sizes and few repeats: a smoke check",
+                  flag_values=FLAGS)
+
+
+def main(argv=None):
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_sim.py", doc=__doc__)
+  args = FLAGS
   if args.quick:
     sizes, names, repeats, np_repeats = [(180, 320), (360, 640)], ["base"], 3, 1
   else:

@@ -14,20 +14,22 @@ Rows (issue 5): the default CPU config (RVT, E = 16, batch 4 x L 5,
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
+from absl import flags
 import jax
 import numpy as np
 
 from configs import joint
 from data_pipeline import schema
+from evdg import cli
 from evdg import input_pipeline
 from evdg import optim
 from evdg import runtime
 from evdg import sharding
 from evdg import train
+from evdg import train_state
 from evdg.events.types import make_events
 
 ROWS = (("default (rvt cpu)", "", 180, 320),
@@ -70,10 +72,10 @@ def build_row(arg, height, width):
                                           tc.batch_size, tc.seq_len, "mixed")
   batches = input_pipeline.BatchIterator(src, sampler, config.data.max_boxes,
                                          config.data.min_events)
-  model = train.build_model(config.model)
+  model = train_state.build_model(config.model)
   tx, schedule = optim.make_optimizer(config.optim, 1000)
   mesh = sharding.make_mesh()
-  state = train.create_train_state(
+  state = train_state.create_train_state(
       config, model, tx, jax.random.key_data(jax.random.key(0)), height,
       width)
   shardings = train.state_shardings(state, mesh)
@@ -111,11 +113,15 @@ def time_row(arg, height, width, steps):
           "batch": f"{tc.batch_size}x{tc.seq_len}"}
 
 
-def main():
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--quick", action="store_true")
-  parser.add_argument("--steps", type=int, default=0)
-  args = parser.parse_args()
+FLAGS = flags.FlagValues()
+flags.DEFINE_bool("quick", False, "the first row, 2 steps", flag_values=FLAGS)
+flags.DEFINE_integer("steps", 0, "timed steps (default 6, 2 with --quick)",
+                     flag_values=FLAGS)
+
+
+def main(argv=None):
+  cli.parse(FLAGS, argv, prog="benchmarks/bench_train.py", doc=__doc__)
+  args = FLAGS
   steps = args.steps or (2 if args.quick else 6)
   rows = ROWS[:1] if args.quick else ROWS
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}, median of "

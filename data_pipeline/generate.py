@@ -45,7 +45,6 @@ the Beam workers and this process share.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import glob
@@ -58,11 +57,13 @@ import time
 import zipfile
 from typing import Any, Callable, Iterable, Sequence
 
+from absl import flags
 import numpy as np
 
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
+from evdg import cli
 from evdg import sensors as sensors_lib
 from evdg.events.types import empty_events
 
@@ -526,57 +527,65 @@ def _progress_bar(total, enabled, desc):
               file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
 
 
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("preset", presets_lib.DEFAULT_PRESET,
+                    f"size preset: {', '.join(presets_lib.PRESETS)}",
+                    flag_values=FLAGS)
+flags.DEFINE_string("configs", "all",
+                    "'all' or a comma-separated list, e.g. base,e3,e7",
+                    flag_values=FLAGS)
+flags.DEFINE_string("data_dir", None,
+                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
+                    flag_values=FLAGS)
+flags.DEFINE_bool("keep_raw", False,
+                  "keep the raw per-sequence shards after packing",
+                  flag_values=FLAGS)
+flags.DEFINE_bool("no_progress", False, "no progress bar", flag_values=FLAGS)
+flags.DEFINE_integer("workers", 1,
+                     "parallel worker processes (2 uses both cores of a "
+                     "2-core machine; results are identical)",
+                     flag_values=FLAGS)
+flags.DEFINE_string("beam_runner", None,
+                    "render and simulate as an Apache Beam pipeline on this "
+                    "runner (DirectRunner, DataflowRunner, FlinkRunner, "
+                    "SparkRunner; results are identical); flags this "
+                    "command does not know go to Beam, e.g. "
+                    "--direct_num_workers=4 "
+                    "--direct_running_mode=multi_processing",
+                    flag_values=FLAGS)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-  """CLI entry point; returns the exit status."""
-  ap = argparse.ArgumentParser(
-      prog="python -m data_pipeline.generate", description=__doc__,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--preset", default=presets_lib.DEFAULT_PRESET,
-                  help=f"size preset: {', '.join(presets_lib.PRESETS)} "
-                       f"(default {presets_lib.DEFAULT_PRESET})")
-  ap.add_argument("--configs", default="all",
-                  help="'all' or a comma-separated list, e.g. base,e3,e7")
-  ap.add_argument("--data_dir", default=None,
-                  help="dataset root (default $EVDG_DATA_DIR or <repo>/data)")
-  ap.add_argument("--keep_raw", action="store_true",
-                  help="keep the raw per-sequence shards after packing")
-  ap.add_argument("--no_progress", action="store_true",
-                  help="no progress bar")
-  ap.add_argument("--workers", type=int, default=1,
-                  help="parallel worker processes (2 uses both cores of a "
-                       "2-core machine; results are identical)")
-  ap.add_argument("--beam_runner", default=None,
-                  help="render and simulate as an Apache Beam pipeline on "
-                       "this runner (DirectRunner, DataflowRunner, "
-                       "FlinkRunner, SparkRunner; results are identical); "
-                       "options this parser does not know go to Beam, e.g. "
-                       "--direct_num_workers=4 "
-                       "--direct_running_mode=multi_processing")
-  args, beam_options = ap.parse_known_args(argv)
+  """CLI entry point; `argv` without the program name. Returns the exit
+  status (usage errors exit with 2)."""
+  prog = "python -m data_pipeline.generate"
+  # What absl does not know goes to Beam as pipeline options.
+  beam_options = cli.parse(FLAGS, argv, prog=prog, doc=__doc__,
+                           known_only=True)
+  f = FLAGS
   try:
-    presets_lib.get(args.preset)
-    sensors_lib.parse_names(args.configs)
-    if args.workers < 1:
-      raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    if beam_options and not args.beam_runner:
+    presets_lib.get(f.preset)
+    sensors_lib.parse_names(f.configs)
+    if f.workers < 1:
+      raise ValueError(f"--workers must be >= 1, got {f.workers}")
+    if beam_options and not f.beam_runner:
       raise ValueError(f"unrecognized arguments: {' '.join(beam_options)} "
                        "(pipeline options need --beam_runner)")
-    if args.beam_runner and args.workers != 1:
+    if f.beam_runner and f.workers != 1:
       raise ValueError("--workers is for the local pool; with --beam_runner "
                        "the runner's own options set the parallelism")
   except ValueError as e:
-    ap.error(str(e))  # exits with status 2 and the usage line
+    cli.usage_error(prog, str(e))
   # The importable module's `run`: under `python -m` this file is __main__,
   # whose functions Beam workers cannot look up by name when unpickling.
   gen = importlib.import_module("data_pipeline.generate")
-  s = gen.run(args.preset, args.configs, args.data_dir,
-              keep_raw=args.keep_raw, progress=not args.no_progress,
-              workers=args.workers, beam_runner=args.beam_runner,
-              beam_options=beam_options)
+  s = gen.run(f.preset, f.configs, f.data_dir, keep_raw=f.keep_raw,
+              progress=not f.no_progress, workers=f.workers,
+              beam_runner=f.beam_runner, beam_options=beam_options)
   print(f"built {len(s['built'])} configuration(s) "
         f"{','.join(s['built']) or '-'}; already built: "
         f"{','.join(s['skipped']) or '-'}; {s['seconds']:.1f} s; data_dir="
-        f"{os.path.abspath(args.data_dir or layout.default_data_dir())}")
+        f"{os.path.abspath(f.data_dir or layout.default_data_dir())}")
   return 0
 
 

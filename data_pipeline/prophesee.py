@@ -49,7 +49,6 @@ concatenated (`write_sequence_npz` / `read_sequence_npz`); overlapping windows
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import pathlib
@@ -57,9 +56,11 @@ import sys
 from typing import Any, Iterable, Mapping, Optional, Sequence
 import zipfile
 
+from absl import flags
 import numpy as np
 
 from data_pipeline import schema
+from evdg import cli
 from evdg import errors
 from evdg.events import io as evio
 from evdg.events.types import EVENT_DTYPE
@@ -462,32 +463,49 @@ def convert_directory(src, out, dataset: str, *, split: str = "auto",
   return written
 
 
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("src", None, "folder of *_td.dat + *_bbox.npy pairs",
+                    flag_values=FLAGS)
+flags.DEFINE_string("out", None, "output folder (<out>/<split>/*.npz)",
+                    flag_values=FLAGS)
+flags.DEFINE_enum("dataset", None, ["gen1", "gen4"], "which recordings",
+                  flag_values=FLAGS)
+flags.DEFINE_enum("split", "auto", ["auto", *SPLITS],
+                  "split of every file, or from its folder name",
+                  flag_values=FLAGS)
+flags.DEFINE_enum("frames", "all", ["all", "rvt"],
+                  "label frames: every box time, or RVT's selection",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("window-us", WINDOW_US, "event window before a label",
+                     flag_values=FLAGS)
+flags.DEFINE_bool("downsample", False,
+                  "halve the resolution (1 Mpx, as RVT)", flag_values=FLAGS)
+flags.DEFINE_enum("downsample-mode", "decimate", ["decimate", "pool"],
+                  "how events are halved", flag_values=FLAGS)
+flags.DEFINE_bool("inclusive-end", False,
+                  "RVT's inclusive window end [t-50ms, t]", flag_values=FLAGS)
+flags.DEFINE_enum("repair", None, ["clip_time"],
+                  "repair decreasing timestamps (RVT's running max)",
+                  flag_values=FLAGS)
+flags.mark_flags_as_required(["src", "out", "dataset"], flag_values=FLAGS)
+
+
 def main(argv: Optional[Iterable[str]] = None) -> int:
-  """CLI entry point (see the module docstring)."""
-  ap = argparse.ArgumentParser(
-      prog="python -m data_pipeline.prophesee",
-      description="Convert Prophesee Gen1/1Mpx (DAT + bbox npy) to evdg "
-      "examples, one .npz per sequence.")
-  ap.add_argument("--src", required=True)
-  ap.add_argument("--out", required=True)
-  ap.add_argument("--dataset", required=True, choices=["gen1", "gen4"])
-  ap.add_argument("--split", default="auto", choices=["auto", *SPLITS])
-  ap.add_argument("--frames", default="all", choices=["all", "rvt"])
-  ap.add_argument("--window-us", type=int, default=WINDOW_US)
-  ap.add_argument("--downsample", action="store_true",
-                  help="halve the resolution (1 Mpx, as RVT)")
-  ap.add_argument("--downsample-mode", default="decimate",
-                  choices=["decimate", "pool"])
-  ap.add_argument("--inclusive-end", action="store_true",
-                  help="RVT's inclusive window end [t-50ms, t]")
-  ap.add_argument("--repair", default=None, choices=["clip_time"])
-  a = ap.parse_args(None if argv is None else list(argv))
+  """CLI entry point (see the module docstring); `argv` without the program
+  name."""
+  prog = "python -m data_pipeline.prophesee"
+  rest = cli.parse(FLAGS, argv, prog=prog,
+                   doc="Convert Prophesee Gen1/1Mpx (DAT + bbox npy) to evdg "
+                   "examples, one .npz per sequence.")
+  if rest:
+    cli.usage_error(prog, f"unexpected arguments: {rest}")
+  f = FLAGS
   files = convert_directory(
-      a.src, a.out, a.dataset, split=a.split, frames=a.frames,
-      window_us=a.window_us, downsample=a.downsample,
-      downsample_mode=a.downsample_mode, inclusive_end=a.inclusive_end,
-      repair=a.repair)
-  print(f"wrote {len(files)} sequence files to {a.out}")
+      f.src, f.out, f.dataset, split=f.split, frames=f.frames,
+      window_us=f["window-us"].value, downsample=f.downsample,
+      downsample_mode=f["downsample-mode"].value,
+      inclusive_end=f["inclusive-end"].value, repair=f.repair)
+  print(f"wrote {len(files)} sequence files to {f.out}")
   return 0
 
 

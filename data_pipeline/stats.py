@@ -11,18 +11,18 @@ field of view smaller objects (f = W / (2 tan(FoV/2)) shrinks).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import sys
 from typing import Any, Iterable, Sequence
 
+from absl import flags
 import numpy as np
 
-from data_pipeline import generate
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
 from data_pipeline import reader as reader_lib
+from evdg import cli
 from evdg import diagnostics
 from evdg import sensors as sensors_lib
 
@@ -230,38 +230,47 @@ def format_table(stats: dict[str, Any]) -> str:
   return "\n".join(lines)
 
 
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("preset", "small", "size preset", flag_values=FLAGS)
+flags.DEFINE_string("configs", "all", "'all' or a comma-separated list",
+                    flag_values=FLAGS)
+flags.DEFINE_string("split", "train", "dataset split", flag_values=FLAGS)
+flags.DEFINE_string("data_dir", None,
+                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
+                    flag_values=FLAGS)
+flags.DEFINE_string("json", None, "also write the stats here",
+                    flag_values=FLAGS)
+flags.DEFINE_bool("checksum", False,
+                  "print the SHA-256 of each built configuration (all "
+                  "splits) instead of the statistics", flag_values=FLAGS)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-  ap = argparse.ArgumentParser(
-      prog="python -m data_pipeline.stats", description=__doc__,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--preset", default="small")
-  ap.add_argument("--configs", default="all")
-  ap.add_argument("--split", default="train")
-  ap.add_argument("--data_dir", default=None)
-  ap.add_argument("--json", default=None, help="also write the stats here")
-  ap.add_argument("--checksum", action="store_true",
-                  help="print the SHA-256 of each built configuration (all "
-                       "splits) instead of the statistics")
-  args = ap.parse_args(argv)
-  if args.checksum:
+  """CLI entry point; `argv` without the program name."""
+  prog = "python -m data_pipeline.stats"
+  rest = cli.parse(FLAGS, argv, prog=prog, doc=__doc__)
+  if rest:
+    cli.usage_error(prog, f"unexpected arguments: {rest}")
+  f = FLAGS
+  if f.checksum:
     try:
-      sums = dataset_checksums(args.preset, args.configs, args.data_dir)
+      sums = dataset_checksums(f.preset, f.configs, f.data_dir)
     except (ValueError, reader_lib.DatasetNotBuiltError) as e:
-      ap.error(str(e))
+      cli.usage_error(prog, str(e))
     for name, digest in sums.items():
-      print(f"{args.preset}/{name}  sha256 {digest}")
-    if args.json:
-      with open(args.json, "w") as f:
-        json.dump(sums, f, indent=1)
+      print(f"{f.preset}/{name}  sha256 {digest}")
+    if f.json:
+      with open(f.json, "w") as out:
+        json.dump(sums, out, indent=1)
     return 0
   try:
-    st = dataset_stats(args.preset, args.configs, args.split, args.data_dir)
+    st = dataset_stats(f.preset, f.configs, f.split, f.data_dir)
   except (ValueError, reader_lib.DatasetNotBuiltError) as e:
-    ap.error(str(e))
+    cli.usage_error(prog, str(e))
   print(format_table(st))
-  if args.json:
-    with open(args.json, "w") as f:
-      json.dump(st, f, indent=1)
+  if f.json:
+    with open(f.json, "w") as out:
+      json.dump(st, out, indent=1)
   return 0
 
 

@@ -13,17 +13,17 @@ Events come from the built dataset; the instance map is re-rendered from the
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import os
 import sys
 from typing import Any, Sequence
 
+from absl import flags
 import numpy as np
 
-from data_pipeline import generate
 from data_pipeline import presets as presets_lib
 from data_pipeline import reader as reader_lib
+from evdg import cli
 from evdg import sensors as sensors_lib
 
 
@@ -107,14 +107,15 @@ def figure(rows: Sequence[tuple[str, np.ndarray, dict[str, Any]]],
   return out_path
 
 
-def visualize(preset: str, configs: Sequence[str], split: str, sequence: int,
-              frame: int, out_path: str, data_dir: str | None = None,
-              world=None) -> str:
+def visualize(preset: str, configs: Sequence[str] | str, split: str,
+              sequence: int, frame: int, out_path: str,
+              data_dir: str | None = None, world=None) -> str:
   """Writes the Figure-2 PNG of (preset, configs, split, sequence, frame).
 
   Args:
     preset: size preset name.
-    configs: sensor configuration names (one row each; the paper shows 2).
+    configs: sensor configuration names or a comma list (one row each;
+      the paper shows 2).
     split: split name.
     sequence: position of the sequence within the split (0-based).
     frame: label-frame index within the sequence.
@@ -148,28 +149,37 @@ def visualize(preset: str, configs: Sequence[str], split: str, sequence: int,
   return figure(rows, out_path, title)
 
 
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("preset", "small", "size preset", flag_values=FLAGS)
+flags.DEFINE_string("configs", "base,e9",
+                    "comma-separated configurations, one row each",
+                    flag_values=FLAGS)
+flags.DEFINE_string("split", "test", "dataset split", flag_values=FLAGS)
+flags.DEFINE_integer("sequence", 0, "sequence position in the split",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("frame", -1, "label frame (default: the middle one)",
+                     flag_values=FLAGS)
+flags.DEFINE_string("out", "fig2.png", "output PNG", flag_values=FLAGS)
+flags.DEFINE_string("data_dir", None,
+                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
+                    flag_values=FLAGS)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-  ap = argparse.ArgumentParser(
-      prog="python -m data_pipeline.visualize", description=__doc__,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--preset", default="small")
-  ap.add_argument("--configs", default="base,e9",
-                  help="comma-separated configurations, one row each")
-  ap.add_argument("--split", default="test")
-  ap.add_argument("--sequence", type=int, default=0)
-  ap.add_argument("--frame", type=int, default=-1,
-                  help="label frame (default: the middle one)")
-  ap.add_argument("--out", default="fig2.png")
-  ap.add_argument("--data_dir", default=None)
-  args = ap.parse_args(argv)
+  """CLI entry point; `argv` without the program name."""
+  prog = "python -m data_pipeline.visualize"
+  rest = cli.parse(FLAGS, argv, prog=prog, doc=__doc__)
+  if rest:
+    cli.usage_error(prog, f"unexpected arguments: {rest}")
+  f = FLAGS
   try:
-    frame = args.frame
+    frame = f.frame
     if frame < 0:
-      frame = presets_lib.get(args.preset).frames_per_sequence // 2
-    path = visualize(args.preset, args.configs.split(","), args.split,
-                     args.sequence, frame, args.out, args.data_dir)
+      frame = presets_lib.get(f.preset).frames_per_sequence // 2
+    path = visualize(f.preset, f.configs, f.split, f.sequence, frame, f.out,
+                     f.data_dir)
   except (ValueError, reader_lib.DatasetNotBuiltError) as e:
-    ap.error(str(e))
+    cli.usage_error(prog, str(e))
   print(path)
   return 0
 

@@ -19,15 +19,17 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import pathlib
 import sys
 from typing import Any, Sequence
 
+from absl import flags
 import numpy as np
 
-from evdg import evaluate
+from evdg import cli
+from evdg import evaluation
+from evdg import results as results_lib
 from evdg import sensors
 
 # The three swept parameters: which SensorConfig fields each one is, the
@@ -97,8 +99,8 @@ def describe(name: str, res: dict[str, Any],
   """
   backbone = None
   if workdir is not None and (pathlib.Path(workdir) / "config.json").exists():
-    from evdg import train  # pylint: disable=g-import-not-at-top
-    backbone = str(train.load_config(workdir).model.name).split("_")[0]
+    from evdg import checkpoint  # pylint: disable=g-import-not-at-top
+    backbone = str(checkpoint.load_config(workdir).model.name).split("_")[0]
   if backbone is None:
     head = str(res.get("meta", {}).get("name", name)).split("_")[0].lower()
     backbone = head if head in ("rvt", "ssms") else "model"
@@ -241,7 +243,7 @@ def choose_frames(frames: Sequence[dict[str, Any]], source, config: str,
   boxes, then the most events, win (ties keep time order).
 
   Args:
-    frames: per-frame dicts of `evaluate.predict_split`.
+    frames: per-frame dicts of `evaluation.predict_split`.
     source: the FrameSource the frames came from.
     config: their configuration name.
     k: number of frames (>= 1).
@@ -282,7 +284,7 @@ def predictions_figure(workdirs: Sequence[str], out_path,
     configs: configuration names; those whose data is not built are
       skipped (with a log line).
     frames_per_config: frames shown per configuration.
-    checkpoint: "best" | "last" | a step, as `evdg.train.load_trained`.
+    checkpoint: "best" | "last" | a step, as `evdg.checkpoint.load_trained`.
     split: dataset split.
     min_score: detections below this class confidence are not drawn (the
       evaluation keeps everything down to conf 0.001).
@@ -293,8 +295,8 @@ def predictions_figure(workdirs: Sequence[str], out_path,
   """
   from data_pipeline import layout  # pylint: disable=g-import-not-at-top
   from data_pipeline import reader  # pylint: disable=g-import-not-at-top
+  from data_pipeline import sources  # pylint: disable=g-import-not-at-top
   from data_pipeline import visualize  # pylint: disable=g-import-not-at-top
-  from evdg import train  # pylint: disable=g-import-not-at-top
   from matplotlib import patches  # pylint: disable=g-import-not-at-top
   if frames_per_config < 1:
     raise ValueError(f"frames_per_config must be >= 1, got "
@@ -304,8 +306,8 @@ def predictions_figure(workdirs: Sequence[str], out_path,
   shown = None  # [(config, position in the prediction stream)]
   source = None
   for wd in workdirs:
-    config, model, variables, step, (h, w) = train.load_trained(wd,
-                                                                checkpoint)
+    config, model, variables, step, (h, w) = sources.load_trained(
+        wd, checkpoint)
     data_dir = config.data.data_dir or layout.default_data_dir()
     if shown is None:
       have = [n for n in names
@@ -319,7 +321,7 @@ def predictions_figure(workdirs: Sequence[str], out_path,
       source = reader.FrameSource(config.data.preset, split, have, data_dir)
     per_config, eval_step = {}, None
     for n in (have if shown is None else dict.fromkeys(c for c, _ in shown)):
-      per_config[n], eval_step = evaluate.predict_split(
+      per_config[n], eval_step = evaluation.predict_split(
           model, variables, source, n, eval_cfg=config.eval,
           data_cfg=config.data, height=h, width=w, eval_step=eval_step)
     if shown is None:
@@ -376,7 +378,7 @@ def make_all(workdirs: Sequence[str], out_dir, *, fig4: bool = True,
     configuration of `fig4_configs` has data).
   """
   out_dir = pathlib.Path(out_dir)
-  columns = evaluate.load_columns(workdirs)
+  columns = results_lib.load_columns(workdirs)
   by_name = dict(zip(columns, workdirs))
   out = [ap_bars(columns, out_dir / "ap_bars.png", workdirs=by_name)]
   try:
@@ -393,26 +395,39 @@ def make_all(workdirs: Sequence[str], out_dir, *, fig4: bool = True,
   return out
 
 
+FLAGS = flags.FlagValues()
+flags.DEFINE_list("workdirs", [],
+                  "evaluated training workdirs (results.json): --workdirs "
+                  "A,B or --workdirs A B", flag_values=FLAGS)
+flags.DEFINE_string("out", None, "output folder", flag_values=FLAGS)
+flags.DEFINE_string("fig4_configs", "base,e3,e8",
+                    "configurations of the predictions figure",
+                    flag_values=FLAGS)
+flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
+                    flag_values=FLAGS)
+flags.DEFINE_bool("no_fig4", False,
+                  "skip the predictions figure (no model restore)",
+                  flag_values=FLAGS)
+flags.mark_flags_as_required(["out"], flag_values=FLAGS)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-  ap = argparse.ArgumentParser(
-      prog="python -m experiments.figures", description=__doc__,
-      formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--workdirs", nargs="+", required=True,
-                  help="evaluated training workdirs (results.json)")
-  ap.add_argument("--out", required=True, help="output folder")
-  ap.add_argument("--fig4_configs", default="base,e3,e8")
-  ap.add_argument("--checkpoint", default="best")
-  ap.add_argument("--no_fig4", action="store_true",
-                  help="skip the predictions figure (no model restore)")
-  args = ap.parse_args(argv)
+  """CLI entry point; `argv` without the program name. Arguments after
+  --workdirs that are not flags are more workdirs."""
+  prog = "python -m experiments.figures"
+  rest = cli.parse(FLAGS, argv, prog=prog, doc=__doc__)
+  f = FLAGS
+  workdirs = list(f.workdirs) + list(rest)
+  if not workdirs:
+    cli.usage_error(prog, "--workdirs names no workdir")
   from absl import logging  # pylint: disable=g-import-not-at-top
   logging.set_verbosity(logging.WARNING)  # orbax logs every file at INFO
   try:
-    make_all(args.workdirs, args.out, fig4=not args.no_fig4,
-             fig4_configs=[c for c in args.fig4_configs.split(",") if c],
-             checkpoint=args.checkpoint)
+    make_all(workdirs, f.out, fig4=not f.no_fig4,
+             fig4_configs=[c for c in f.fig4_configs.split(",") if c],
+             checkpoint=f.checkpoint)
   except (ValueError, FileNotFoundError) as e:
-    ap.error(str(e))
+    cli.usage_error(prog, str(e))
   return 0
 
 
