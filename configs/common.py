@@ -194,6 +194,8 @@ def base_config(arg: str | None, mixture_name: str,
   c.eval.configs = "all" if mode != "smoke" else "base,e3,e9"
   c.eval.conf_threshold = 0.001  # the papers' evaluation setting
   c.eval.nms_threshold = 0.45
+  # Every detection that survives NMS goes to COCO, which scores the
+  # max_detections (its maxDets) with the highest class confidence per image.
   c.eval.max_detections = 100
   c.eval.seq_len = 10 if mode != "smoke" else 4
   c.eval.batch_size = 4 if mode != "smoke" else 2

@@ -34,6 +34,9 @@ import numpy as np
 from evdg import boxes as boxes_lib
 
 METRIC_NAMES = ("AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L")
+# Detections per image COCO scores (its maxDets for AP): the highest by
+# score; the rest of an image's detections are ignored.
+MAX_DETS = 100
 
 
 def _engine(name):
@@ -52,7 +55,8 @@ def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
                  det: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
                  height: int, width: int, num_classes: int = 1,
                  min_side: float = 0.0, min_diag: float = 0.0,
-                 engine: str = "pycocotools") -> dict[str, float | None]:
+                 engine: str = "pycocotools",
+                 max_dets: int = MAX_DETS) -> dict[str, float | None]:
   """COCO AP metrics over a list of frames.
 
   Args:
@@ -63,13 +67,16 @@ def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
     num_classes: number of classes (categories 1..num_classes).
     min_side, min_diag: the box filter applied to GT and detections.
     engine: "pycocotools" (reference) or "faster" (faster-coco-eval).
+    max_dets: detections per image scored, the highest by score (COCO's
+      maxDets, 100 by default); pass every detection, COCO keeps these.
   Returns:
     {AP, AP50, AP75, AP_S, AP_M, AP_L}: floats in [0, 1], or None where
     COCO leaves a metric undefined (no GT in that size range). With no GT
     box at all every metric is None.
   """
   return coco_metrics_and_matches(gt, det, height, width, num_classes,
-                                  min_side, min_diag, engine)[0]
+                                  min_side, min_diag, engine,
+                                  max_dets=max_dets)[0]
 
 
 def coco_metrics_and_matches(
@@ -78,12 +85,12 @@ def coco_metrics_and_matches(
     height: int, width: int, num_classes: int = 1, min_side: float = 0.0,
     min_diag: float = 0.0, engine: str = "pycocotools",
     sequence_ids: Sequence | None = None,
-    frame_indices: Sequence[int] | None = None):
+    frame_indices: Sequence[int] | None = None, max_dets: int = MAX_DETS):
   """`coco_metrics` plus the per-image match records of the evaluation.
 
   Args:
-    gt, det, height, width, num_classes, min_side, min_diag, engine: as
-      `coco_metrics`.
+    gt, det, height, width, num_classes, min_side, min_diag, engine,
+      max_dets: as `coco_metrics`.
     sequence_ids: per frame, its sequence (kept in the records so that a
       bootstrap can resample sequences; None = one per frame).
     frame_indices: per frame, its index within the sequence (None = 0..).
@@ -137,6 +144,8 @@ def coco_metrics_and_matches(
       coco_dt.createIndex()
     ev = COCOeval(coco_gt, coco_dt, "bbox")
     ev.params.imgIds = [im["id"] for im in images]
+    # AP and AR use the last entry (COCO's default is [1, 10, 100]).
+    ev.params.maxDets = [min(1, max_dets), min(10, max_dets), int(max_dets)]
     ev.evaluate()
     ev.accumulate()
     ev.summarize()

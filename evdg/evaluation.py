@@ -6,6 +6,12 @@ sequence start), predictions are made at every label frame, and COCO
 metrics are computed over all frames of the configuration (`evdg.coco`),
 after the evaluation protocol's box filter (`evdg.eval_protocol`).
 
+Detections as RVT evaluates them: the candidates above `eval.conf_threshold`
+(the top `PRE_NMS_TOPK` by objectness x class confidence, a static cap for
+XLA) go through class-aware NMS, and every survivor reaches COCO, which
+scores at most `eval.max_detections` (COCO's maxDets, 100) per image, the
+highest by class confidence, the score COCO ranks by.
+
 The tables and result files built from these numbers are `evdg.results`;
 the command line is `python -m evdg.evaluate`.
 """
@@ -41,28 +47,36 @@ def config_names(config, sensor_names: bool = True) -> list[str]:
   return sensors.parse_names(config.eval.configs)
 
 
+# Candidates entering NMS per image (top by objectness x class confidence);
+# at 180x320 the detector has 1185 anchors.
+PRE_NMS_TOPK = 1000
+
+
 def make_eval_step(model, *, height, width, n_bins, clip, binning,
-                   conf_thre, nms_thre, max_det, pre_nms_topk=1000):
+                   conf_thre, nms_thre, pre_nms_topk=PRE_NMS_TOPK):
   """The jitted streaming step `(variables, rnn, batch) -> (dets, valid,
   rnn)`: histograms, the detector over the chunk, decoding, NMS.
 
-  dets: float32 [L, B, max_det, 7] rows (x1, y1, x2, y2, obj, cls_conf,
-  cls) in input pixels; valid bool [L, B, max_det].
+  dets: float32 [L, B, K, 7] rows (x1, y1, x2, y2, obj, cls_conf, cls) in
+  input pixels, every NMS survivor of the K = min(pre_nms_topk, anchors)
+  candidates, by decreasing obj x cls_conf; valid bool [L, B, K].
   """
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
                                                                width))
 
   def step(variables, rnn, batch):
     x = model_input.event_histograms(batch, height=height, width=width,
-                                   n_bins=n_bins, clip=clip, binning=binning)
+                                     n_bins=n_bins, clip=clip,
+                                     binning=binning)
     x = jnp.swapaxes(x, 0, 1)
     seq_len, b = x.shape[:2]
     reset = model_input.reset_mask(batch["reset"], seq_len)
     raw, new_rnn = model.apply(variables, x, rnn, reset, train=False)
     dec = yolox_head.decode_outputs(raw.reshape((-1,) + raw.shape[2:]),
                                     grids, strides)
+    # max_det = pre_nms_topk: no cap after NMS (COCO applies maxDets).
     dets, valid = post_lib.postprocess(dec, conf_thre, nms_thre,
-                                       pre_nms_topk, max_det)
+                                       pre_nms_topk, pre_nms_topk)
     shape = (seq_len, b) + dets.shape[1:]
     return dets.reshape(shape), valid.reshape(shape[:3]), new_rnn
 
@@ -84,8 +98,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
     eval_step = make_eval_step(
         model, height=height, width=width, n_bins=data_cfg.n_bins,
         clip=data_cfg.clip, binning=data_cfg.binning,
-        conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold,
-        max_det=eval_cfg.max_detections)
+        conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold)
   seq_len, slots = eval_cfg.seq_len, eval_cfg.batch_size
   seqs = list(source.sequences(config_name))
   out = []
@@ -133,7 +146,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
 
 def frame_metrics(frames, *, height, width, num_classes, protocol,
                   skip_empty_frames=True, engine="pycocotools",
-                  return_matches=False):
+                  max_dets=coco.MAX_DETS, return_matches=False):
   """COCO metrics of predicted frames under an evaluation protocol.
 
   The protocol's box filter (and initial skip) applies to GT and
@@ -143,6 +156,8 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
 
   Args:
     frames: `predict_split` output.
+    max_dets: detections per image COCO scores (the top by class
+      confidence; `eval.max_detections`).
     return_matches: also return the evaluation's per-image match records.
 
   Returns:
@@ -163,7 +178,7 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
     idx.append(int(f.get("frame_index", len(idx))))
   metrics, records = coco.coco_metrics_and_matches(
       gt, det, height, width, num_classes, engine=engine, sequence_ids=seqs,
-      frame_indices=idx)
+      frame_indices=idx, max_dets=max_dets)
   return (metrics, records) if return_matches else metrics
 
 
@@ -201,7 +216,9 @@ def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
     results[name], results.matches[name] = frame_metrics(
         frames, height=height, width=width, num_classes=num_classes,
         protocol=protocol, skip_empty_frames=eval_cfg.skip_empty_frames,
-        engine=eval_cfg.engine, return_matches=True)
+        engine=eval_cfg.engine,
+        max_dets=eval_cfg.get("max_detections", coco.MAX_DETS),
+        return_matches=True)
     ap = results[name]["AP"]
     log(f"  {sensors.DISPLAY_NAMES.get(name, name):>7}: AP "
         f"{'n/a' if ap is None else f'{ap:.4f}'}")

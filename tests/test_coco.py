@@ -67,3 +67,20 @@ def test_bad_input():
   with pytest.raises(ValueError, match="unknown COCO engine"):
     coco.coco_metrics([(np.ones((1, 4)), [0])],
                       [(np.ones((1, 4)), [1], [0])], 9, 9, engine="x")
+
+
+def test_coco_scores_the_top_max_dets_detections_per_image():
+  """Every detection goes to COCO, which keeps the highest-scoring
+  `max_dets` (its maxDets, 100) per image: a true detection ranked 101st
+  does not count, ranked 100th it does (at precision 1/100)."""
+  gt = [(np.array([[10., 10., 20., 20.]]), np.array([0]))]
+  false = np.array([[200. + 3 * i, 50., 10., 10.] for i in range(100)])
+  for n_false, want in ((99, 0.01), (100, 0.0)):
+    boxes = np.concatenate([false[:n_false], gt[0][0]])
+    scores = np.concatenate([np.linspace(0.9, 0.5, n_false), [0.1]])
+    det = [(boxes, scores, np.zeros(n_false + 1, int))]
+    ap50 = coco.coco_metrics(gt, det, 300, 600)["AP50"]
+    assert ap50 == pytest.approx(want, abs=1e-6), (n_false, ap50)
+  # A larger limit keeps it again, ranked 101st.
+  assert coco.coco_metrics(gt, det, 300, 600, max_dets=101)[
+      "AP50"] == pytest.approx(1 / 101, abs=1e-6)
