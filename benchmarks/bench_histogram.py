@@ -7,7 +7,7 @@ run on the same events:
   numpy full      the whole histogram in NumPy (integer binning, flat index,
                   np.bincount, clip), the same work the JAX function does;
   numpy bincount  `np.bincount` of a precomputed flat index only (the
-                  reference figure in stack.md §9).
+                  usual NumPy reference).
 Every JAX variant is checked to be identical to the NumPy result.
 
 Targets (issue 2): >= 150 M events/s inside jit, >= 3x np.bincount.

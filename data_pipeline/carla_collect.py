@@ -30,7 +30,7 @@ Times: CARLA game time in ns; the recording's origin (`t_origin_ns`, the
 first tick) is subtracted before the conversion to us (t_us = t_ns // 1000,
 sub-us dropped).
 
-Deviations / unknowns (`events.md` §13): the paper's tick rate, weather list,
+Deviations / unknowns (docs/events.md): the paper's tick rate, weather list,
 towns and routes are not published; `tick_s` defaults to 5 ms (200 Hz DVS
 temporal resolution), labels every 10 ticks. CARLA redraws the threshold
 noise sigma per pixel per frame, while evdg's simulator uses a fixed pattern;

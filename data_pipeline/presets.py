@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 
-# The paper's town split (paper.md §3): 13 towns, 70/15/15 % -> 9/2/2.
+# The paper's town split (docs/dataset.md): 13 towns, 70/15/15 % -> 9/2/2.
 PAPER_TOWNS: dict[str, tuple[int, ...]] = {
     "train": tuple(range(0, 9)),
     "validation": (9, 10),

@@ -2,7 +2,7 @@
 
 One example per label frame (`data_pipeline/schema.py`): the events of the
 50 ms window ending at the label time and the boxes of that time, after RVT's
-label filters (`events.md` §10.1, §10.4):
+label filters (docs/events.md, "Real data formats"):
 
   * class map: Gen1 keeps car (0) and pedestrian (1); 1 Mpx keeps RVT's 3
     classes pedestrian (0), two wheeler (1), car (2) (class_id <= 2); both
@@ -29,7 +29,8 @@ period grid (Gen1 250 ms; 1 Mpx 3x/6x the median spacing, ~100 ms) within
 
 Half resolution (1 Mpx, `downsample=True`). RVT builds full-resolution
 histograms and decimates them with nearest-exact interpolation, which keeps
-pixel (2i+1, 2j+1) (`events.md` §7). On event lists:
+pixel (2i+1, 2j+1) (docs/events.md, "Stacked histograms"). On event
+lists:
   * `downsample_mode='decimate'` (default) keeps only events with odd x and
     odd y and maps them to (x // 2, y // 2): the per-pixel counts of RVT's
     decimated histogram exactly. Only the time normalisation of the bins can

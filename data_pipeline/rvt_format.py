@@ -1,6 +1,6 @@
 """RVT's preprocessed layout: precomputed stacked histograms + labels.
 
-Per sequence directory `<split>/<seq>/` (`events.md` §10.4,
+Per sequence directory `<split>/<seq>/` (docs/events.md,
 `uzh-rpg/RVT: scripts/genx/preprocess_dataset.py`):
 
   labels_v2/labels.npz            `labels` (structured boxes of all label

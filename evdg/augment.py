@@ -1,6 +1,6 @@
 """Spatial augmentation of event-histogram sequences inside jit (RVT's recipe).
 
-RVT (`uzh-rpg/RVT: data/utils/augmentor.py`, models.md §9.3) draws one
+RVT (`uzh-rpg/RVT: data/utils/augmentor.py`; docs/models.md) draws one
 transform per sample and applies it to all L steps: a horizontal flip
 (p = 0.5), then with p = 0.8 a zoom, zoom-in : zoom-out = 8 : 2 (so
 P(in) = 0.64, P(out) = 0.16, P(none) = 0.2):

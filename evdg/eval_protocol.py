@@ -1,7 +1,7 @@
 """The Prophesee / RVT evaluation protocol, as a reusable option.
 
-Source: RVT `utils/evaluation/prophesee/*` (`events.md` §11, `models.md`
-§10). Ground truth and detections pass the *same* filter:
+Source: RVT `utils/evaluation/prophesee/*` (docs/events.md, "The evaluation
+protocol"). Ground truth and detections pass the *same* filter:
 
   keep  t > skip_us  and  w^2 + h^2 >= min_diag^2  and  w >= min_side
         and  h >= min_side

@@ -48,7 +48,7 @@ def config_names(config, sensor_names: bool = True) -> list[str]:
 
 
 # Candidates entering NMS per image (top by objectness x class confidence);
-# at 180x320 the detector has 1185 anchors.
+# at 180x320 (padded to 192x320) the detector has 1260 anchors.
 PRE_NMS_TOPK = 1000
 
 

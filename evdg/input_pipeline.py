@@ -5,7 +5,7 @@ configuration, sequence and frames the row gets; the collate step loads those
 frames and pads them to fixed shapes, so the jitted train step compiles once
 per event-count bucket.
 
-Sampling modes (RVT's, `models.md` §9.2):
+Sampling modes (RVT's; docs/models.md, "Training"):
   random  each row draws a configuration from the mixture, a sequence of that
           configuration's split and L consecutive frames; state reset.
   stream  each row walks through whole sequences in consecutive L-chunks with

@@ -1,7 +1,7 @@
 """YOLOX loss with SimOTA label assignment, fixed-shape and jittable.
 
 Follows RVT's YOLOX (`yolo_head.py::get_losses/get_assignments`, the newer
-variant with the centre prior only; models.md §4.2-§4.3):
+variant with the centre prior only; docs/models.md, "Loss"):
 
 - Assignment (no gradient): an anchor is geometry-valid for a GT iff its
   centre ((j + 0.5) s, (i + 0.5) s) lies strictly inside the square of

@@ -150,7 +150,7 @@ def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
   b = jnp.clip(b, 0, n_bins - 1)
 
   size = 2 * n_bins * height * width
-  # One flat 1-D scatter is ~2x faster than a 3-D one on CPU (stack.md §9);
+  # One flat 1-D scatter is ~2x faster than a 3-D one on the CPU;
   # dropped events get an out-of-range index and `mode='drop'`.
   idx = ((p * n_bins + b) * height + y) * width + x
   idx = jnp.where(keep, idx, size)

@@ -1,6 +1,6 @@
 """Event file formats of real data: Prophesee DAT, box `.npy`, CARLA DVS.
 
-Prophesee DAT (`events.md` §10.2): text header lines starting with b"% ",
+Prophesee DAT (docs/events.md, "Real data formats"): text header lines starting with b"% ",
 then (if there was a header) two bytes `ev_type`, `ev_size`, then 8-byte
 little-endian records: uint32 t (us) and uint32 w with x = bits 0-13,
 y = bits 14-27, p = bit 28 (1 = ON). The reader memory-maps the records
@@ -21,13 +21,13 @@ it is a recording at all: any 8 bytes decode as an event (a 16-byte text
 file gives two, at x = 13620). Such files are refused unless the caller
 passes `width` and `height`, which the coordinate check then enforces.
 
-Box files (`events.md` §10.3) come in two spellings (`ts`/`t`,
+Box files (docs/events.md) come in two spellings (`ts`/`t`,
 `confidence`/`class_confidence`); `read_boxes_npy` / `normalize_boxes` map
 both to one `BBOX_DTYPE`, refusing what the conversion would silently bend:
 non-numeric fields, non-integer or negative times, negative or non-integer
 class and track ids, negative sizes and non-finite coordinates.
 
-CARLA DVS records (`events.md` §1.6) are 13-byte packed
+CARLA DVS records (docs/events.md) are 13-byte packed
 (x u16, y u16, t i64 ns, pol bool); `decode_carla_dvs` converts them to
 `EVENT_DTYPE` (t_us = t_ns // 1000, p = pol).
 """

@@ -1,9 +1,9 @@
 """A slow, scalar port of CARLA's DVS loop: the oracle for the fast simulator.
 
 Follows `ADVSCamera::Simulation` (`carla-simulator/carla:
-Unreal/CarlaUE4/Plugins/Carla/Source/Carla/Sensor/DVSCamera.cpp`,
-../shared/spec/events.md §1.4) pixel by pixel, crossing by crossing, in
-Python floats (float64). Used only by tests; never import it from library
+Unreal/CarlaUE4/Plugins/Carla/Source/Carla/Sensor/DVSCamera.cpp`;
+docs/events.md, "The CARLA DVS model") pixel by pixel, crossing by crossing,
+in Python floats (float64). Used only by tests; never import it from library
 code. Differences from CARLA, shared with `evdg.events.simulator`:
   - times are integer microseconds (CARLA: nanoseconds); the refractory test
     compares those;

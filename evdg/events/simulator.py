@@ -1,25 +1,26 @@
 """DVS event simulation with CARLA's semantics: a pure-JAX core, a host API.
 
-CARLA's `sensor.camera.dvs` (`ADVSCamera::Simulation`, ESIM's generator; see
-../shared/spec/events.md §1.4) interpolates log intensity linearly between two
-consecutive frames and, per pixel, walks the reference level `c <- c + pol*C`
-while it stays inside the frame pair's interval ((L0, L1] for ON, [L1, L0) for
-OFF), stamping each crossing at `t0 + (c - L0) * dt / (L1 - L0)`. An event is
-kept iff the pixel never fired or `t - t_last >= T_r`; the reference level
-advances whether or not the event is kept. The first frame only sets the
-reference, and a pixel whose frame pair differs by <= 1e-6 is skipped.
+CARLA's `sensor.camera.dvs` (`ADVSCamera::Simulation`, ESIM's generator;
+docs/events.md, "The CARLA DVS model") interpolates log intensity linearly
+between two consecutive frames and, per pixel, walks the reference level
+`c <- c + pol*C` while it stays inside the frame pair's interval ((L0, L1]
+for ON, [L1, L0) for OFF), stamping each crossing at
+`t0 + (c - L0) * dt / (L1 - L0)`. An event is kept iff the pixel never fired
+or `t - t_last >= T_r`; the reference level advances whether or not the
+event is kept. The first frame only sets the reference, and a pixel whose
+frame pair differs by <= 1e-6 is skipped.
 
-Vectorised form (events.md §2). All pixels advance together through crossing
-steps k = 1, 2, ...; a step is a handful of elementwise float64 ops on flat
-[H*W] arrays. A round runs S sub-steps of K crossings (the per-step cap K;
-its outputs are [S * K, pixels]) and then checks which pixels still have a
-crossing pending, so the cap never drops an event; it only starts another
-round:
+Vectorised form (docs/events.md, "The vectorised simulator"). All pixels
+advance together through crossing steps k = 1, 2, ...; a step is a handful
+of elementwise float64 ops on flat [H*W] arrays. A round runs S sub-steps of
+K crossings (the per-step cap K; its outputs are [S * K, pixels]) and then
+checks which pixels still have a crossing pending, so the cap never drops an
+event; it only starts another round:
   1. a dense round of `DENSE_K` crossings over every pixel;
   2. while any pixel is pending: a compacted round over just those pixels
      (host-side `flatnonzero`, padded to a power of two), with S sub-steps
      chosen on the host from the bound on the remaining crossings
-     `floor(max |L1 - ref| / C_min) + 1` (events.md §2.2's rule applied to
+     `floor(max |L1 - ref| / C_min) + 1` (the sub-step bound applied to
      what is left), a power of two (few compiled shapes), at least
      `max_substeps` and at most what covers the bound.
 Why rounds rather than one dense pass of S * K steps: the crossing count is
@@ -48,11 +49,11 @@ integer microsecond timestamps (CARLA compares nanoseconds; evdg's events are
 microseconds at rest). "Never fired" is last = -inf (CARLA tests
 `last == 0`, which misreads an event at t = 0).
 
-Threshold noise (deviation from CARLA, documented in events.md §2.1): with
+Threshold noise (a deviation from CARLA; docs/events.md): with
 `sigma_pos` / `sigma_neg` > 0 each pixel gets a fixed-pattern threshold
 `max(C + sigma * N(0, 1), 0.01)`, drawn once per sequence from `noise_seed`
 (v2e's model). CARLA redraws per pixel per frame, which breaks the closed
-form and can stall the reference level (events.md §1.5).
+form and can stall the reference level.
 
 Host side: `simulate` for a whole sequence, `DVSSimulator` for chunk-by-chunk
 streaming with explicit state; both give identical events. Each crossing
@@ -97,7 +98,7 @@ MAX_FRAME_GAP_US = 2**30
 _T_SHIFT, _Y_SHIFT, _X_SHIFT = 33, 17, 1
 # Event coordinates are uint16.
 MAX_SIDE = 65535
-# CARLA's RGB -> gray weights (events.md §1.3).
+# CARLA's RGB -> gray weights (docs/events.md, "The CARLA DVS model").
 GRAY_WEIGHTS = (0.2989, 0.587, 0.114)
 
 

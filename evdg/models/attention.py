@@ -10,12 +10,13 @@ depend on the partition size and one model runs at any resolution.
 All tensors are NHWC float32. The block is pre-norm:
   x <- x + LS1(Attn(LN1(x)));  x <- x + LS2(MLP(LN2(x)))
 with LayerNorm eps 1e-5, LayerScale gamma init 1e-5, exact (erf) GELU and an
-MLP ratio of 4. See ../shared/spec/models.md §2.3.
+MLP ratio of 4. See docs/models.md, "The RVT backbone".
 
-Speed (stack.md §12): the block partitions its input once, runs LayerNorm,
-attention and the MLP on the partitioned [G, T, C] layout (all but attention
-are per-token, so the layout does not change their result) and un-partitions
-once, so each block moves its activations through exactly two transposes.
+Speed (stage 1's small attention is memory-bound on the CPU): the block
+partitions its input once, runs LayerNorm, attention and the MLP on the
+partitioned [G, T, C] layout (all but attention are per-token, so the
+layout does not change their result) and un-partitions once, so each block
+moves its activations through exactly two transposes.
 """
 
 from typing import Tuple

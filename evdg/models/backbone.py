@@ -4,7 +4,7 @@ Four stages at strides 4, 8, 16, 32 with dims E * (1, 2, 4, 8). A stage is
   overlapping strided conv (no bias) + LayerNorm  ->  window-attention block
   ->  grid-attention block  ->  temporal layer (LSTM for RVT, S5 for SSMS),
 and its output (the temporal layer's output) feeds both the next stage and the
-neck. See ../shared/spec/models.md §2 and §6.1.
+neck. See docs/models.md, "The RVT backbone" and "SSMS".
 
 Every stage processes a whole chunk of L time steps: input [L, B, H, W, C]
 (NHWC). Downsampling and attention run on the flattened L*B batch (they have

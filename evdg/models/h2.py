@@ -1,7 +1,7 @@
 """H2 norms of S5 layers and the band-limited H2 regulariser.
 
-Closed forms of ../shared/spec/models.md §7 for a diagonal system with P modes,
-H inputs and H outputs (D excluded: it is frequency-flat):
+Closed forms (docs/models.md, "The H2 regulariser") for a diagonal system
+with P modes, H inputs and H outputs (D excluded: it is frequency-flat):
 
   (a) discrete H2, complex output:   Σ_ij M_ij / (1 - λ̄_i λ̄_j*)
   (b) real output y = Re(C̃x) (SSMS): (a) on the augmented 2P-mode system

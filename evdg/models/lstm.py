@@ -5,14 +5,14 @@ at every pixel: the gates come from one 1x1 conv with bias on [x_t, h_{t-1}]
 (2C -> 4C); the first 3C go through a sigmoid and split in the order
 (f, i, o), the last C through tanh (g):
   c_t = f * c_{t-1} + i * g,   h_t = o * tanh(c_t).
-See ../shared/spec/models.md §2.4.
+See docs/models.md, "The RVT backbone".
 
 Speed: the 2C -> 4C kernel is stored as one [2C, 4C] matrix (same parameters
 as the reference) but applied as x @ W[:C] for all L steps in one matmul plus
 h @ W[C:] per step, so only the recurrent half is inside the time loop. The
-loop over L is a Python loop by default (stack.md §12: lax.scan in a CPU
-training step is 3-6x slower) or a `lax.scan` (`use_scan=True`, for long
-inference streams); both give the same numbers.
+loop over L is a Python loop by default (lax.scan in a CPU training step is
+3-6x slower; docs/architecture.md, "Performance notes") or a `lax.scan`
+(`use_scan=True`, for long inference streams); both give the same numbers.
 
 Temporal-layer interface shared with S5Block (evdg/models/s5.py):
   y, new_state = layer(x, state, reset)

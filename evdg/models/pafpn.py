@@ -1,8 +1,9 @@
 """YOLOX PAFPN neck (RVT's `yolo_pafpn.py`), NHWC, Flax linen.
 
 The neck fuses the backbone features at strides 8/16/32 top-down, then
-bottom-up (models.md §3). Module names follow the PyTorch attribute names
-(`lateral_conv0`, `C3_p4`, ...) so a weight port is a rename per leaf.
+bottom-up (docs/models.md, "Neck and head"). Module names follow the
+PyTorch attribute names (`lateral_conv0`, `C3_p4`, ...) so a weight port is
+a rename per leaf.
 
 All modules take `train: bool` in `__call__`: BatchNorm normalises with the
 batch statistics and updates `batch_stats` when True (pass

@@ -1,11 +1,11 @@
-"""Fixed-shape, jittable YOLOX post-processing (models.md §4.4).
+"""Fixed-shape, jittable YOLOX post-processing (docs/models.md).
 
 RVT's `postprocess`: threshold on sigma(obj) * class_conf, then class-aware
 greedy NMS (torchvision `batched_nms`) on that score. XLA needs static
-shapes, so the candidates are the top `pre_nms_topk` anchors by score (a
-[derived] cap, as models.md suggests) and the survivors are packed into
-`max_det` rows with a validity mask. For COCO the detection score is
-`class_conf` alone (models.md §0.3), column 5 of the rows.
+shapes, so the candidates are the top `pre_nms_topk` anchors by score (a cap
+RVT does not have) and the survivors are packed into `max_det` rows with a
+validity mask (the evaluation keeps them all: max_det = pre_nms_topk). For
+COCO the detection score is `class_conf` alone, column 5 of the rows.
 """
 
 import jax

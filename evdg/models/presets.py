@@ -1,8 +1,8 @@
 """Model presets: RVT-T/S/B, SSMS (S5-ViT) S/B and tiny CPU variants.
 
 Each preset is an ml_collections.ConfigDict, built imperatively; pass it to
-`evdg.models.detector.from_config`. Numbers from ../shared/spec/models.md
-§2.1, §3, §6.1:
+`evdg.models.detector.from_config`. Sizes as RVT and SSMS release them
+(docs/models.md):
 
   preset   E   dim_head  heads/stage  FPN depth  temporal  params (2 cls)
   rvt_t    32  32        1/2/4/8      0.33       lstm      4.41 M
@@ -77,7 +77,7 @@ def get(name: str, num_classes: int = 2,
   c.backbone.in_channels = in_channels
   c.backbone.temporal = _TEMPORAL[family]
   # Python-unrolled time loop: 3-6x faster than lax.scan in a CPU training
-  # step (stack.md §12); set True for long inference streams.
+  # step; set True for long inference streams.
   c.backbone.lstm_scan = False
   c.backbone.s5 = s5_config()
 

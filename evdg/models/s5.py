@@ -1,7 +1,7 @@
 """The S5 temporal layer of SSMS (S5-ViT): HiPPO init, scan, S5SSM, S5Block.
 
 A diagonal complex state-space model run independently at every pixel of a
-feature map (shared weights), as in SSMS (see ../shared/spec/models.md §6.2):
+feature map (shared weights), as in SSMS (docs/models.md, "SSMS"):
 
   x_t = Λ̄ ⊙ x_{t-1} + B̄ u_t,     y_t = Re(C̃ x_t) + D ⊙ u_t,
 
@@ -10,10 +10,10 @@ HiPPO-LegS DPLR diagonalisation, bilinear discretisation by default (ZOH
 available) and a learnable per-mode timescale Δ = step_scale · exp(log_step).
 
 Two differences from the released SSMS code, both deliberate:
-- The state is carried across chunks (models.md §0.1): the first scan element
-  is (a_0, b_0) = (Λ̄, Λ̄ ⊙ x_prev + B̄ u_0). SSMS multiplies x_prev into a_0,
-  which the scan's b-output never sees, so every chunk restarts from zero;
-  `carry_bug=True` reproduces that.
+- The state is carried across chunks (docs/models.md, "Things that are easy
+  to get wrong"): the first scan element is (a_0, b_0) = (Λ̄, Λ̄ ⊙ x_prev +
+  B̄ u_0). SSMS multiplies x_prev into a_0, which the scan's b-output never
+  sees, so every chunk restarts from zero; `carry_bug=True` reproduces that.
 - A per-sequence reset mask zeroes the carried factor a_t at reset steps, so
   resets work inside the associative scan.
 
@@ -202,7 +202,7 @@ def apply_ssm(lam_bar: jax.Array, b_bar: jax.Array, c_tilde: jax.Array,
     reset: bool [L, N] or None; True at step t zeroes that sequence's state
       before step t.
     scan: see `linear_recurrence`.
-    carry_bug: reproduce SSMS, where x_prev has no effect (models.md §0.1).
+    carry_bug: reproduce SSMS, where x_prev has no effect (docs/models.md).
   Returns:
     (y float32 [L, N, H], x_last complex64 [N, P]).
   """
@@ -238,7 +238,7 @@ def log_step_init(dt_min: float = 1e-3, dt_max: float = 1e-1):
 
 def frequency_mask(log_step: jax.Array, lam_im: jax.Array,
                    bandlimit: float) -> jax.Array:
-  """SSMS's init-time mask of C's state columns (models.md §6.2, §0.7).
+  """SSMS's init-time mask of C's state columns (docs/models.md, "SSMS").
 
   f_p = exp(log_step_p) |Im Λ_p| / 2π (cycles/step) is kept iff f_p <
   bandlimit / 2. step_scale cancels in SSMS's formula, so it is absent here.

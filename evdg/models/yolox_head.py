@@ -1,4 +1,6 @@
-"""The YOLOX decoupled head, anchor grids and box decoding (models.md §4.1).
+"""The YOLOX decoupled head, anchor grids and box decoding.
+
+See docs/models.md, "Neck and head".
 
 Raw head outputs are [N, A, 5 + C] in the channel order of YOLOX,
 [t_x, t_y, t_w, t_h, obj_logit, cls_logit_0..C-1], with the A anchors ordered
