@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The one entry point for people: sets up .venv (once, and again whenever
-# requirements.txt changes), then runs a subcommand.
+# requirements.txt or pyproject.toml changes) with the pinned requirements and
+# evdg installed editable, then runs a subcommand.
 #
 #   ./run.sh setup              install only
 #   ./run.sh test [pytest args] the default (fast) test suite
@@ -21,14 +22,16 @@ VENV="$ROOT/.venv"
 STAMP="$VENV/.requirements.sha256"
 PY=${PYTHON:-python3}
 
-want=$(sha256sum requirements.txt | cut -d' ' -f1)
+want=$(cat requirements.txt pyproject.toml | sha256sum | cut -d' ' -f1)
 if [[ ! -x "$VENV/bin/python" ]]; then
   echo "[run.sh] creating $VENV" >&2
   "$PY" -m venv "$VENV"
 fi
 if [[ ! -f "$STAMP" || "$(cat "$STAMP")" != "$want" ]]; then
-  echo "[run.sh] installing requirements.txt into $VENV" >&2
+  echo "[run.sh] installing requirements.txt and evdg (editable) into $VENV" >&2
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r requirements.txt
+  # The package itself, editable: `import evdg` works from any directory.
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -e .
   echo "$want" > "$STAMP"
 fi
 
@@ -92,6 +95,6 @@ case "$cmd" in
   sweep) exec "$PYBIN" -m experiments.sweep "$@" ;;
   study) exec "$PYBIN" -m experiments.paper_study "$@" ;;
   py) exec "$PYBIN" "$@" ;;
-  help|-h|--help) sed -n '2,16p' "$0" ;;
-  *) echo "run.sh: unknown command '$cmd'" >&2; sed -n '2,16p' "$0" >&2; exit 2 ;;
+  help|-h|--help) sed -n '2,17p' "$0" ;;
+  *) echo "run.sh: unknown command '$cmd'" >&2; sed -n '2,17p' "$0" >&2; exit 2 ;;
 esac
