@@ -77,6 +77,29 @@ def mixture(name: str) -> ml_collections.ConfigDict:
   return sensors.mixture_config_dict(MIXTURES[name])
 
 
+# The values that depend on the mode (smoke | cpu | paper), one row each.
+# smoke: tiny everything, seconds; cpu: the default run on 2 CPU cores;
+# paper: the paper's recipe, for GPUs.
+BY_MODE = {
+    "smoke": dict(
+        preset="smoke", build_workers=1, max_boxes=8, min_events=16384,
+        size="tiny", batch_size=2, seq_len=2, steps=3, log_every=1,
+        eval_every=3, checkpoint_every=2, lr=1e-3, warmup_steps=1,
+        eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2),
+    "cpu": dict(
+        preset="small", build_workers=2, max_boxes=32, min_events=65536,
+        size="cpu", batch_size=4, seq_len=5, steps=400, log_every=10,
+        eval_every=200, checkpoint_every=100, lr=2e-3, warmup_steps=40,
+        eval_configs="all", eval_seq_len=10, eval_batch_size=4),
+    "paper": dict(
+        preset="paper", build_workers=2, max_boxes=32, min_events=1 << 20,
+        size="b", batch_size=8, seq_len=5, steps=400_000, log_every=100,
+        eval_every=10_000, checkpoint_every=5_000, lr=2e-4,
+        warmup_steps=1999, eval_configs="all", eval_seq_len=10,
+        eval_batch_size=4),
+}
+
+
 def base_config(arg: str | None, mixture_name: str,
                 name: str) -> ml_collections.ConfigDict:
   """The full training/evaluation config shared by joint.py and static.py.
@@ -85,9 +108,6 @@ def base_config(arg: str | None, mixture_name: str,
   (default cpu), smoke (tiny everything, seconds), paper (the paper's
   recipe, for GPUs), steps=N, preset=NAME (dataset preset).
   """
-  # Imported here: configs stay importable without loading the models.
-  from evdg.models import presets as model_presets  # pylint: disable=g-import-not-at-top
-
   a = parse_arg(arg, backbone="rvt", size="", smoke=False, paper=False,
                 steps=0, preset="")
   if a.backbone not in ("rvt", "ssms"):
@@ -95,6 +115,7 @@ def base_config(arg: str | None, mixture_name: str,
   if a.smoke and a.paper:
     raise ValueError("choose at most one of smoke / paper")
   mode = "smoke" if a.smoke else "paper" if a.paper else "cpu"
+  m = BY_MODE[mode]
 
   c = ml_collections.ConfigDict()
   c.name = f"{a.backbone}_{mixture_name}" + ("" if mode == "cpu" else
@@ -102,104 +123,127 @@ def base_config(arg: str | None, mixture_name: str,
   c.seed = 0
   c.num_devices = 0  # 0 = all of jax.devices()
   c.progress = True
-
-  c.data = ml_collections.ConfigDict()
-  # "synthetic": the procedural dataset of `preset`; "npz": converted real
-  # recordings in npz_dir/<split>/*.npz (data_pipeline.prophesee), with the
-  # mixture naming the sources (e.g. mixture.names=gen1).
-  c.data.source = "synthetic"
-  c.data.npz_dir = ""
-  c.data.preset = a.preset or {"smoke": "smoke", "cpu": "small",
-                               "paper": "paper"}[mode]
-  c.data.data_dir = ""  # "" = $EVDG_DATA_DIR or <repo>/data
-  c.data.build_if_missing = True
-  # Processes that build a missing dataset (the renderer is NumPy, one core
-  # each; the records do not depend on it). 2 = the CPU machine's cores.
-  c.data.build_workers = 1 if mode == "smoke" else 2
-  # Training-split sequence positions to use ('' = all, '0', '0-3'): the
-  # overfit check (experiments/overfit.py) trains on one.
-  c.data.train_sequences = ""
-  c.data.n_bins = 10
-  c.data.clip = 10
-  c.data.binning = "window"  # or "rvt" (first/last event normalisation)
-  c.data.max_boxes = 32 if mode != "smoke" else 8
-  # Smallest padded event count per window; the bucket grows (powers of
-  # two) when a window holds more, each growth costs one recompile.
-  c.data.min_events = {"smoke": 16384, "cpu": 65536, "paper": 1 << 20}[mode]
-
+  c.data = _data(m, a.preset)
   c.mixture = mixture(mixture_name)
-
-  size = a.size or {"smoke": "tiny", "cpu": "cpu", "paper": "b"}[mode]
-  preset_size = "tiny" if size == "cpu" else size
-  if a.backbone == "ssms" and preset_size == "t":
-    raise ValueError("SSMS has no T size; use size=s or b")
-  c.model = model_presets.get(f"{a.backbone}_{preset_size}", num_classes=1)
-  if size == "cpu":
-    # Between the tiny test model (E = 8) and RVT-T (E = 32): what 2 CPU
-    # cores train in the default run's time budget.
-    c.model.backbone.embed_dim = 16
-    c.model.backbone.dim_head = 16
-  c.model.name = f"{a.backbone}_{size}"
-  if mode == "paper":
-    # 768x1280 padded input: partition split 2 as RVT's 1 Mpx setting.
-    c.model.backbone.partition_split = 2
-    # Long streams on accelerators: the parallel scan.
-    c.model.backbone.s5.scan = "associative"
-
-  c.train = ml_collections.ConfigDict()
-  # The CPU run: 2.3 s per step of B 4 x L 5 at 180x320 on 2 cores (E = 16),
-  # so 400 steps fit the default run's 30-minute budget with the dataset
-  # build and the evaluation.
-  c.train.batch_size = {"smoke": 2, "cpu": 4, "paper": 8}[mode]
-  c.train.seq_len = {"smoke": 2, "cpu": 5, "paper": 5}[mode]
-  c.train.sampling = "mixed"
-  c.train.steps = a.steps or {"smoke": 3, "cpu": 400, "paper": 400_000}[mode]
-  c.train.log_every = {"smoke": 1, "cpu": 10, "paper": 100}[mode]
-  c.train.eval_every = {"smoke": 3, "cpu": 200, "paper": 10_000}[mode]
-  c.train.checkpoint_every = {"smoke": 2, "cpu": 100, "paper": 5_000}[mode]
-  c.train.keep_checkpoints = 2
-
-  c.optim = ml_collections.ConfigDict()
-  c.optim.lr = {"smoke": 1e-3, "cpu": 2e-3, "paper": 2e-4}[mode]
-  c.optim.warmup_steps = {"smoke": 1, "cpu": 40, "paper": 1999}[mode]
-  c.optim.div_factor = 20.0
-  c.optim.final_div_factor = 1e4
-  c.optim.clip_value = 1.0
-  c.optim.b1 = 0.9
-  c.optim.b2 = 0.999
-  c.optim.eps = 1e-8
-
-  c.augment = ml_collections.ConfigDict()
-  c.augment.random = ml_collections.ConfigDict(dict(
-      enabled=True, prob_hflip=0.5, prob_zoom=0.8, zoom_in_weight=8.0,
-      zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
-      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
-  c.augment.stream = ml_collections.ConfigDict(dict(
-      enabled=True, prob_hflip=0.5, prob_zoom=0.5, zoom_in_weight=0.0,
-      zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
-      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
-
+  c.model = _model(a.backbone, a.size or m["size"], mode)
+  c.train = _train(m, a.steps)
+  c.optim = _optim(m)
+  c.augment = _augment()
   c.loss = ml_collections.ConfigDict()
   # The H2 regulariser of the S5 layers (used when the backbone is SSMS):
   # weight lambda_H2 and the penalised band [lo, hi] in rad/step.
   c.loss.h2_weight = 1e-3 if a.backbone == "ssms" else 0.0
   c.loss.h2_band = (math.pi / 2, math.pi)
+  c.eval = _eval(m)
+  return c
 
-  c.eval = ml_collections.ConfigDict()
-  c.eval.at_end = True  # evaluate on `eval.split` after training
+
+def _data(m: dict, preset: str) -> ml_collections.ConfigDict:
+  d = ml_collections.ConfigDict()
+  # "synthetic": the procedural dataset of `preset`; "npz": converted real
+  # recordings in npz_dir/<split>/*.npz (data_pipeline.prophesee), with the
+  # mixture naming the sources (e.g. mixture.names=gen1).
+  d.source = "synthetic"
+  d.npz_dir = ""
+  d.preset = preset or m["preset"]
+  d.data_dir = ""  # "" = $EVDG_DATA_DIR or <repo>/data
+  d.build_if_missing = True
+  # Processes that build a missing dataset (the renderer is NumPy, one core
+  # each; the records do not depend on it). 2 = the CPU machine's cores.
+  d.build_workers = m["build_workers"]
+  # Training-split sequence positions to use ('' = all, '0', '0-3'): the
+  # overfit check (experiments/overfit.py) trains on one.
+  d.train_sequences = ""
+  d.n_bins = 10
+  d.clip = 10
+  d.binning = "window"  # or "rvt" (first/last event normalisation)
+  d.max_boxes = m["max_boxes"]
+  # Smallest padded event count per window; the bucket grows (powers of
+  # two) when a window holds more, each growth costs one recompile.
+  d.min_events = m["min_events"]
+  return d
+
+
+def _model(backbone: str, size: str, mode: str) -> ml_collections.ConfigDict:
+  # Imported here: configs stay importable without loading the models.
+  from evdg.models import presets as model_presets  # pylint: disable=g-import-not-at-top
+  preset_size = "tiny" if size == "cpu" else size
+  if backbone == "ssms" and preset_size == "t":
+    raise ValueError("SSMS has no T size; use size=s or b")
+  model = model_presets.get(f"{backbone}_{preset_size}", num_classes=1)
+  if size == "cpu":
+    # Between the tiny test model (E = 8) and RVT-T (E = 32): what 2 CPU
+    # cores train in the default run's time budget.
+    model.backbone.embed_dim = 16
+    model.backbone.dim_head = 16
+  model.name = f"{backbone}_{size}"
+  if mode == "paper":
+    # 768x1280 padded input: partition split 2 as RVT's 1 Mpx setting.
+    model.backbone.partition_split = 2
+    # Long streams on accelerators: the parallel scan.
+    model.backbone.s5.scan = "associative"
+  return model
+
+
+def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
+  t = ml_collections.ConfigDict()
+  # The CPU run: 2.3 s per step of B 4 x L 5 at 180x320 on 2 cores (E = 16),
+  # so 400 steps fit the default run's 30-minute budget with the dataset
+  # build and the evaluation.
+  t.batch_size = m["batch_size"]
+  t.seq_len = m["seq_len"]
+  t.sampling = "mixed"
+  t.steps = steps or m["steps"]
+  t.log_every = m["log_every"]
+  t.eval_every = m["eval_every"]
+  t.checkpoint_every = m["checkpoint_every"]
+  t.keep_checkpoints = 2
+  return t
+
+
+def _optim(m: dict) -> ml_collections.ConfigDict:
+  o = ml_collections.ConfigDict()
+  o.lr = m["lr"]
+  o.warmup_steps = m["warmup_steps"]
+  o.div_factor = 20.0
+  o.final_div_factor = 1e4
+  o.clip_value = 1.0
+  o.b1 = 0.9
+  o.b2 = 0.999
+  o.eps = 1e-8
+  return o
+
+
+def _augment() -> ml_collections.ConfigDict:
+  """RVT's two recipes: random-access rows and stream rows (zoom-out only)."""
+  g = ml_collections.ConfigDict()
+  g.random = ml_collections.ConfigDict(dict(
+      enabled=True, prob_hflip=0.5, prob_zoom=0.8, zoom_in_weight=8.0,
+      zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
+      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+  g.stream = ml_collections.ConfigDict(dict(
+      enabled=True, prob_hflip=0.5, prob_zoom=0.5, zoom_in_weight=0.0,
+      zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
+      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+  return g
+
+
+def _eval(m: dict) -> ml_collections.ConfigDict:
+  e = ml_collections.ConfigDict()
+  e.at_end = True  # evaluate on `eval.split` after training
   # The split of the final evaluation: test (results.json); the overfit
   # check evaluates on the train split it fitted (results_train.json).
-  c.eval.split = "test"
-  c.eval.checkpoint = "best"  # best (validation AP) | last | a step
-  c.eval.configs = "all" if mode != "smoke" else "base,e3,e9"
-  c.eval.conf_threshold = 0.001  # the papers' evaluation setting
-  c.eval.nms_threshold = 0.45
+  e.split = "test"
+  e.checkpoint = "best"  # best (validation AP) | last | a step
+  e.configs = m["eval_configs"]
+  e.conf_threshold = 0.001  # the papers' evaluation setting
+  e.nms_threshold = 0.45
   # Every detection that survives NMS goes to COCO, which scores the
   # max_detections (its maxDets) with the highest class confidence per image.
-  c.eval.max_detections = 100
-  c.eval.seq_len = 10 if mode != "smoke" else 4
-  c.eval.batch_size = 4 if mode != "smoke" else 2
-  c.eval.protocol = "paper"  # box filter 60/20 px at 720x1280, scaled
-  c.eval.skip_empty_frames = True
-  c.eval.engine = "pycocotools"  # or "faster" (identical numbers)
-  return c
+  e.max_detections = 100
+  e.seq_len = m["eval_seq_len"]
+  e.batch_size = m["eval_batch_size"]
+  e.protocol = "paper"  # box filter 60/20 px at 720x1280, scaled
+  e.skip_empty_frames = True
+  e.engine = "pycocotools"  # or "faster" (identical numbers)
+  return e
