@@ -123,76 +123,102 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
   fovs = {s.fov_deg for s in sensors}
   if len(fovs) != 1:
     raise ValueError(f"sensors of one group must share the FoV, got {fovs}")
-  world = world or _default_world()
-  simulator = simulator or _default_simulator()
-  h, w = preset.height, preset.width
-  scene = world.Scene.create(town, route, duration_s=preset.duration_s)
-  camera = world.Camera(w, h, fovs.pop())
-  times = _render_times_us(preset)
-  sims = {s.name: simulator.DVSSimulator(s, h, w) for s in sensors}
-  eps = {s.name: s.log_eps for s in sensors}
-  pending = {s.name: empty_events() for s in sensors}
+  run = _GroupRun(preset, town, route, sensors, fovs.pop(),
+                  world or _default_world(),
+                  simulator or _default_simulator(),
+                  {} if timings is None else timings)
+  run.start()
   out = {s.name: [] for s in sensors}
-
-  def logs_of(gray):  # one log per distinct eps (all 1e-3 in the paper)
-    cache = {}
-    return {n: cache.setdefault(e, simulator.log_intensity(gray, e))
-            for n, e in eps.items()}
-
-  timings = {} if timings is None else timings
-  clock = time.perf_counter
-
-  def tick(key, t0):
-    timings[key] = timings.get(key, 0.0) + clock() - t0
-
-  t0 = clock()
-  if hasattr(world, "render_many"):  # batched: same frames, faster
-    render_many = lambda t_s: world.render_many(scene, camera, t_s.tolist())
-  else:
-    render_many = lambda t_s: [world.render(scene, camera, float(t))
-                               for t in t_s]
-  frame0 = world.render(scene, camera, 0.0)
-  tick("render", t0)
-  t0 = clock()
-  for n, lg in logs_of(frame0.gray).items():
-    sims[n].reset(lg, int(times[0]))
-  tick("simulate", t0)
-  k_sub = preset.substeps
   for k in range(preset.frames_per_sequence):
-    ts = times[k * k_sub + 1:(k + 1) * k_sub + 1]
-    t0 = clock()
-    frames = render_many(ts / 1e6)
-    gray = np.stack([f.gray for f in frames])
-    tick("render", t0)
-    t0 = clock()
-    logs = logs_of(gray)
-    tick("simulate", t0)
-    for n, lg in logs.items():
-      t0 = clock()
-      ev = sims[n].step(lg, ts)
-      pending[n] = np.concatenate([pending[n], ev]) if pending[n].size else ev
-      tick(f"simulate/{n}", t0)
-    t_end = int(ts[-1])
-    t_start = t_end - preset.window_us
-    t0 = clock()
-    gt = world.ground_truth(scene, camera, float(t_end) / 1e6,
-                            instance=frames[-1].instance)
-    boxes, labels, tids, fine = _filter_gt(world, gt, h, w)
-    tick("ground_truth", t0)
-    for s in sensors:
-      ev = pending[s.name]
-      i0, i1 = np.searchsorted(ev["t"], [t_start, t_end], side="left")
-      window, pending[s.name] = ev[i0:i1], ev[i1:]
-      out[s.name].append(schema.make_example(
-          events=np.ascontiguousarray(window), boxes=boxes, labels=labels,
-          track_ids=tids, fine_labels=fine, config=s.name, town=int(town),
-          route=int(route),
-          sequence_id=layout.sequence_id(preset.name, s.name, town, route),
-          frame_index=k, t_start_us=t_start, t_end_us=t_end, height=h,
-          width=w))
+    for name, example in run.label_frame(k).items():
+      out[name].append(example)
     if on_frame is not None:
       on_frame()
   return out
+
+
+class _GroupRun:
+  """The state of `produce_group`: one scene and camera, one simulator and
+  one buffer of not yet windowed events per sensor, the wall-time tally."""
+
+  def __init__(self, preset, town, route, sensors, fov_deg, world, simulator,
+               timings):
+    self.preset, self.town, self.route = preset, town, route
+    self.sensors, self.world, self.simulator = sensors, world, simulator
+    self.timings = timings
+    h, w = preset.height, preset.width
+    self.scene = world.Scene.create(town, route, duration_s=preset.duration_s)
+    self.camera = world.Camera(w, h, fov_deg)
+    self.times = _render_times_us(preset)
+    self.sims = {s.name: simulator.DVSSimulator(s, h, w) for s in sensors}
+    self.eps = {s.name: s.log_eps for s in sensors}
+    self.pending = {s.name: empty_events() for s in sensors}
+
+  def _tick(self, key, t0):
+    self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
+
+  def _logs_of(self, gray):
+    """Log intensity per sensor, computed once per distinct eps (all 1e-3
+    in the paper)."""
+    cache = {}
+    return {n: cache.setdefault(e, self.simulator.log_intensity(gray, e))
+            for n, e in self.eps.items()}
+
+  def _render_many(self, t_s):
+    if hasattr(self.world, "render_many"):  # batched: same frames, faster
+      return self.world.render_many(self.scene, self.camera, t_s.tolist())
+    return [self.world.render(self.scene, self.camera, float(t))
+            for t in t_s]
+
+  def start(self):
+    """Renders frame 0 and sets every simulator's reference from it."""
+    t0 = time.perf_counter()
+    frame0 = self.world.render(self.scene, self.camera, 0.0)
+    self._tick("render", t0)
+    t0 = time.perf_counter()
+    for n, lg in self._logs_of(frame0.gray).items():
+      self.sims[n].reset(lg, int(self.times[0]))
+    self._tick("simulate", t0)
+
+  def label_frame(self, k: int) -> dict[str, dict[str, Any]]:
+    """Renders and simulates up to label frame k; its example per sensor."""
+    preset, k_sub = self.preset, self.preset.substeps
+    ts = self.times[k * k_sub + 1:(k + 1) * k_sub + 1]
+    t0 = time.perf_counter()
+    frames = self._render_many(ts / 1e6)
+    gray = np.stack([f.gray for f in frames])
+    self._tick("render", t0)
+    t0 = time.perf_counter()
+    logs = self._logs_of(gray)
+    self._tick("simulate", t0)
+    for n, lg in logs.items():
+      t0 = time.perf_counter()
+      ev = self.sims[n].step(lg, ts)
+      self.pending[n] = (np.concatenate([self.pending[n], ev])
+                         if self.pending[n].size else ev)
+      self._tick(f"simulate/{n}", t0)
+    t_end = int(ts[-1])
+    t_start = t_end - preset.window_us
+    t0 = time.perf_counter()
+    gt = self.world.ground_truth(self.scene, self.camera, float(t_end) / 1e6,
+                                 instance=frames[-1].instance)
+    boxes, labels, tids, fine = _filter_gt(self.world, gt, preset.height,
+                                           preset.width)
+    self._tick("ground_truth", t0)
+    out = {}
+    for s in self.sensors:
+      ev = self.pending[s.name]
+      i0, i1 = np.searchsorted(ev["t"], [t_start, t_end], side="left")
+      window, self.pending[s.name] = ev[i0:i1], ev[i1:]
+      out[s.name] = schema.make_example(
+          events=np.ascontiguousarray(window), boxes=boxes, labels=labels,
+          track_ids=tids, fine_labels=fine, config=s.name,
+          town=int(self.town), route=int(self.route),
+          sequence_id=layout.sequence_id(preset.name, s.name, self.town,
+                                         self.route),
+          frame_index=k, t_start_us=t_start, t_end_us=t_end,
+          height=preset.height, width=preset.width)
+    return out
 
 
 def _filter_gt(world, gt: dict, height: int, width: int):
