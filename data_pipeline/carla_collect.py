@@ -412,7 +412,6 @@ def collect(rec_dir, *, town_name: str = "Town01", town: int = 0,
   Returns:
     The recording folder (see the module docstring).
   """
-  import queue  # pylint: disable=g-import-not-at-top
   carla = _import_carla()
   rec_dir = pathlib.Path(rec_dir)
   rec_dir.mkdir(parents=True, exist_ok=True)
@@ -429,37 +428,16 @@ def collect(rec_dir, *, town_name: str = "Town01", town: int = 0,
   tm = client.get_trafficmanager()
   tm.set_synchronous_mode(True)
   tm.set_random_device_seed(seed)
-  lib = world.get_blueprint_library()
-  spawns = world.get_map().get_spawn_points()
-  actors = []
-  files = {}
+  rig = _Rig(world, rec_dir, width, height, timeout_s)
   try:
-    ego = world.spawn_actor(lib.find(vehicle), spawns[route % len(spawns)])
-    actors.append(ego)
+    spawns = world.get_map().get_spawn_points()
+    ego = rig.spawn(rig.lib.find(vehicle), spawns[route % len(spawns)])
     ego.set_autopilot(True, tm.get_port())
     tf = carla.Transform(carla.Location(*camera_xyz))
-    dvs_q = {}
     for c in configs:
-      bp = lib.find("sensor.camera.dvs")
-      for k, v in dvs_blueprint_attributes(c, width, height).items():
-        bp.set_attribute(k, v)
-      s = world.spawn_actor(bp, tf, attach_to=ego)
-      actors.append(s)
-      dvs_q[c] = queue.Queue()
-      s.listen(dvs_q[c].put)
-      files[c] = open(rec_dir / f"dvs_{c}.bin", "wb")
-    label_q = {}
+      rig.add_dvs(c, tf, ego)
     for fov in fovs:
-      for kind in ("rgb", "depth", "instance_segmentation"):
-        bp = lib.find(f"sensor.camera.{kind}")
-        bp.set_attribute("image_size_x", str(width))
-        bp.set_attribute("image_size_y", str(height))
-        bp.set_attribute("fov", repr(float(fov)))
-        s = world.spawn_actor(bp, tf, attach_to=ego)
-        actors.append(s)
-        q = queue.Queue()
-        s.listen(q.put)
-        label_q[(fov, kind)] = q
+      rig.add_label_cameras(fov, tf, ego)
     labels = {fov: ([], []) for fov in fovs}
     t_origin_ns = None
     step = 0
@@ -469,42 +447,14 @@ def collect(rec_dir, *, town_name: str = "Town01", town: int = 0,
       t_ns = int(round(snap.timestamp.elapsed_seconds * 1e9))
       if t_origin_ns is None:
         t_origin_ns = t_ns
-      # DVS cameras send a message only for frames with events: drain what
-      # has arrived without blocking on a message that may never come.
-      for c, q in dvs_q.items():
-        while True:
-          try:
-            msg = q.get(timeout=0.05)
-          except queue.Empty:
-            break
-          files[c].write(bytes(msg.raw_data))
-          if msg.frame >= frame:
-            break
+      rig.drain_dvs(frame)
       # Label cameras send every tick (a `sensor_tick` would drift against
       # the world step through float accumulation); keep the label steps.
       is_label = step > 0 and step % label_every == 0
       for fov in fovs:
-        imgs = {}
-        for kind in ("rgb", "depth", "instance_segmentation"):
-          q = label_q[(fov, kind)]
-          while True:
-            msg = q.get(timeout=timeout_s)
-            if msg.frame >= frame:
-              break
-          if is_label:
-            imgs[kind] = np.frombuffer(msg.raw_data, np.uint8).reshape(
-                height, width, 4)
-        if not is_label:
-          continue
-        depth = decode_carla_depth(imgs["depth"])
-        labels[fov][0].append(t_ns)
-        labels[fov][1].append(boxes_from_instance_seg(
-            imgs["instance_segmentation"], depth))
-        if save_rgb:
-          d = rec_dir / f"rgb_fov{_fov_key(fov)}"
-          d.mkdir(exist_ok=True)
-          np.save(d / f"{len(labels[fov][0]) - 1:05d}.npy",
-                  imgs["rgb"][..., 2::-1])
+        imgs = rig.label_images(fov, frame, keep=is_label)
+        if is_label:
+          rig.record_label(labels[fov], fov, t_ns, imgs, save_rgb)
       step += 1
     for fov in fovs:
       write_label_file(rec_dir / f"labels_fov{_fov_key(fov)}.npz",
@@ -514,12 +464,102 @@ def collect(rec_dir, *, town_name: str = "Town01", town: int = 0,
                label_period_s=tick_s * label_every, t_origin_ns=t_origin_ns,
                town_name=town_name)
   finally:
-    for f in files.values():
-      f.close()
-    for a in reversed(actors):
-      if hasattr(a, "stop"):
-        a.stop()
-      a.destroy()
+    rig.close()
     world.apply_settings(original)
     tm.set_synchronous_mode(False)
   return rec_dir
+
+
+_LABEL_KINDS = ("rgb", "depth", "instance_segmentation")
+
+
+class _Rig:
+  """The sensors of one recording: spawned actors, their message queues and
+  the DVS record files."""
+
+  def __init__(self, world, rec_dir, width, height, timeout_s):
+    self.world, self.rec_dir = world, rec_dir
+    self.width, self.height, self.timeout_s = width, height, timeout_s
+    self.lib = world.get_blueprint_library()
+    self.actors, self.files, self.dvs_q, self.label_q = [], {}, {}, {}
+
+  def spawn(self, bp, transform, attach_to=None):
+    actor = (self.world.spawn_actor(bp, transform) if attach_to is None else
+             self.world.spawn_actor(bp, transform, attach_to=attach_to))
+    self.actors.append(actor)
+    return actor
+
+  def _listen(self, bp, transform, ego):
+    import queue  # pylint: disable=g-import-not-at-top
+    q = queue.Queue()
+    self.spawn(bp, transform, ego).listen(q.put)
+    return q
+
+  def add_dvs(self, config, transform, ego):
+    """One `sensor.camera.dvs` with the configuration's attributes."""
+    bp = self.lib.find("sensor.camera.dvs")
+    for k, v in dvs_blueprint_attributes(config, self.width,
+                                         self.height).items():
+      bp.set_attribute(k, v)
+    self.dvs_q[config] = self._listen(bp, transform, ego)
+    self.files[config] = open(self.rec_dir / f"dvs_{config}.bin", "wb")
+
+  def add_label_cameras(self, fov, transform, ego):
+    """RGB, depth and instance-segmentation cameras at one FoV."""
+    for kind in _LABEL_KINDS:
+      bp = self.lib.find(f"sensor.camera.{kind}")
+      bp.set_attribute("image_size_x", str(self.width))
+      bp.set_attribute("image_size_y", str(self.height))
+      bp.set_attribute("fov", repr(float(fov)))
+      self.label_q[(fov, kind)] = self._listen(bp, transform, ego)
+
+  def drain_dvs(self, frame):
+    """Appends the DVS messages that arrived up to `frame` to their files.
+
+    DVS cameras send a message only for frames with events: drain what has
+    arrived without blocking on a message that may never come.
+    """
+    import queue  # pylint: disable=g-import-not-at-top
+    for c, q in self.dvs_q.items():
+      while True:
+        try:
+          msg = q.get(timeout=0.05)
+        except queue.Empty:
+          break
+        self.files[c].write(bytes(msg.raw_data))
+        if msg.frame >= frame:
+          break
+
+  def label_images(self, fov, frame, keep):
+    """Waits for the label cameras' images of `frame`; with `keep`, returns
+    them as uint8 [H, W, 4] BGRA per kind (else {})."""
+    imgs = {}
+    for kind in _LABEL_KINDS:
+      q = self.label_q[(fov, kind)]
+      while True:
+        msg = q.get(timeout=self.timeout_s)
+        if msg.frame >= frame:
+          break
+      if keep:
+        imgs[kind] = np.frombuffer(msg.raw_data, np.uint8).reshape(
+            self.height, self.width, 4)
+    return imgs
+
+  def record_label(self, labels, fov, t_ns, imgs, save_rgb):
+    """Adds one label frame (time, boxes) to `labels`; optionally its RGB."""
+    depth = decode_carla_depth(imgs["depth"])
+    labels[0].append(t_ns)
+    labels[1].append(boxes_from_instance_seg(imgs["instance_segmentation"],
+                                             depth))
+    if save_rgb:
+      d = self.rec_dir / f"rgb_fov{_fov_key(fov)}"
+      d.mkdir(exist_ok=True)
+      np.save(d / f"{len(labels[0]) - 1:05d}.npy", imgs["rgb"][..., 2::-1])
+
+  def close(self):
+    for f in self.files.values():
+      f.close()
+    for a in reversed(self.actors):
+      if hasattr(a, "stop"):
+        a.stop()
+      a.destroy()

@@ -127,3 +127,30 @@ def test_collect_without_carla_explains(tmp_path):
   with pytest.raises(ImportError, match="CARLA Python client"):
     cc.collect(tmp_path / "rec")
   assert not (tmp_path / "rec").exists()
+
+
+def test_collect_records_a_route_with_a_fake_client(tmp_path, monkeypatch):
+  """`collect` against tests/data_pipeline/fake_carla.py: the folder it
+  writes converts back, and the client is left as it was found."""
+  from tests.data_pipeline import fake_carla  # pylint: disable=g-import-not-at-top
+  monkeypatch.setattr(cc, "_import_carla", lambda: fake_carla)
+  rec = cc.collect(tmp_path / "rec", configs=["base", "e7"], width=32,
+                   height=16, num_labels=3, label_every=2, save_rgb=True,
+                   timeout_s=1.0)
+  world = fake_carla.Client.worlds[-1]
+  assert all(a.destroyed for a in world.actors) and len(world.actors) == 9
+  assert not world.settings.synchronous_mode  # original settings back
+  meta = json.loads((rec / "meta.json").read_text())
+  assert meta["tick_s"] == 0.005 and meta["label_period_s"] == 0.01
+  assert sorted(p.name for p in (rec / "rgb_fov45").iterdir()) == [
+      "00000.npy", "00001.npy", "00002.npy"]
+  out = cc.convert_recording(rec)
+  assert set(out) == {"base", "e7"}
+  for name, examples in out.items():
+    assert [e["frame_index"] for e in examples] == [0, 1, 2]
+    # The vehicle's visible pixels, 12 x 4 px, moving right 1 px per tick:
+    # label steps 2, 4, 6 are frames 3, 5, 7.
+    np.testing.assert_allclose(
+        np.concatenate([e["boxes"] for e in examples]),
+        [[5, 2, 12, 4], [7, 2, 12, 4], [9, 2, 12, 4]])
+    assert sum(len(e["events"]) for e in examples) > 0, name
