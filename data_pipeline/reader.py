@@ -48,8 +48,7 @@ class EventSplit:
   """One (preset, sensor config, split) of the built dataset.
 
   Supports `len`, `ds[i]` (a schema example dict), `ds.__getitems__(list)`,
-  and ordered access by sequence. Usable as a grain `MapDataset.source`
-  (`records` gives the raw TFDS records for that).
+  and ordered access by sequence (`records` gives the raw TFDS records).
   """
 
   def __init__(self, preset: str, config: str, split: str,

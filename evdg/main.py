@@ -12,6 +12,11 @@ process it is:
       --coordinator_address=host0:1234 --num_processes=4 --process_id=$RANK
   srun python -m evdg.main --config=configs/joint.py:paper --distributed=auto
 
+Wiring only: the config is checked (`data_pipeline.sources.validate`), the
+data source of `config.data.source` is opened and its missing
+configurations are built (`data_pipeline.sources`), and
+`evdg.train.train_and_evaluate` trains and evaluates on it.
+
 Killing and re-running the same command resumes from the last readable
 checkpoint. A config that cannot be used (a missing file, an unknown
 --config.* key, a value out of range) is refused in one line before the
