@@ -29,10 +29,12 @@ from evdg import eval_protocol
 from evdg import evaluation
 from evdg import input_pipeline
 from evdg import metrics_log
+from evdg import sensors
 from experiments import figures
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir.")
-_CONFIGS = flags.DEFINE_string("configs", "base", "Comma-separated names.")
+_CONFIGS = flags.DEFINE_string("configs", "base",
+                               "all, or comma-separated names.")
 _SPLIT = flags.DEFINE_enum("split", "validation",
                            ["train", "validation", "test"], "Split.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
@@ -110,7 +112,7 @@ def main(argv):
   logging.set_verbosity(logging.WARNING)
   if not _WORKDIR.value:
     raise app.UsageError("--workdir is required")
-  configs = [c.strip() for c in _CONFIGS.value.split(",") if c.strip()]
+  configs = sensors.parse_names(_CONFIGS.value)
   res = diagnose(_WORKDIR.value, configs, _SPLIT.value, _CHECKPOINT.value)
   out = pathlib.Path(_OUT.value or pathlib.Path(_WORKDIR.value) /
                      "diagnostics")

@@ -424,7 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   logging.set_verbosity(logging.WARNING)  # orbax logs every file at INFO
   try:
     make_all(workdirs, f.out, fig4=not f.no_fig4,
-             fig4_configs=[c for c in f.fig4_configs.split(",") if c],
+             fig4_configs=sensors.parse_names(f.fig4_configs),
              checkpoint=f.checkpoint)
   except (ValueError, FileNotFoundError) as e:
     cli.usage_error(prog, str(e))
