@@ -27,7 +27,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from evdg.events import histogram
+from evdg.events import padding
 
 
 class FrameSource(Protocol):
@@ -168,13 +168,13 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
     frames: frames[b][l] = schema example (all of one resolution).
     max_boxes: M, boxes per frame are padded (or, if more, the largest kept).
     config_index: configuration name -> integer id (for per-config logging).
-    min_events: the smallest event bucket (`histogram.bucket_size`).
+    min_events: the smallest event bucket (`padding.bucket_size`).
     max_events: if set, a hard cap on the bucket; a window with more events
       raises (nothing is ever dropped silently).
   Returns:
     dict with
       events    {t int32 us since the window start, x, y uint16, p uint8,
-                 valid bool}, each [B, L, N] (`histogram.pad_events` rows),
+                 valid bool}, each [B, L, N] (`padding.pad_events` rows),
       window_us int32 [B, L] window lengths in microseconds,
       boxes     float32 [B, L, M, 4] (x, y, w, h) top-left pixels,
       labels    int32 [B, L, M], box_valid bool [B, L, M],
@@ -182,7 +182,7 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
   """
   B, L = len(frames), len(frames[0])
   most = max(f["events"].shape[0] for row in frames for f in row)
-  n = histogram.bucket_size(most, min_events)
+  n = padding.bucket_size(most, min_events)
   if max_events is not None and n > max_events:
     raise ValueError(f"a window holds {most} events, more than "
                      f"max_events={max_events}")
@@ -205,7 +205,7 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
   for b, row in enumerate(frames):
     out["config_id"][b] = config_index[row[0]["config"]]
     for l, f in enumerate(row):
-      histogram.pad_events(f["events"], n, f["t_start_us"],
+      padding.pad_events(f["events"], n, f["t_start_us"],
                            out={k: v[b, l] for k, v in events.items()})
       out["window_us"][b, l] = f["t_end_us"] - f["t_start_us"]
       out["frame_index"][b, l] = f["frame_index"]
@@ -268,7 +268,7 @@ class BatchIterator:
     bucket = self.bucket
     if self.agree is not None:
       most = max(f["events"].shape[0] for row in frames for f in row)
-      bucket = self.agree(histogram.bucket_size(most, bucket))
+      bucket = self.agree(padding.bucket_size(most, bucket))
     batch = collate(frames, self.max_boxes, self.config_index,
                     bucket, self.max_events)
     self.bucket = batch["events"]["t"].shape[-1]

@@ -183,3 +183,18 @@ def test_the_repository_stands_on_its_own():
       if needle in text:
         bad.append(f"{rel}: {needle}")
   assert not bad, "\n".join(bad)
+
+
+def test_checking_a_config_does_not_load_jax():
+  """A bad command line fails in a fraction of a second: the config checks,
+  the data sources and the input pipeline import without JAX."""
+  import sys  # pylint: disable=g-import-not-at-top
+  code = ("import sys\n"
+          "from evdg import config_check, input_pipeline\n"
+          "from data_pipeline import sources\n"
+          "from configs import joint\n"
+          "sources.validate(joint.get_config('smoke'))\n"
+          "assert 'jax' not in sys.modules, 'jax was imported'\n")
+  p = subprocess.run([sys.executable, "-c", code], cwd=REPO,
+                     capture_output=True, text=True, timeout=120)
+  assert p.returncode == 0, p.stderr[-2000:]

@@ -28,7 +28,8 @@ _LAZY = {
     "CARLA_DVS_DTYPE": "io",
     "decode_carla_dvs": "io",
     "encode_carla_dvs": "io",
-    "pad_events": "histogram",
+    "pad_events": "padding",
+    "bucket_size": "padding",
     "stacked_histogram_batch": "histogram",
 }
 

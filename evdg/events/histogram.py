@@ -29,9 +29,9 @@ float32 estimate is within one of the exact quotient).
 
 Host side: `stacked_histogram` takes an `EVENT_DTYPE` array and int64
 microsecond window edges, pads the events to a power-of-two bucket so that one
-trace serves every window of similar size, and returns a NumPy array.
-`pad_events` is the padding step on its own, for data loaders, and
-`bucket_size` the one rule for padded lengths.
+trace serves every window of similar size, and returns a NumPy array. The
+padding itself (`pad_events`, the padded-length rule `bucket_size`) is
+`evdg.events.padding`, which data loaders use without importing JAX.
 """
 
 from __future__ import annotations
@@ -43,18 +43,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evdg.events.types import EVENT_DTYPE
+from evdg.events import padding
 
 BINNINGS = ("window", "rvt")
 ACCUMULATE = ("auto", "saturate", "int32")
 
-# Relative times (us) must stay below this: int32 products `dt * n_bins` do
-# not overflow and the float32 estimate of a bin stays within one of the
-# exact quotient (4.19 s, far beyond a detector window).
-MAX_ABS_REL_US = 1 << 22
+MAX_ABS_REL_US = padding.MAX_ABS_REL_US
 # int32 products `dt * n_bins` must not overflow.
 _MAX_SPAN_TIMES_BINS = (1 << 31) - 1
-_MIN_BUCKET = 1024
 
 
 def _floor_div_bins(num_dt: jax.Array, span: jax.Array,
@@ -86,7 +82,8 @@ def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
 
   Args:
     t: int32 [N], event times in whole microseconds relative to an origin
-      (usually the window start, as `pad_events` gives them; |t| < 2^22).
+      (usually the window start, as `padding.pad_events` gives them;
+      |t| < 2^22).
     x: int [N] pixel column in [0, width); others are dropped.
     y: int [N] pixel row in [0, height); others are dropped.
     p: int [N] polarity, 0 = OFF, 1 = ON; other values are dropped.
@@ -202,72 +199,6 @@ def _host_histogram_jit(dt, x, y, p, n_valid, span, *, height, width, n_bins,
                        accumulate="auto")
 
 
-def bucket_size(n: int, minimum: int = _MIN_BUCKET) -> int:
-  """The padded length for `n` events: the next power of two, >= minimum.
-
-  The one rule for padded event counts (the host histogram and the
-  training / evaluation batches, whose `minimum` is `data.min_events`).
-  """
-  return max(int(minimum), 1 << max(int(n) - 1, 0).bit_length())
-
-
-def _check_events(events: np.ndarray) -> None:
-  if not isinstance(events, np.ndarray) or events.dtype != EVENT_DTYPE:
-    got = getattr(events, "dtype", type(events))
-    raise ValueError(f"events must be a NumPy array of EVENT_DTYPE "
-                     f"{EVENT_DTYPE}, got {got}")
-  if events.ndim != 1:
-    raise ValueError(f"events must be 1-D, got shape {events.shape}")
-
-
-def pad_events(events: np.ndarray, n: int, t_start_us: int,
-               out: dict[str, np.ndarray] | None = None
-               ) -> dict[str, np.ndarray]:
-  """Pads an event array to a fixed length with a validity mask.
-
-  Args:
-    events: `EVENT_DTYPE` [K], K <= n; times int64 us, within +-2^22 us
-      (4.19 s) of `t_start_us`.
-    n: padded length.
-    t_start_us: int, the origin of the relative times (the window start).
-    out: optional arrays to fill instead of new ones (e.g. rows of a
-      batch): 't', 'x', 'y', 'p', 'valid', each of length n and zero.
-
-  Returns:
-    A dict of NumPy arrays of length n (`out` when given): 't' int32
-    microseconds relative to `t_start_us`, 'x', 'y' uint16, 'p' uint8,
-    'valid' bool (True for the first K entries). Padded entries are zero.
-
-  Raises:
-    ValueError: on a wrong dtype, K > n, or times too far from the origin
-      (see MAX_ABS_REL_US).
-  """
-  _check_events(events)
-  k = events.shape[0]
-  if k > n:
-    raise ValueError(f"{k} events do not fit in a padded length of {n}")
-  rel = events["t"] - np.int64(t_start_us)
-  if k and np.abs(rel).max() >= MAX_ABS_REL_US:
-    raise ValueError(
-        f"event times must lie within {MAX_ABS_REL_US} us of t_start_us "
-        f"(int32 binning is exact only there), got offsets in "
-        f"[{rel.min()}, {rel.max()}] us")
-  if out is None:
-    out = {
-        "t": np.zeros((n,), np.int32),
-        "x": np.zeros((n,), np.uint16),
-        "y": np.zeros((n,), np.uint16),
-        "p": np.zeros((n,), np.uint8),
-        "valid": np.zeros((n,), bool),
-    }
-  out["t"][:k] = rel
-  out["x"][:k] = events["x"]
-  out["y"][:k] = events["y"]
-  out["p"][:k] = events["p"]
-  out["valid"][:k] = True
-  return out
-
-
 def _whole_us(name: str, value) -> int:
   """A window edge as an exact int: ints, or floats holding whole values.
 
@@ -317,7 +248,7 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
       other than 0/1, bad n_bins/clip/binning, non-integer window edges,
       t_end_us <= t_start_us, or a window too long for exact binning.
   """
-  _check_events(events)
+  padding.check_events(events)
   _check_static(height, width, n_bins, clip, binning)
   t_start_us = _whole_us("t_start_us", t_start_us)
   t_end_us = _whole_us("t_end_us", t_end_us)
@@ -343,7 +274,7 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
   # copy of the structured array.
   sel = events if inside.all() else events[inside]
   n = sel.shape[0]
-  size = bucket_size(n)
+  size = padding.bucket_size(n)
   # Relative times fit int32 (span < 2^22 us); the padded tail is zeros and
   # masked by the count inside jit.
   dt = np.zeros((size,), np.int32)
@@ -367,7 +298,7 @@ def stacked_histogram_batch(events: Mapping[str, jax.Array],
 
   Args:
     events: dict with 't' (int32 us from each window's start), 'x', 'y',
-      'p', 'valid', each [..., N] (`pad_events` rows, stacked).
+      'p', 'valid', each [..., N] (`padding.pad_events` rows, stacked).
     t_end: int32 [...] (or scalar) window lengths in microseconds.
     height, width, n_bins, clip, binning: as in `stacked_histogram_jax`.
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from evdg.events import histogram
+from evdg.events import padding
 from evdg.events.types import make_events
 
 H, W = 12, 16
@@ -60,7 +61,7 @@ def test_matches_numpy_reference(binning, n_bins, clip):
 def test_accumulators_agree(binning):
   rng = np.random.default_rng(1)
   n = 4096
-  ev = histogram.pad_events(_random_events(rng, 3000, 0, 20_000), n, 0)
+  ev = padding.pad_events(_random_events(rng, 3000, 0, 20_000), n, 0)
   f = functools.partial(histogram.stacked_histogram_jax, height=H, width=W,
                         binning=binning)
   args = (ev["t"], ev["x"], ev["y"], ev["p"], ev["valid"], np.int32(20_000))
@@ -100,7 +101,7 @@ def test_no_wrap_in_one_cell(clip):
   ev = make_events(np.full(n, 10), np.full(n, 3), np.full(n, 2),
                    np.ones(n))
   for accumulate in ("saturate", "int32"):
-    padded = histogram.pad_events(ev, 512, 0)
+    padded = padding.pad_events(ev, 512, 0)
     got = jax.jit(functools.partial(
         histogram.stacked_histogram_jax, height=H, width=W, n_bins=2,
         clip=clip, accumulate=accumulate))(
@@ -127,7 +128,7 @@ def test_one_trace_for_every_window_and_count():
   rng = np.random.default_rng(2)
   for k, span in ((0, 50_000), (10, 20_000), (700, 33_333), (1024, 50_000)):
     ev = _random_events(rng, k, 0, span)
-    p = histogram.pad_events(ev, n, 0)
+    p = padding.pad_events(ev, n, 0)
     got = fn(p["t"], p["x"], p["y"], p["p"], p["valid"],
              np.int32(span), height=H, width=W, binning="rvt")
     np.testing.assert_array_equal(
@@ -148,7 +149,7 @@ def test_vmap_over_batch_and_steps():
   spans = rng.integers(1_000, 60_000, (b, l))
   evs = [[_random_events(rng, int(rng.integers(0, n)), -500, spans[i, j]
                          + 500) for j in range(l)] for i in range(b)]
-  pads = [[histogram.pad_events(e, n, 0) for e in row] for row in evs]
+  pads = [[padding.pad_events(e, n, 0) for e in row] for row in evs]
   batch = {k: np.stack([np.stack([p[k] for p in row]) for row in pads])
            for k in pads[0][0]}
   got = np.asarray(jax.jit(functools.partial(
@@ -174,7 +175,7 @@ def test_jax_drops_out_of_image_and_bad_polarity():
 
 def test_pad_events():
   ev = make_events([100, 250, 40], [1, 2, 3], [4, 5, 6], [1, 0, 1])
-  out = histogram.pad_events(ev, 8, 50)
+  out = padding.pad_events(ev, 8, 50)
   assert {k: v.dtype for k, v in out.items()} == {
       "t": np.int32, "x": np.uint16, "y": np.uint16, "p": np.uint8,
       "valid": np.bool_}
@@ -182,18 +183,18 @@ def test_pad_events():
   np.testing.assert_array_equal(out["t"], [50, 200, -10, 0, 0, 0, 0, 0])
   # Into given arrays (a batch row), without a copy.
   row = {k: np.zeros_like(v) for k, v in out.items()}
-  assert histogram.pad_events(ev, 8, 50, out=row) is row
+  assert padding.pad_events(ev, 8, 50, out=row) is row
   for k in out:
     np.testing.assert_array_equal(row[k], out[k])
   np.testing.assert_array_equal(out["x"], [1, 2, 3, 0, 0, 0, 0, 0])
   with pytest.raises(ValueError, match="do not fit"):
-    histogram.pad_events(ev, 2, 0)
+    padding.pad_events(ev, 2, 0)
   with pytest.raises(ValueError, match="within"):
-    histogram.pad_events(ev, 8, -(1 << 23))
-  assert histogram.bucket_size(0) == 1024
-  assert histogram.bucket_size(1025) == 2048
-  assert histogram.bucket_size(10, 4096) == 4096
-  assert histogram.bucket_size(5000, 4096) == 8192
+    padding.pad_events(ev, 8, -(1 << 23))
+  assert padding.bucket_size(0) == 1024
+  assert padding.bucket_size(1025) == 2048
+  assert padding.bucket_size(10, 4096) == 4096
+  assert padding.bucket_size(5000, 4096) == 8192
 
 
 def test_bad_input():
