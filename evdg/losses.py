@@ -143,6 +143,28 @@ def _bce_with_logits(x: jax.Array, y: jax.Array) -> jax.Array:
   return jnp.maximum(x, 0.0) - x * y + jnp.log1p(jnp.exp(-jnp.abs(x)))
 
 
+# Whether `yolox_loss` materialises its targets (see there); False only to
+# measure what that saves (benchmarks/bench_loss_targets.py).
+MATERIALIZE_TARGETS = True
+
+
+def _materialize(x: jax.Array) -> jax.Array:
+  """x, computed once: its product with the identity over the last axis.
+
+  XLA:CPU removes `optimization_barrier` before fusion, but never fuses a
+  dot into an element-wise consumer, so the dot's output is a buffer. The
+  product is exact for finite x (each output is x_k * 1 plus zeros).
+
+  Args:
+    x: float32 [..., K].
+  Returns:
+    float32 [..., K], equal to x.
+  """
+  eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+  return jnp.einsum("...k,kj->...j", x, eye,
+                    precision=jax.lax.Precision.HIGHEST)
+
+
 def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
                gt_boxes: jax.Array, gt_labels: jax.Array,
                gt_valid: jax.Array,
@@ -191,6 +213,20 @@ def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
   obj = raw[..., 4]
   cls = raw[..., 5:]
   centers = (grids + 0.5) * strides[:, None]
+  # The targets arrive as [N, M] values the caller computed element-wise
+  # (augmentation, box conversion, validity after the zoom). Left alone,
+  # XLA:CPU fuses that whole chain into each [N, M, A] cost fusion of the
+  # assignment and recomputes it for every anchor: in the default training
+  # step the pairwise-IoU fusion took ~10 % of the step, ~30x what it takes
+  # on materialised targets. `_materialize` computes them once.
+  if MATERIALIZE_TARGETS:
+    packed = _materialize(jnp.concatenate(
+        [gt_boxes.astype(jnp.float32),
+         gt_valid[..., None].astype(jnp.float32),
+         gt_labels[..., None].astype(jnp.float32)], -1))
+    gt_boxes = packed[..., :4].astype(gt_boxes.dtype)
+    gt_valid = packed[..., 4] > 0.5
+    gt_labels = packed[..., 5].astype(jnp.int32)
 
   assign = jax.vmap(simota_assign, in_axes=(0, 0, 0, None, None, 0, 0, 0))(
       pred_boxes, obj, cls, centers, strides, gt_boxes,

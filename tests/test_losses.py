@@ -299,3 +299,31 @@ def test_bad_target_shapes():
     losses.yolox_loss(jnp.zeros((1, _A, 7)), _GRIDS[:-1], _ASTRIDES[:-1],
                       jnp.zeros((1, 2, 4)), jnp.zeros((1, 2), jnp.int32),
                       jnp.zeros((1, 2), bool))
+
+
+def test_materialised_targets_change_nothing(monkeypatch):
+  """Computing the targets once (a product with the identity) gives the
+  same losses and gradients, bit for bit, as feeding them straight in --
+  also when the targets are themselves computed inside the jitted
+  function, the case XLA would otherwise fuse per anchor."""
+  rng = np.random.default_rng(7)
+  gt_boxes, gt_labels, gt_valid = _targets(rng)
+  raw = rng.normal(0, 1, (3, _A, 5 + _C)).astype(np.float32)
+
+  def loss_fn(r, scale):
+    boxes = gt_boxes * scale  # element-wise targets inside the jit
+    out = losses.yolox_loss(r, _GRIDS, _ASTRIDES, boxes, gt_labels,
+                            gt_valid & (boxes[..., 2] > 0))
+    return out["loss"], out
+
+  results = {}
+  for flag in (True, False):
+    monkeypatch.setattr(losses, "MATERIALIZE_TARGETS", flag)
+    f = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+    (_, out), grad = f(raw, np.float32(1.0))
+    results[flag] = jax.device_get((out, grad))
+  (out_a, grad_a), (out_b, grad_b) = results[True], results[False]
+  for k in out_a:
+    np.testing.assert_array_equal(out_a[k], out_b[k])
+  np.testing.assert_array_equal(grad_a, grad_b)
+  assert out_a["num_fg"] > 0
