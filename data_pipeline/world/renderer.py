@@ -422,45 +422,83 @@ def _shade_objects(scene, lay, obj, k, t, hw, c_rig, yaw_rig, ps, x_e, z_e,
   if wx.window_lit_prob > 0:
     lit = atlas_lit[tex_i] < f32(wx.window_lit_prob)
     emit = emit + np.where(lit, f32(0.25), f32(0.0))
-  # Vehicles: wheels on the sides, head- and tail-lights front and back
-  # (only on the subset of vehicle pixels).
   veh = np.flatnonzero(_IS_VEHICLE[mat_p][k])
   if veh.size:
-    mv = mat_p[k[veh]]
-    lxv, lzv, yv = lx[veh], lz[veh], y_c[veh]
-    hxv, hzv = hx[veh], hz[veh]
-    r = np.where(mv == parts_lib.CAR_BODY, f32(0.33), f32(0.5))
-    inset = np.select([mv == parts_lib.CAR_BODY, mv == parts_lib.BUS_BODY,
-                       mv == parts_lib.CARGO], [0.8, 2.2, 1.3], 0.0)
-    zc = np.where(mv == parts_lib.TRUCK_CAB, 0.0,
-                  np.where(mv == parts_lib.CARGO, -1.0, np.sign(lzv))
-                  * (hzv - inset))
-    fxv, fzv = fx[veh], fz[veh]
-    wheel = fxv & (((lzv - zc) ** 2 + (yv - r) ** 2) < r * r)
-    lamp = (fzv & (np.abs(lxv) > hxv - 0.5) & (np.abs(lxv) < hxv - 0.1)
-            & (yv > 0.5) & (yv < 0.8))
-    head = lamp & (lzv > 0) & (mv != parts_lib.CARGO)
-    tail = lamp & (lzv < 0) & (mv != parts_lib.TRUCK_CAB)
-    av = np.where(wheel, f32(0.04), alb[veh])
-    alb[veh] = np.where(head, f32(0.8), np.where(tail, f32(0.3), av))
     emit = np.broadcast_to(emit, alb.shape).copy()
-    emit[veh] += f32(wx.lights_on) * (3.0 * head + 1.0 * tail)
+    _vehicle_details(veh, mat_p[k[veh]], lx[veh], lz[veh], y_c[veh], hx[veh],
+                     hz[veh], fx[veh], fz[veh], f32(wx.lights_on), alb, emit)
   if wx.headlights > 0 or wx.street_lamps > 0:
-    norm = lay["normf"][pix]
-    dist = t * norm
-    nxp = nx.reshape(-1)[fidx].astype(f32)
-    nyp = ny.reshape(-1)[fidx].astype(f32)
-    nzp = nz.reshape(-1)[fidx].astype(f32)
-    facing = np.maximum(-(nxp * dx + nyp * dy + nzp * dz) / norm, 0.0)
-    irr = irr + f32(wx.headlights) * lay["beam"].ravel()[pix] * facing / (
-        dist * dist + 1.0)
-    if wx.street_lamps > 0:
-      cp, sp = cps[bi].astype(f32), sps[bi].astype(f32)
-      xw = x_e[bi].astype(f32) + (t * dx) * cp + (t * dz) * sp
-      zw = z_e[bi].astype(f32) - (t * dx) * sp + (t * dz) * cp
-      yw = t * dy + f32(camera.mount_height_m)
-      irr = irr + f32(wx.street_lamps) * _lamp_pools(scene.town, xw, yw, zw)
+    normals = tuple(a.reshape(-1)[fidx].astype(f32) for a in (nx, ny, nz))
+    irr = _artificial_light(irr, scene, lay, pix, bi, t, (dx, dy, dz),
+                            normals, x_e, z_e, cps, sps, camera)
   return (np.maximum(alb, 0.0) * irr + emit).astype(np.float32)
+
+
+def _vehicle_details(veh, mv, lxv, lzv, yv, hxv, hzv, fxv, fzv, lights_on,
+                     alb, emit):
+  """Wheels on the sides, head- and tail-lights front and back, in place.
+
+  Args:
+    veh: int [V'] positions of the vehicle pixels within the object pixels.
+    mv: int32 [V'] their part's material.
+    lxv, lzv, yv: float32 [V'] hit point in the part frame (right, forward)
+      and height above the part's bottom, metres.
+    hxv, hzv: float32 [V'] the part's half width / half length, metres.
+    fxv, fzv: bool [V'] hit on a side (x) / front-back (z) face.
+    lights_on: float32 scalar, the weather's lamp switch.
+    alb, emit: float32 [P] albedo and emission of all object pixels, updated
+      at `veh`.
+  """
+  f32 = np.float32
+  r = np.where(mv == parts_lib.CAR_BODY, f32(0.33), f32(0.5))
+  inset = np.select([mv == parts_lib.CAR_BODY, mv == parts_lib.BUS_BODY,
+                     mv == parts_lib.CARGO], [0.8, 2.2, 1.3], 0.0)
+  zc = np.where(mv == parts_lib.TRUCK_CAB, 0.0,
+                np.where(mv == parts_lib.CARGO, -1.0, np.sign(lzv))
+                * (hzv - inset))
+  wheel = fxv & (((lzv - zc) ** 2 + (yv - r) ** 2) < r * r)
+  lamp = (fzv & (np.abs(lxv) > hxv - 0.5) & (np.abs(lxv) < hxv - 0.1)
+          & (yv > 0.5) & (yv < 0.8))
+  head = lamp & (lzv > 0) & (mv != parts_lib.CARGO)
+  tail = lamp & (lzv < 0) & (mv != parts_lib.TRUCK_CAB)
+  av = np.where(wheel, f32(0.04), alb[veh])
+  alb[veh] = np.where(head, f32(0.8), np.where(tail, f32(0.3), av))
+  emit[veh] += lights_on * (3.0 * head + 1.0 * tail)
+
+
+def _artificial_light(irr, scene, lay, pix, bi, t, rays, normals, x_e, z_e,
+                      cps, sps, camera):
+  """`irr` plus the ego's headlights, then plus the street lamps.
+
+  Args:
+    irr: float32 [P] irradiance of the object pixels from sun and sky.
+    scene, lay, camera: the scene, camera layer and camera.
+    pix, bi: int [P] pixel index within the frame and frame index of each
+      object pixel.
+    t: float32 [P] ray parameter of the hit (distance / ray norm).
+    rays: (dx, dy, dz) float32 [P] rig-frame ray directions.
+    normals: (nx, ny, nz) float32 [P] rig-frame face normals.
+    x_e, z_e, cps, sps: [B] ego position and cos / sin of its heading.
+
+  Returns:
+    float32 [P] the irradiance with both added (in that order).
+  """
+  wx = scene.weather
+  f32 = np.float32
+  dx, dy, dz = rays
+  nxp, nyp, nzp = normals
+  norm = lay["normf"][pix]
+  dist = t * norm
+  facing = np.maximum(-(nxp * dx + nyp * dy + nzp * dz) / norm, 0.0)
+  irr = irr + f32(wx.headlights) * lay["beam"].ravel()[pix] * facing / (
+      dist * dist + 1.0)
+  if wx.street_lamps > 0:
+    cp, sp = cps[bi].astype(f32), sps[bi].astype(f32)
+    xw = x_e[bi].astype(f32) + (t * dx) * cp + (t * dz) * sp
+    zw = z_e[bi].astype(f32) - (t * dx) * sp + (t * dz) * cp
+    yw = t * dy + f32(camera.mount_height_m)
+    irr = irr + f32(wx.street_lamps) * _lamp_pools(scene.town, xw, yw, zw)
+  return irr
 
 
 def _check_times(scene, times):
