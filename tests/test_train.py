@@ -96,6 +96,10 @@ def test_smoke_rvt_joint(smoke_data, tmp_path):
   assert set(variables) == {"params", "batch_stats"}
 
 
+# ~95 s on a slow day: the S5 layers and the H2 term have their own tests
+# (tests/models/test_s5.py, test_h2.py) and the train step is the RVT one;
+# run with ./run.sh test-slow.
+@pytest.mark.slow
 def test_smoke_ssms_static_with_h2(smoke_data, tmp_path):
   cfg = _config(static, "smoke,backbone=ssms", smoke_data)
   assert cfg.mixture.names == "base" and cfg.loss.h2_weight > 0
