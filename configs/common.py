@@ -145,6 +145,11 @@ def _data(m: dict, preset: str) -> ml_collections.ConfigDict:
   # mixture naming the sources (e.g. mixture.names=gen1).
   d.source = "synthetic"
   d.npz_dir = ""
+  # "rvt": RVT's preprocessed Gen1 / 1 Mpx data, rvt_dir/<split>/<sequence>
+  # with the histograms of rvt_repr (data_pipeline.rvt_source); the mixture
+  # names the dataset (mixture.names=gen1 or 1mpx).
+  d.rvt_dir = ""
+  d.rvt_repr = "stacked_histogram_dt=50_nbins=10"
   d.preset = preset or m["preset"]
   d.data_dir = ""  # "" = $EVDG_DATA_DIR or <repo>/data
   d.build_if_missing = True

@@ -19,7 +19,9 @@ Per sequence directory `<split>/<seq>/` (docs/events.md,
 
 `<repr>` is `stacked_histogram_dt=50_nbins=10` for RVT's default. Reading the
 blosc-compressed h5 needs `hdf5plugin` (imported here for its side effect of
-registering the filter).
+registering the filter); without it, opening a blosc file raises
+`DataFileError` naming the package (h5py's own message is only "can't
+read data (required filter 'blosc' is not registered)" at the first read).
 
 A label frame yields a dict: `histogram` uint8 [20, H, W] (channels 0-9 OFF,
 10-19 ON, bins oldest -> newest), `boxes` float32 [M, 4] (x, y, w, h px),
@@ -39,12 +41,17 @@ from typing import Any, Optional, Sequence
 import zipfile
 
 import h5py
-import hdf5plugin  # pylint: disable=unused-import  (registers blosc)
 import numpy as np
 
 from evdg import errors
 from evdg.events import io as evio
 
+try:
+  import hdf5plugin  # pylint: disable=g-import-not-at-top  (registers blosc)
+except ImportError:  # reported, with the fix, when a blosc file is opened
+  hdf5plugin = None
+
+BLOSC_FILTER_ID = 32001  # the HDF5 filter id registered for blosc
 DEFAULT_REPR = "stacked_histogram_dt=50_nbins=10"
 H5_NAMES = ("event_representations.h5", "event_representations_ds2_nearest.h5")
 _FIX = ("regenerate the sequence with RVT's "
@@ -63,6 +70,24 @@ def _load_npy(path: pathlib.Path) -> np.ndarray:
     raise _bad(path, "missing") from None
   except (OSError, ValueError, EOFError) as e:
     raise _bad(path, f"unreadable ({errors.brief(e)})") from e
+
+
+def blosc_available() -> bool:
+  """Whether h5py can decode blosc chunks (hdf5plugin, or a plugin on
+  HDF5_PLUGIN_PATH, registered the filter)."""
+  return bool(h5py.h5z.filter_avail(BLOSC_FILTER_ID))
+
+
+def _check_filters(h5_path, dataset) -> None:
+  """Raises DataFileError naming hdf5plugin when `dataset` is blosc
+  compressed and h5py has no blosc filter."""
+  plist = dataset.id.get_create_plist()
+  used = {plist.get_filter(i)[0] for i in range(plist.get_nfilters())}
+  if BLOSC_FILTER_ID in used and not blosc_available():
+    raise errors.DataFileError(
+        f"{h5_path}: compressed with blosc, which h5py reads only with the "
+        "hdf5plugin package registered; install it (pip install hdf5plugin, "
+        "pinned in requirements.txt)")
 
 
 def _repr_dir(seq_dir: pathlib.Path, repr_name: str) -> pathlib.Path:
@@ -130,6 +155,7 @@ class RVTSequence:
         if "data" not in f:
           raise _bad(self.h5_path, "no dataset 'data'")
         shape, dtype = f["data"].shape, f["data"].dtype
+        _check_filters(self.h5_path, f["data"])
     except errors.EvdgError:
       raise
     except (OSError, KeyError, RuntimeError) as e:
@@ -243,6 +269,9 @@ def write_rvt_sequence(seq_dir, histograms: np.ndarray,
   Raises:
     ValueError: inconsistent shapes or a frame with mixed box times.
   """
+  if hdf5plugin is None:
+    raise ImportError("writing RVT's blosc-compressed h5 needs the "
+                      "hdf5plugin package (pip install hdf5plugin)")
   seq_dir = pathlib.Path(seq_dir)
   hist = np.asarray(histograms)
   if hist.ndim != 4 or hist.dtype != np.uint8:

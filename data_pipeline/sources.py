@@ -16,6 +16,11 @@ entry in `SOURCES`; nothing in `evdg` changes.
   npz        converted recordings, `<data.npz_dir>/<split>/*.npz` as written
              by `python -m data_pipeline.prophesee`; their configuration
              names are the recording sources of the mixture (e.g. gen1).
+  rvt        RVT's preprocessed Gen1 / 1 Mpx data under `data.rvt_dir`
+             (train/ val/ test/ of sequence folders): ready stacked
+             histograms of `data.rvt_repr`, not events
+             (`data_pipeline.rvt_source`); the mixture names the dataset,
+             gen1 or 1mpx.
 """
 
 from __future__ import annotations
@@ -131,7 +136,59 @@ class NpzDataset:
     return []
 
 
-SOURCES = {"synthetic": SyntheticDataset, "npz": NpzDataset}
+class RVTDataset:
+  """RVT's preprocessed data (`data.source='rvt'`): histograms given, one
+  example per label frame, h5 files read per frame."""
+
+  names_are_sensors = False
+
+  def __init__(self, rvt_dir: str, repr_name: str, n_bins: int,
+               size: tuple[int, int] | None = None,
+               num_classes: int | None = None):
+    """Args:
+      rvt_dir: the folder holding train/ val/ test/.
+      repr_name: the representation folder (`data.rvt_repr`).
+      n_bins: `data.n_bins`, checked against the files.
+      size: the trained input size, when evaluating a workdir.
+      num_classes: `model.num_classes`, checked against the labels.
+    """
+    self.root = pathlib.Path(rvt_dir)
+    self.repr_name, self.n_bins = repr_name, n_bins
+    self.size, self.num_classes = size, num_classes
+
+  @classmethod
+  def from_config(cls, config) -> "RVTDataset":
+    d = config.data
+    # A workdir's config.json records the trained input size.
+    size = (d.height, d.width) if "height" in d and "width" in d else None
+    return cls(d.rvt_dir, d.rvt_repr, d.n_bins, size,
+               config.model.get("num_classes"))
+
+  @staticmethod
+  def problems(config) -> list[str]:
+    from data_pipeline import rvt_source  # pylint: disable=g-import-not-at-top
+    return rvt_source.problems(config)
+
+  def frame_size(self) -> tuple[int, int]:
+    from data_pipeline import rvt_source  # pylint: disable=g-import-not-at-top
+    return rvt_source.frame_size(self.root, self.repr_name)
+
+  def split(self, split: str, names: Sequence[str]):
+    from data_pipeline import rvt_source  # pylint: disable=g-import-not-at-top
+    if len(names) != 1:
+      raise ValueError(f"an RVT dataset has one name, got {list(names)}")
+    return rvt_source.RVTSplit(
+        rvt_source.sequence_dirs(self.root, split), names[0],
+        repr_name=self.repr_name, n_bins=self.n_bins, size=self.size,
+        num_classes=self.num_classes)
+
+  def missing(self, names: Sequence[str]) -> list[str]:
+    del names  # preprocessed by RVT's scripts, not built here
+    return []
+
+
+SOURCES = {"synthetic": SyntheticDataset, "npz": NpzDataset,
+           "rvt": RVTDataset}
 
 
 def _kind(config):

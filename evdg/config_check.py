@@ -143,6 +143,8 @@ RULES: dict[str, Rule] = {
     # Which sources exist is data_pipeline.sources' business (`extra`).
     "data.source": text,
     "data.npz_dir": text,
+    "data.rvt_dir": text,
+    "data.rvt_repr": text,
     "data.preset": text,
     "data.data_dir": text,
     "data.build_if_missing": boolean,

@@ -1,7 +1,7 @@
 """Command line: evaluate a trained workdir, or compare evaluated ones.
 
   python -m evdg.evaluate --workdir=DIR [--checkpoint=best|last|STEP]
-      [--configs=all|base,e3,...] [--split=test]
+      [--configs=all|base,e3,...] [--split=test] [--window_ms=25]
   python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
 
 The first form restores the checkpoint (`evdg.checkpoint`), opens the run's
@@ -11,6 +11,10 @@ detector (`evdg.evaluation`) and writes `DIR/results.json` and
 `DIR/results.md` (for `--split=train` or `validation`:
 `results_<split>.json/.md`, beside the test results) with the per-image
 COCO match records `DIR/matches/<split>_<config>.npz` (`evdg.results`).
+With `--window_ms=W` the sequences are re-cut into windows of W ms and an
+S5 backbone's step is scaled by W / the trained window (`evdg.eval_windows`
+has the protocol); the results go to `results_windowWms.json/.md` and
+`matches/windowWms_<split>_<config>.npz`, beside the default ones.
 The second prints the paper's Tables 2 and 3 with one column per workdir.
 
 This module is wiring only; the evaluation itself is `evdg.evaluation`.
@@ -21,27 +25,43 @@ from __future__ import annotations
 import pathlib
 
 from data_pipeline import sources
+from evdg import eval_windows
 from evdg import evaluation
 from evdg import input_pipeline
 from evdg import results as results_lib
 from evdg import sensors
+from evdg import train_state
 
 
 def evaluate_workdir(workdir, checkpoint="best", configs="all",
-                     split="test", log=print) -> dict:
+                     split="test", log=print, window_ms=None,
+                     data=None) -> dict:
   """Restores `checkpoint` of a training workdir and evaluates it on every
   configuration in `configs` (names or 'all'; for recordings, the run's
-  sources); writes the results files and returns the results dict."""
+  sources); writes the results files and returns the results dict.
+
+  `window_ms`: evaluate on windows of that many ms (`evdg.eval_windows`);
+  None = the dataset's own windows. `data`: a dataset ready to use (an
+  `input_pipeline.Dataset`); default the run's `config.data` source, its
+  missing configurations built first."""
   config, model, variables, step, (h, w) = sources.load_trained(
       workdir, checkpoint)
-  data = sources.from_config(config)
+  from_run = data is None
+  if from_run:
+    data = sources.from_config(config)
   names = (sensors.parse_names(configs) if data.names_are_sensors
            else evaluation.config_names(config, sensor_names=False))
-  sources.ensure(data, config, names, log)
+  if from_run:
+    sources.ensure(data, config, names, log)
   source = input_pipeline.open_split(data, split, names,
                                      config.data.get("train_sequences", ""))
+  windowed = {}
+  if window_ms is not None:
+    source, model_cfg, windowed = eval_windows.rewindow(
+        source, names, config.model, window_ms)
+    model = train_state.build_model(model_cfg)  # same variables
   log(f"Evaluating {workdir} (step {step}, {checkpoint}) on the {split} "
-      f"split:")
+      f"split{f' in {window_ms} ms windows' if windowed else ''}:")
   per_config = evaluation.evaluate_configs(
       model, variables, source, names, eval_cfg=config.eval,
       data_cfg=config.data, height=h, width=w,
@@ -51,7 +71,7 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   return results_lib.write_results(workdir, per_config, {
       "name": config.name, "checkpoint": checkpoint, "step": int(step),
       "split": split, "preset": config.data.preset, "height": h, "width": w,
-      "train_mixture": list(mixture)})
+      "train_mixture": list(mixture), **windowed})
 
 
 _FLAGS = None
@@ -65,6 +85,9 @@ def _define_flags():
                       "all, or comma-separated names (base,e1,...)")
   flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
                     "Dataset split to evaluate on.")
+  flags.DEFINE_integer("window_ms", None, "Evaluate on windows of this "
+                       "many ms (e.g. 10, 25, 100; evdg.eval_windows); "
+                       "results go to results_window<W>ms.json.")
   flags.DEFINE_bool("compare", False, "Render the tables of the evaluated "
                     "workdirs given as arguments side by side.")
   flags.DEFINE_string("out", None, "With --compare: also write the markdown "
@@ -94,7 +117,7 @@ def main(argv) -> None:
     if not flags.workdir:
       raise SystemExit("--workdir (or --compare DIR ...) is required")
     res = evaluate_workdir(flags.workdir, flags.checkpoint, flags.configs,
-                           flags.split)
+                           flags.split, window_ms=flags.window_ms)
   except errors.EvdgError as e:
     # A damaged checkpoint or data file: the one-line message names it and
     # the fix (as evdg.main reports them).

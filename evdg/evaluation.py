@@ -88,6 +88,11 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
   """Streams every sequence of one configuration; returns per-frame GT and
   detections in a stable order (sequence id, frame index).
 
+  Every frame of the source is a step of the recurrent model; a frame
+  marked `scored=False` (a window that does not end at a label time, from
+  `evdg.eval_windows`) is run but not returned, and `label_index`, where a
+  frame has it, is the label frame it is scored as.
+
   Returns:
     (frames, eval_step): frames is a list of dicts with `sequence_id`,
     `frame_index`, `t_end_us`, `gt_boxes` [M, 4] xywh, `gt_labels` [M],
@@ -126,7 +131,8 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
       batch = input_pipeline.collate(frames, max_boxes=1, config_index={
           config_name: 0}, min_events=data_cfg.min_events)
       batch["reset"] = np.full((slots,), c == 0)
-      batch = {k: batch[k] for k in ("events", "window_us", "reset")}
+      batch = {k: batch[k] for k in ("events", "histograms", "window_us",
+                                     "reset") if k in batch}
       dets, valid, rnn = eval_step(variables, rnn, batch)
       dets, valid = np.asarray(dets), np.asarray(valid)
       for b, s in enumerate(group):
@@ -135,9 +141,12 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
           if i >= lengths[b]:
             continue  # padding past the end of a shorter sequence
           f = loaded[s, i]
+          if not f.get("scored", True):
+            continue  # a window between label times (evdg.eval_windows)
           d = dets[l, b][valid[l, b]]
           out.append({
-              "sequence_id": s, "frame_index": i, "t_end_us": f["t_end_us"],
+              "sequence_id": s, "frame_index": f.get("label_index", i),
+              "t_end_us": f["t_end_us"],
               "gt_boxes": f["boxes"], "gt_labels": f["labels"],
               "det_boxes": boxes_lib.xyxy_to_xywh(d[:, :4]),
               "det_scores": d[:, 5], "det_labels": d[:, 6].astype(np.int32)})

@@ -40,7 +40,9 @@ class FrameSource(Protocol):
     """Number of label frames of a sequence."""
 
   def frame(self, config: str, sequence_id: str, index: int) -> dict:
-    """One schema example (see data_pipeline/schema.py)."""
+    """One schema example (see data_pipeline/schema.py), or one with a
+    ready `histogram` uint8 [2 n_bins, H, W] in place of `events` (see
+    `collate`)."""
 
 
 class Dataset(Protocol):
@@ -159,13 +161,29 @@ class MixtureSampler:
       raise ValueError("sampler state does not match the batch layout")
 
 
+def histograms_given(frames: Sequence[Sequence[dict]]) -> bool:
+  """Whether the [B][L] examples carry ready histograms (`histogram`)
+  rather than events; a mix of both is refused (one batch, one input)."""
+  kinds = {"histogram" in f for row in frames for f in row}
+  if len(kinds) > 1:
+    raise ValueError("a batch mixes examples with events and examples with "
+                     "given histograms")
+  return kinds == {True}
+
+
 def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
             config_index: dict[str, int], min_events: int = 4096,
             max_events: int | None = None) -> dict[str, Any]:
   """Pads a [B][L] grid of schema examples into fixed-shape arrays.
 
+  A source whose examples carry a ready `histogram` (uint8 [2 n_bins, H,
+  W], e.g. RVT's preprocessed data, `data_pipeline.rvt_source`) instead of
+  `events` gets `histograms` in the batch and no `events`: the histograms
+  are stacked as stored, nothing is recomputed or clipped.
+
   Args:
-    frames: frames[b][l] = schema example (all of one resolution).
+    frames: frames[b][l] = schema example (all of one resolution, all with
+      `events` or all with `histogram`).
     max_boxes: M, boxes per frame are padded (or, if more, the largest kept).
     config_index: configuration name -> integer id (for per-config logging).
     min_events: the smallest event bucket (`padding.bucket_size`).
@@ -175,26 +193,16 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
     dict with
       events    {t int32 us since the window start, x, y uint16, p uint8,
                  valid bool}, each [B, L, N] (`padding.pad_events` rows),
+                 or, for given histograms,
+      histograms uint8 [B, L, 2 n_bins, H, W],
       window_us int32 [B, L] window lengths in microseconds,
       boxes     float32 [B, L, M, 4] (x, y, w, h) top-left pixels,
       labels    int32 [B, L, M], box_valid bool [B, L, M],
       config_id int32 [B], frame_index int32 [B, L].
   """
   B, L = len(frames), len(frames[0])
-  most = max(f["events"].shape[0] for row in frames for f in row)
-  n = padding.bucket_size(most, min_events)
-  if max_events is not None and n > max_events:
-    raise ValueError(f"a window holds {most} events, more than "
-                     f"max_events={max_events}")
-  events = {
-      "t": np.zeros((B, L, n), np.int32),
-      "x": np.zeros((B, L, n), np.uint16),
-      "y": np.zeros((B, L, n), np.uint16),
-      "p": np.zeros((B, L, n), np.uint8),
-      "valid": np.zeros((B, L, n), bool),
-  }
+  given = histograms_given(frames)
   out = {
-      "events": events,
       "window_us": np.zeros((B, L), np.int32),
       "boxes": np.zeros((B, L, max_boxes, 4), np.float32),
       "labels": np.zeros((B, L, max_boxes), np.int32),
@@ -202,10 +210,27 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
       "config_id": np.zeros((B,), np.int32),
       "frame_index": np.zeros((B, L), np.int32),
   }
+  if given:
+    out["histograms"] = np.stack([np.stack([f["histogram"] for f in row])
+                                  for row in frames])
+  else:
+    most = max(f["events"].shape[0] for row in frames for f in row)
+    n = padding.bucket_size(most, min_events)
+    if max_events is not None and n > max_events:
+      raise ValueError(f"a window holds {most} events, more than "
+                       f"max_events={max_events}")
+    out["events"] = events = {
+        "t": np.zeros((B, L, n), np.int32),
+        "x": np.zeros((B, L, n), np.uint16),
+        "y": np.zeros((B, L, n), np.uint16),
+        "p": np.zeros((B, L, n), np.uint8),
+        "valid": np.zeros((B, L, n), bool),
+    }
   for b, row in enumerate(frames):
     out["config_id"][b] = config_index[row[0]["config"]]
     for l, f in enumerate(row):
-      padding.pad_events(f["events"], n, f["t_start_us"],
+      if not given:
+        padding.pad_events(f["events"], n, f["t_start_us"],
                            out={k: v[b, l] for k, v in events.items()})
       out["window_us"][b, l] = f["t_end_us"] - f["t_start_us"]
       out["frame_index"][b, l] = f["frame_index"]
@@ -266,12 +291,14 @@ class BatchIterator:
     frames = [[self.source.frame(s.config, s.sequence_id, s.start + l)
                for l in range(L)] for s in slots]
     bucket = self.bucket
-    if self.agree is not None:
+    given = histograms_given(frames)
+    if self.agree is not None and not given:
       most = max(f["events"].shape[0] for row in frames for f in row)
       bucket = self.agree(padding.bucket_size(most, bucket))
     batch = collate(frames, self.max_boxes, self.config_index,
                     bucket, self.max_events)
-    self.bucket = batch["events"]["t"].shape[-1]
+    if not given:
+      self.bucket = batch["events"]["t"].shape[-1]
     batch["reset"] = np.asarray([s.reset for s in slots], bool)
     batch["stream_row"] = np.asarray([s.stream for s in slots], bool)
     batch["aug_seed"] = np.asarray([s.aug_seed for s in slots], np.int32)

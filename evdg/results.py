@@ -9,7 +9,10 @@ Files in a workdir: `results.json` / `results.md` for the test split
 (`results_<split>.*` for the others), and the per-image COCO match records
 of each configuration in `matches/<split>_<config>.npz`
 (`evdg.coco_matches`: the AP of any resampled set of sequences, for the
-study's bootstrap intervals).
+study's bootstrap intervals). An evaluation at another window length
+(`meta['window_ms']`, `evdg.eval_windows`) writes beside them, never over
+them: `results_window25ms.json`, `results_validation_window25ms.json`,
+`matches/window25ms_<split>_<config>.npz`.
 """
 
 from __future__ import annotations
@@ -105,18 +108,28 @@ def results_markdown(columns: dict[str, dict], title: str) -> str:
           f"test set's configurations (Table 3 layout)\n\n{table3(columns)}\n")
 
 
-def results_stem(split: str = "test") -> str:
+def results_stem(split: str = "test", window_ms: int | None = None) -> str:
   """File stem of a split's results: `results` for the test split (what
   `--compare` and the study read), `results_<split>` for the others, so that
   evaluating a training or validation split never replaces the test
-  results."""
-  return "results" if split == "test" else f"results_{split}"
+  results; `_window<w>ms` appended for an evaluation at another window
+  length."""
+  stem = "results" if split == "test" else f"results_{split}"
+  return stem if window_ms is None else f"{stem}_window{int(window_ms)}ms"
 
 
-def matches_path(workdir, split: str, config: str) -> pathlib.Path:
+def _matches_prefix(split: str, window_ms: int | None) -> str:
+  # The window goes first: `test_*` must not match windowed records.
+  return split if window_ms is None else f"window{int(window_ms)}ms_{split}"
+
+
+def matches_path(workdir, split: str, config: str,
+                 window_ms: int | None = None) -> pathlib.Path:
   """Where the match records of one evaluated configuration live:
-  `<workdir>/matches/<split>_<config>.npz`."""
-  return pathlib.Path(workdir) / "matches" / f"{split}_{config}.npz"
+  `<workdir>/matches/<split>_<config>.npz` (with `window_ms`:
+  `window<w>ms_<split>_<config>.npz`)."""
+  return (pathlib.Path(workdir) / "matches" /
+          f"{_matches_prefix(split, window_ms)}_{config}.npz")
 
 
 def write_results(workdir, per_config: dict, meta: dict,
@@ -131,18 +144,20 @@ def write_results(workdir, per_config: dict, meta: dict,
   the results beside them.
   """
   workdir = pathlib.Path(workdir)
-  split = meta.get("split", "test")
+  split, window_ms = meta.get("split", "test"), meta.get("window_ms")
   if matches is None:
     matches = getattr(per_config, "matches", None) or {}
-  for old in (workdir / "matches").glob(f"{split}_*.npz"):
+  prefix = _matches_prefix(split, window_ms)
+  for old in (workdir / "matches").glob(f"{prefix}_*.npz"):
     old.unlink()
   for name, records in matches.items():
     if records is not None and name in per_config:
-      coco_matches.save(matches_path(workdir, split, name), records)
+      coco_matches.save(matches_path(workdir, split, name, window_ms),
+                        records)
   per_config = dict(per_config)
   res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
          "meta": meta}
-  stem = results_stem(split)
+  stem = results_stem(split, window_ms)
   (workdir / f"{stem}.json").write_text(json.dumps(res, indent=2))
   (workdir / f"{stem}.md").write_text(results_markdown(
       {meta.get("name", workdir.name): res},
@@ -150,14 +165,14 @@ def write_results(workdir, per_config: dict, meta: dict,
   return res
 
 
-def load_matches(workdir, configs: Sequence[str], split: str = "test"
-                 ) -> dict[str, Any]:
+def load_matches(workdir, configs: Sequence[str], split: str = "test",
+                 window_ms: int | None = None) -> dict[str, Any]:
   """The saved match records of `configs` ({configuration: MatchRecords});
   configurations without a record file (an evaluation with
   engine='faster', or one from before records were kept) are left out."""
   out = {}
   for name in configs:
-    path = matches_path(workdir, split, name)
+    path = matches_path(workdir, split, name, window_ms)
     if path.exists():
       out[name] = coco_matches.load(path)
   return out

@@ -245,3 +245,19 @@ def test_cli_evaluates_a_workdir_and_compares(smoke_workdir, tmp_path):
   assert out.startswith(f"# Comparison: {name}, other_model")
   row = re.search(r"^\| S_test\^1 \| E_base \| (.*) \|$", out, re.M)
   assert row.group(1).split(" | ")[1] == "**100.00**"
+
+
+def test_cli_window_ms_writes_beside_the_default(smoke_workdir):
+  """--window_ms on the generated dataset: the trained window is the
+  preset's 50 ms; the default results are left as they are."""
+  before = {p.name: p.read_bytes() for p in smoke_workdir.glob("results*")}
+  _cli(f"--workdir={smoke_workdir}", "--checkpoint=last", "--configs=base",
+       "--window_ms=25")
+  res = json.loads((smoke_workdir / "results_window25ms.json").read_text())
+  assert list(res["per_config"]) == ["base"]
+  assert res["meta"]["window_ms"] == 25
+  assert res["meta"]["trained_window_ms"] == 50  # the smoke preset's
+  assert res["meta"]["step_scale"] is None  # RVT
+  assert (smoke_workdir / "matches" / "window25ms_test_base.npz").exists()
+  for name, data in before.items():
+    assert (smoke_workdir / name).read_bytes() == data

@@ -117,6 +117,21 @@ def test_collate_caps_boxes_and_events():
     ip.collate([[big]], 2, {"base": 0}, min_events=8, max_events=32)
 
 
+def test_collate_stacks_given_histograms_as_stored():
+  rng = np.random.default_rng(1)
+  f = _frames("base", "s", 2, rng)
+  given = [{k: v for k, v in x.items() if k != "events"} |
+           {"histogram": rng.integers(0, 255, (4, 6, 8)).astype(np.uint8)}
+           for x in f]
+  out = ip.collate([given], max_boxes=2, config_index={"base": 0})
+  assert "events" not in out and out["histograms"].dtype == np.uint8
+  np.testing.assert_array_equal(out["histograms"][0],
+                                [g["histogram"] for g in given])
+  np.testing.assert_array_equal(out["window_us"], 50_000)
+  with pytest.raises(ValueError, match="mixes examples with events"):
+    ip.collate([[f[0], given[1]]], 2, {"base": 0})
+
+
 def test_bad_source_and_mode(source):
   with pytest.raises(ValueError, match="no sequence with >= 20 frames"):
     ip.MixtureSampler(source, ["base"], [1], 2, 20)
