@@ -57,6 +57,10 @@ class SyntheticDataset:
   def frame_size(self) -> tuple[int, int]:
     return self.preset.height, self.preset.width
 
+  def window_us(self) -> int:
+    """The preset's event window (microseconds)."""
+    return self.preset.window_us
+
   def split(self, split: str, names: Sequence[str]):
     from data_pipeline import reader  # pylint: disable=g-import-not-at-top
     return reader.FrameSource(self.preset.name, split, names, self.data_dir)
@@ -105,18 +109,28 @@ class NpzDataset:
           f"--src ... --out {self.root} --dataset gen1|gen4")
     return files
 
-  def frame_size(self) -> tuple[int, int]:
+  def _first(self, keys: Sequence[str]) -> list[np.ndarray]:
+    """Arrays `keys` of the first converted sequence."""
     files = [f for s in ("train", "validation", "test")
              for f in sorted((self.root / s).glob("*.npz"))]
     path = files[0] if files else self._files("train")[0]
     try:
       with np.load(path, allow_pickle=False) as z:
-        return int(z["height"]), int(z["width"])
+        return [z[k] for k in keys]
     except (OSError, ValueError, KeyError) as e:
       raise errors.DataFileError(
           f"{path}: not a readable converted sequence ({errors.brief(e)}); "
           "convert the recording again with python -m "
           "data_pipeline.prophesee") from e
+
+  def frame_size(self) -> tuple[int, int]:
+    h, w = self._first(("height", "width"))
+    return int(h), int(w)
+
+  def window_us(self) -> int:
+    """The event window of the converted examples (their first one)."""
+    t0, t1 = self._first(("t_start_us", "t_end_us"))
+    return int(t1[0] - t0[0])
 
   def split(self, split: str, names: Sequence[str]):
     from data_pipeline import prophesee  # pylint: disable=g-import-not-at-top
@@ -179,12 +193,37 @@ def ensure(data, config, names: Sequence[str],
              workers=int(config.data.get("build_workers", 1)))
 
 
+def trained_input_size(workdir) -> tuple[int, int]:
+  """(height, width) a run trained at: its `config.json`'s, or for runs
+  that did not save it their data source's. Reads no checkpoint."""
+  from evdg import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  config = ckpt_lib.load_config(workdir)
+  size = ckpt_lib.input_size(config)
+  return tuple(size) if size is not None else from_config(config).frame_size()
+
+
 def load_trained(workdir, which: str | int = "best"):
   """`checkpoint.load_trained`, with the input size of runs that did not
   save it taken from their data source. Returns the same tuple."""
   from evdg import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
-  config = ckpt_lib.load_config(workdir)
-  size = ckpt_lib.input_size(config)
-  if size is None:
-    size = from_config(config).frame_size()
-  return ckpt_lib.load_trained(workdir, which, frame_size=size)
+  return ckpt_lib.load_trained(workdir, which,
+                               frame_size=trained_input_size(workdir))
+
+
+def load_for_window(workdir, which: str | int, window_us: int):
+  """`load_trained`, the detector rebuilt for event windows of `window_us`.
+
+  The trained window is the run's data source's (`window_us()`: the
+  preset's, or the converted recordings'); an S5 backbone gets
+  `step_scale` x window_us / trained window (`evdg.recording`), an LSTM
+  one is unchanged.
+
+  Returns:
+    (config, model, variables, step, (height, width), trained_window_us).
+  """
+  from evdg import recording  # pylint: disable=g-import-not-at-top
+  config, _, variables, step, size = load_trained(workdir, which)
+  trained_us = int(from_config(config).window_us())
+  model = recording.step_scaled_model(config.model,
+                                      int(window_us) / trained_us)
+  return config, model, variables, step, size, trained_us

@@ -25,24 +25,11 @@ from data_pipeline import presets as presets_lib
 from data_pipeline import reader as reader_lib
 from evdg import cli
 from evdg import sensors as sensors_lib
+from evdg import video
 
 
-def event_frame(events: np.ndarray, height: int, width: int) -> np.ndarray:
-  """Renders events as the paper's Figure 2 does.
-
-  Args:
-    events: EVENT_DTYPE [N], sorted by t.
-    height, width: image size in pixels.
-
-  Returns:
-    uint8 [H, W]: 128 where no event, 255 where the last event was ON, 0
-    where it was OFF.
-  """
-  img = np.full((height, width), 128, np.uint8)
-  # Fancy assignment keeps the last write per pixel: the latest event wins.
-  img[events["y"].astype(np.intp), events["x"].astype(np.intp)] = np.where(
-      events["p"] > 0, 255, 0).astype(np.uint8)
-  return img
+# The event rendering is the library's (the prediction videos use it too).
+event_frame = video.event_frame
 
 
 def instance_rgb(instance: np.ndarray) -> np.ndarray:

@@ -59,3 +59,13 @@ def parse(flag_values: flags.FlagValues, argv: Sequence[str] | None, *,
   except flags.Error as e:
     usage_error(prog, str(e))
   return rest[1:]
+
+
+def parse_flags_only(flag_values: flags.FlagValues,
+                     argv: Sequence[str] | None, *, prog: str,
+                     doc: str = "") -> None:
+  """`parse` for commands that take flags only: any other argument is a
+  usage error."""
+  rest = parse(flag_values, argv, prog=prog, doc=doc)
+  if rest:
+    usage_error(prog, f"unexpected arguments: {rest}")

@@ -83,6 +83,68 @@ def make_eval_step(model, *, height, width, n_bins, clip, binning,
   return jax.jit(step)
 
 
+def eval_step_from_config(model, *, eval_cfg, data_cfg, height: int,
+                          width: int):
+  """`make_eval_step` with the histogram settings of `config.data` and the
+  thresholds of `config.eval`."""
+  return make_eval_step(
+      model, height=height, width=width, n_bins=data_cfg.n_bins,
+      clip=data_cfg.clip, binning=data_cfg.binning,
+      conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold)
+
+
+def initial_state(model, variables, batch: int, height: int, width: int):
+  """The zero recurrent state, placed as the step's outputs will be.
+
+  A restored model's variables carry the sharding of the run's mesh, and
+  the state the step returns inherits it; a state with another sharding
+  would make the second chunk compile the step again (seconds on a CPU).
+  Across processes (a sharding this host does not address whole) the
+  state stays as it is made.
+  """
+  state = model.initial_state(batch, height, width)
+  sharding = getattr(jax.tree.leaves(variables)[0], "sharding", None)
+  if (sharding is not None and sharding.is_fully_replicated
+      and sharding.is_fully_addressable):
+    state = jax.device_put(state, sharding)
+  return state
+
+
+def run_chunk(eval_step, variables, rnn, frames, *, reset: bool,
+              min_events: int):
+  """One chunk of the streaming evaluation: a [B][L] grid of windows in,
+  every NMS survivor per window out.
+
+  Args:
+    eval_step: `make_eval_step`'s function.
+    variables, rnn: the model's variables and its recurrent state [B].
+    frames: frames[b][l] dicts with `events` (EVENT_DTYPE, absolute us),
+      `t_start_us`, `t_end_us`, `config`, `frame_index`, `boxes` and
+      `labels` (what `input_pipeline.collate` reads; boxes may be empty).
+    reset: start every row from a fresh state (the first chunk).
+    min_events: the smallest event bucket (`data.min_events`).
+
+  Returns:
+    (dets, rnn): dets[b][l] = (boxes float32 [K, 4] xywh in input pixels,
+    scores float32 [K] class confidence, labels int32 [K]), by decreasing
+    objectness x class confidence; rnn the state after the chunk.
+  """
+  batch = input_pipeline.collate(
+      frames, max_boxes=1, config_index={r[0]["config"]: 0 for r in frames},
+      min_events=min_events)
+  batch["reset"] = np.full((len(frames),), reset)
+  batch = {k: batch[k] for k in ("events", "window_us", "reset")}
+  dets, valid, rnn = eval_step(variables, rnn, batch)
+  dets, valid = np.asarray(dets), np.asarray(valid)
+  out = [[None] * len(row) for row in frames]
+  for b, row in enumerate(frames):
+    for l in range(len(row)):
+      d = dets[l, b][valid[l, b]]
+      out[b][l] = (boxes_lib.xyxy_to_xywh(d[:, :4]), d[:, 5],
+                   d[:, 6].astype(np.int32))
+  return out, rnn
+
+
 def predict_split(model, variables, source, config_name: str, *, eval_cfg,
                   data_cfg, height: int, width: int, eval_step=None):
   """Streams every sequence of one configuration; returns per-frame GT and
@@ -95,17 +157,16 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
     `det_labels` [K].
   """
   if eval_step is None:
-    eval_step = make_eval_step(
-        model, height=height, width=width, n_bins=data_cfg.n_bins,
-        clip=data_cfg.clip, binning=data_cfg.binning,
-        conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold)
+    eval_step = eval_step_from_config(model, eval_cfg=eval_cfg,
+                                      data_cfg=data_cfg, height=height,
+                                      width=width)
   seq_len, slots = eval_cfg.seq_len, eval_cfg.batch_size
   seqs = list(source.sequences(config_name))
   out = []
   for g in range(0, len(seqs), slots):
     group = seqs[g:g + slots]
     lengths = [source.num_frames(config_name, s) for s in group]
-    rnn = model.initial_state(slots, height, width)
+    rnn = initial_state(model, variables, slots, height, width)
     n_chunks = math.ceil(max(lengths) / seq_len)
     for c in range(n_chunks):
       # Each frame is read (decoded) once per chunk: rows past the group's
@@ -123,25 +184,41 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
             loaded[s, i] = source.frame(config_name, s, i)
           row.append(loaded[s, i])
         frames.append(row)
-      batch = input_pipeline.collate(frames, max_boxes=1, config_index={
-          config_name: 0}, min_events=data_cfg.min_events)
-      batch["reset"] = np.full((slots,), c == 0)
-      batch = {k: batch[k] for k in ("events", "window_us", "reset")}
-      dets, valid, rnn = eval_step(variables, rnn, batch)
-      dets, valid = np.asarray(dets), np.asarray(valid)
+      dets, rnn = run_chunk(eval_step, variables, rnn, frames,
+                            reset=c == 0, min_events=data_cfg.min_events)
       for b, s in enumerate(group):
         for l in range(seq_len):
           i = c * seq_len + l
           if i >= lengths[b]:
             continue  # padding past the end of a shorter sequence
           f = loaded[s, i]
-          d = dets[l, b][valid[l, b]]
+          d_boxes, d_scores, d_labels = dets[b][l]
           out.append({
               "sequence_id": s, "frame_index": i, "t_end_us": f["t_end_us"],
               "gt_boxes": f["boxes"], "gt_labels": f["labels"],
-              "det_boxes": boxes_lib.xyxy_to_xywh(d[:, :4]),
-              "det_scores": d[:, 5], "det_labels": d[:, 6].astype(np.int32)})
+              "det_boxes": d_boxes, "det_scores": d_scores,
+              "det_labels": d_labels})
   return out, eval_step
+
+
+def predict_sequence(model, variables, source, config_name: str,
+                     position: int, *, eval_cfg, data_cfg, height: int,
+                     width: int) -> list[dict]:
+  """`predict_split` of one sequence (its position in the split), each
+  frame also with its `events` (EVENT_DTYPE) and `t_start_us`: what a
+  prediction video shows (`evdg.video`).
+
+  Raises:
+    ValueError: no sequence at `position`.
+  """
+  sub = input_pipeline.SubsetSource(source, [position])
+  frames, _ = predict_split(model, variables, sub, config_name,
+                            eval_cfg=eval_cfg, data_cfg=data_cfg,
+                            height=height, width=width)
+  for f in frames:
+    ex = source.frame(config_name, f["sequence_id"], f["frame_index"])
+    f["events"], f["t_start_us"] = ex["events"], ex["t_start_us"]
+  return frames
 
 
 def frame_metrics(frames, *, height, width, num_classes, protocol,

@@ -7,7 +7,8 @@ Layers, bottom up (docs/architecture.md):
   2 models          evdg.models.*
   3 library         the rest of evdg: input, training, evaluation, results
   4 data, configs   data_pipeline.*, configs.*
-  5 entry points    evdg.main, evdg.evaluate (thin wiring)
+  5 entry points    evdg.main, evdg.evaluate, evdg.predict,
+                    evdg.visualize_predictions (thin wiring)
   6 studies         experiments.*, benchmarks.*
 
 A module imports only from its own layer or below (imports inside
@@ -24,7 +25,8 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("evdg", "data_pipeline", "configs", "experiments", "benchmarks")
 FOUNDATION = {"evdg", "evdg.errors", "evdg.sensors", "evdg.boxes"}
-ENTRY_POINTS = {"evdg.main", "evdg.evaluate"}
+ENTRY_POINTS = {"evdg.main", "evdg.evaluate", "evdg.predict",
+                "evdg.visualize_predictions"}
 # "A couple of hundred lines at most": entry points only wire.
 ENTRY_POINT_MAX_LINES = 250
 

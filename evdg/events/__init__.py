@@ -28,6 +28,9 @@ _LAZY = {
     "CARLA_DVS_DTYPE": "io",
     "decode_carla_dvs": "io",
     "encode_carla_dvs": "io",
+    # windows.py: a recording streamed as consecutive windows.
+    "dat_windows": "windows",
+    "window_span": "windows",
     "pad_events": "padding",
     "bucket_size": "padding",
     "stacked_histogram_batch": "histogram",

@@ -275,10 +275,14 @@ class DatFile:
     file's timestamps are non-decreasing, which `decode` verifies locally)."""
     return _lower_bound(self._t, int(t_us), 0, self.num_events)
 
-  def check_times(self, t: np.ndarray, i0: int) -> None:
+  def check_times(self, t: np.ndarray, i0: int,
+                  t_before: Optional[int] = None) -> None:
     """Raises if times `t` (of records i0.., any integer dtype), preceded by
-    the record before i0, decrease anywhere."""
-    if i0 > 0 and t.size and int(self._t[i0 - 1]) > int(t[0]):
+    the record before i0 (its time `t_before`, read from the map when not
+    given), decrease anywhere."""
+    if i0 > 0 and t.size and t_before is None:
+      t_before = int(self._t[i0 - 1])
+    if i0 > 0 and t.size and t_before > int(t[0]):
       bad = i0
     elif t.size > 1 and np.any(t[1:] < t[:-1]):
       bad = i0 + int(np.argmax(t[1:] < t[:-1])) + 1
@@ -312,21 +316,56 @@ class DatFile:
         f"{self.width}x{self.height} sensor: the file is damaged from there "
         "on, or the sensor size is wrong")
 
-  def decode(self, i0: int, i1: int,
-             t: Optional[np.ndarray] = None) -> np.ndarray:
+  def _read_records(self, i0: int, i1: int) -> np.ndarray:
+    """Records [i0, i1) as uint32 [i1 - i0, 2], read with one `pread`.
+
+    Unlike a slice of the memory map, the pages read this way are not
+    left mapped into the process: a pass over a long recording keeps its
+    resident memory at one slice.
+    """
+    raw = np.empty((max(i1 - i0, 0), 2), "<u4")
+    if raw.size:
+      fd = os.open(self.path, os.O_RDONLY)
+      try:
+        view, done = memoryview(raw).cast("B"), 0
+        while done < view.nbytes:  # pread may return short reads
+          got = os.preadv(fd, [view[done:]], self.offset_of(i0) + done)
+          if got <= 0:
+            raise DataFileError(f"{self.path}: file ended at byte offset "
+                                f"{self.offset_of(i0) + done} while "
+                                "reading (truncated since it was opened)")
+          done += got
+      finally:
+        os.close(fd)
+    return raw
+
+  def decode(self, i0: int, i1: int, t: Optional[np.ndarray] = None, *,
+             mapped: bool = True) -> np.ndarray:
     """Decodes records [i0, i1) into EVENT_DTYPE, checking coordinates.
 
     Args:
       i0, i1: record range.
       t: optional int64 [i1 - i0] replacement times (e.g. repaired); by
         default the stored times, which are then checked for order.
+      mapped: copy the slice from the memory map (default; cheapest for
+        random windows) or read it from the file (`_read_records`; for
+        sequential passes whose memory must stay flat).
     """
     # One contiguous copy of the slice as uint32 pairs: column access on it
     # is cheaper than on the structured memmap.
-    raw = np.array(self._rec[i0:i1])
+    t_before = None
+    if mapped:
+      raw = np.array(self._rec[i0:i1])
+    else:
+      # The record before i0 in the same read: touching the map for it
+      # would map the kernel's whole read-ahead around it, every block.
+      lo = max(i0 - 1, 0) if t is None else i0
+      raw = self._read_records(lo, i1)
+      if lo < i0:
+        t_before, raw = int(raw[0, 0]), raw[1:]
     if t is None:
       t = raw[:, 0]
-      self.check_times(t, i0)
+      self.check_times(t, i0, t_before)
     w = raw[:, 1]
     ev = np.empty(raw.shape[0], EVENT_DTYPE)
     ev["t"] = t

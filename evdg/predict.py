@@ -1,0 +1,159 @@
+"""Command line: detect objects in a recording with a trained model.
+
+  python -m evdg.predict --workdir=DIR --dat=FILE_td.dat [--window_ms=50]
+      [--out=FILE_pred.npy] [--checkpoint=best] [--conf_threshold=0.001]
+      [--score_threshold=0] [--max_detections=100] [--crop] [--truncate]
+
+Restores the run (`data_pipeline.sources.load_for_window`: the input size
+from its `config.json`, S5 steps scaled to the window), streams the
+Prophesee DAT recording through it window by window with the recurrent
+state carried (`evdg.recording`), and writes the detections in Prophesee's
+box layout (`evdg.events.io.BBOX_DTYPE`: t = window end in us, x, y, w, h
+in pixels, class_id, class_confidence, track_id 0), readable with
+`evdg.events.read_boxes_npy`. Each window keeps the evaluation's
+detections (objectness x class confidence >= `config.eval.conf_threshold`
+or --conf_threshold, then NMS), then those with class confidence >=
+--score_threshold, at most --max_detections (the highest).
+Prints the throughput (windows/s, events/s, with and without the first,
+compiling, chunk).
+
+A sensor larger than the trained frame is refused unless --crop keeps
+the top-left part; a damaged file ends with one line naming it and the
+byte offset. Only DAT recordings are read (no EVT 2/3 `.raw` reader).
+
+This module is wiring only; the work is `evdg.recording`.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+from typing import Sequence
+
+from absl import flags
+from absl import logging
+import numpy as np
+
+from data_pipeline import prophesee
+from data_pipeline import sources
+from evdg import cli
+from evdg import errors
+from evdg import recording
+
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
+flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
+                    flag_values=FLAGS)
+flags.DEFINE_string("dat", None, "The Prophesee recording (*_td.dat).",
+                    flag_values=FLAGS)
+flags.DEFINE_float("window_ms", 50.0, "Event window length in ms (whole "
+                   "microseconds).", flag_values=FLAGS)
+flags.DEFINE_string("out", None, "Output .npy (default: FILE_pred.npy "
+                    "beside the recording).", flag_values=FLAGS)
+flags.DEFINE_float("conf_threshold", None, "Objectness x class confidence "
+                   "before NMS (default: config.eval.conf_threshold, "
+                   "0.001).", flag_values=FLAGS)
+flags.DEFINE_float("score_threshold", 0.0, "Keep detections with class "
+                   "confidence >= this.", flag_values=FLAGS)
+flags.DEFINE_integer("max_detections", None, "At most this many per "
+                     "window (default: config.eval.max_detections).",
+                     flag_values=FLAGS)
+flags.DEFINE_bool("crop", False, "Drop events outside the trained frame "
+                  "instead of refusing a larger sensor.", flag_values=FLAGS)
+flags.DEFINE_bool("truncate", False, "Drop a trailing partial record.",
+                  flag_values=FLAGS)
+flags.DEFINE_integer("chunk_events", 1 << 20, "Records per file read.",
+                     flag_values=FLAGS)
+flags.DEFINE_bool("progress", True, "Show a progress bar.",
+                  flag_values=FLAGS)
+
+PROG = "python -m evdg.predict"
+
+
+def window_us(window_ms: float) -> int:
+  """--window_ms as whole microseconds (> 0), or a usage error."""
+  us = round(window_ms * 1000)
+  if us <= 0 or abs(us - window_ms * 1000) > 1e-6:
+    cli.usage_error(PROG, f"--window_ms={window_ms:g} must be a positive "
+                    "whole number of microseconds")
+  return int(us)
+
+
+def default_out(dat_path) -> pathlib.Path:
+  """FILE_td.dat -> FILE_pred.npy in the same folder."""
+  p = pathlib.Path(dat_path)
+  return p.with_name(prophesee.sequence_name(p) + "_pred.npy")
+
+
+def predict_file(workdir, dat_path, *, window_us: int, checkpoint="best",
+                 conf_threshold=None, score_threshold=0.0,
+                 max_detections=None, crop=False,
+                 truncate=False, chunk_events=1 << 20, progress=True):
+  """Restores `workdir` and predicts a recording.
+
+  Returns:
+    (boxes BBOX_DTYPE [M], stats): see `recording.predict_recording`;
+    stats also has `step`, `window_us`, `trained_window_us`, `height`,
+    `width`.
+  """
+  # The recording first: a damaged file fails before the restore.
+  h, w = sources.trained_input_size(workdir)
+  dat = recording.open_recording(dat_path, height=h, width=w, crop=crop,
+                                 truncate=truncate)
+  config, model, variables, step, _, trained_us = sources.load_for_window(
+      workdir, checkpoint, window_us)
+  if conf_threshold is not None:
+    config.eval.conf_threshold = float(conf_threshold)
+  if max_detections is None:
+    max_detections = int(config.eval.max_detections)
+  boxes, stats = recording.predict_recording(
+      model, variables, dat, window_us, height=h, width=w,
+      data_cfg=config.data, eval_cfg=config.eval, crop=crop,
+      score_threshold=score_threshold, max_detections=max_detections,
+      chunk_events=chunk_events, progress=progress)
+  stats.update(step=int(step), window_us=window_us,
+               trained_window_us=trained_us, height=h, width=w)
+  return boxes, stats
+
+
+def throughput_line(stats: dict) -> str:
+  """One line of the run's counts and rates."""
+  line = (f"{stats['windows']} windows of {stats['window_us'] / 1e3:g} ms, "
+          f"{stats['events']} events in {stats['seconds']:.2f} s: "
+          f"{stats['windows_per_s']:.1f} windows/s, "
+          f"{stats['events_per_s']:.0f} events/s")
+  if stats["steady_windows_per_s"] is not None:
+    line += (f" ({stats['steady_windows_per_s']:.1f} windows/s, "
+             f"{stats['steady_events_per_s']:.0f} events/s after the "
+             "first, compiling, chunk)")
+  return line
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  """CLI entry point; `argv` without the program name."""
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
+  logging.set_verbosity(logging.WARNING)  # orbax logs each file at INFO
+  f = FLAGS
+  if not f.workdir or not f.dat:
+    cli.usage_error(PROG, "--workdir and --dat are required")
+  us = window_us(f.window_ms)
+  out = pathlib.Path(f.out) if f.out else default_out(f.dat)
+  try:
+    boxes, stats = predict_file(
+        f.workdir, f.dat, window_us=us, checkpoint=f.checkpoint,
+        conf_threshold=f.conf_threshold, score_threshold=f.score_threshold, max_detections=f.max_detections,
+        crop=f.crop, truncate=f.truncate, chunk_events=f.chunk_events,
+        progress=f.progress)
+  except (errors.EvdgError, FileNotFoundError) as e:
+    # A damaged recording or checkpoint: the message names it.
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  out.parent.mkdir(parents=True, exist_ok=True)
+  np.save(out, boxes)
+  print(f"{len(boxes)} boxes -> {out}")
+  print(throughput_line(stats))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
