@@ -78,8 +78,11 @@ cmd=${1:-help}
 shift || true
 case "$cmd" in
   setup) echo "[run.sh] environment ready: $VENV" ;;
-  test) exec "$PYBIN" -m pytest -q "$@" ;;
-  test-slow) exec "$PYBIN" -m pytest -q -m "slow or not slow" "$@" ;;
+  # Two workers, one test file each at a time (module fixtures are built
+  # once): XLA compiles on one core, so one process leaves the other idle.
+  # EVDG_TEST_WORKERS=0 runs them in this process.
+  test) exec "$PYBIN" -m pytest -q -n "${EVDG_TEST_WORKERS:-2}" --dist loadfile "$@" ;;
+  test-slow) exec "$PYBIN" -m pytest -q -n "${EVDG_TEST_WORKERS:-2}" --dist loadfile -m "slow or not slow" "$@" ;;
   bench)
     name=${1:-all}; shift || true
     if [[ "$name" == all ]]; then
