@@ -69,7 +69,7 @@ from evdg.events.types import empty_events
 
 # Bump when the world renders differently (textures, shading, traffic): raw
 # shards of another world version are rendered again, never reused.
-WORLD_VERSION = 3
+WORLD_VERSION = 4
 
 
 # ---------------------------------------------------------------------------
@@ -146,7 +146,10 @@ class _GroupRun:
     self.preset, self.town, self.route = preset, town, route
     self.sensors, self.world, self.simulator = sensors, world, simulator
     self.timings = timings
-    h, w = preset.height, preset.width
+    # The world and the DVS run on the sensor's own pixel array
+    # (`preset.sensor_scale` times the stored grid); events and boxes are
+    # then expressed on the stored grid (`bin_events`, boxes / scale).
+    h, w = preset.sensor_height, preset.sensor_width
     self.scene = world.Scene.create(town, route, duration_s=preset.duration_s)
     self.camera = world.Camera(w, h, fov_deg)
     self.times = _render_times_us(preset)
@@ -193,7 +196,7 @@ class _GroupRun:
     self._tick("simulate", t0)
     for n, lg in logs.items():
       t0 = time.perf_counter()
-      ev = self.sims[n].step(lg, ts)
+      ev = bin_events(self.sims[n].step(lg, ts), preset.sensor_scale)
       self.pending[n] = (np.concatenate([self.pending[n], ev])
                          if self.pending[n].size else ev)
       self._tick(f"simulate/{n}", t0)
@@ -202,6 +205,9 @@ class _GroupRun:
     t0 = time.perf_counter()
     gt = self.world.ground_truth(self.scene, self.camera, float(t_end) / 1e6,
                                  instance=frames[-1].instance)
+    if preset.sensor_scale > 1:
+      gt = dict(gt, boxes=np.asarray(gt["boxes"], np.float32)
+                / np.float32(preset.sensor_scale))
     boxes, labels, tids, fine = _filter_gt(self.world, gt, preset.height,
                                            preset.width)
     self._tick("ground_truth", t0)
@@ -219,6 +225,26 @@ class _GroupRun:
           frame_index=k, t_start_us=t_start, t_end_us=t_end,
           height=preset.height, width=preset.width)
     return out
+
+
+def bin_events(events: np.ndarray, k: int) -> np.ndarray:
+  """Sensor-pixel events -> events on the k-times coarser stored grid.
+
+  Args:
+    events: `EVENT_DTYPE` [N] with (x, y) on the sensor's pixel array.
+    k: the preset's `sensor_scale` (>= 1).
+
+  Returns:
+    The same events (same order, times and polarities) with x // k, y // k:
+    a stored pixel collects the events of its k x k sensor pixels, as RVT
+    bins 1 Mpx events by 2.
+  """
+  if k == 1:
+    return events
+  out = events.copy()
+  out["x"] //= k
+  out["y"] //= k
+  return out
 
 
 def _filter_gt(world, gt: dict, height: int, width: int):

@@ -41,9 +41,14 @@ at 20 m spans about 0.09*f px wide: at 90 deg f = 160 px -> ~14 px, at 160 deg
 f = 28 px -> ~3 px, at 45 deg ~35 px. The box filter scaled by 1/4 keeps boxes
 with side >= 5 px and diagonal >= 15 px, so near and mid-range vehicles are
 labelled at every FoV and the detector's stride-8/16 feature maps still see
-them. Size: train = all 9 training towns x 2 routes, validation = the 2
+them. The sensor itself is 2x finer (sensor_scale = 2: 360x640 pixels, each
+stored pixel collects the events of 2x2 sensor pixels, as RVT bins 1 Mpx
+events): a sensor at 180x320 sees a far car drift by ~0.2 px per 50 ms window,
+so 60 % of the labelled vehicles fired < 10 events; at 360x640 binned by 2,
+18 % do (validation, E_base) while the thresholds, the refractory period and
+the FoV act on the sensor's own pixels as the paper's physics has it. Size: train = all 9 training towns x 2 routes, validation = the 2
 validation towns x 1 route, test = the 2 test towns x 2 routes, each
-sequence 1.5 s (30 label frames) at 200 Hz rendering: 24 sequences x 1.5 s
+sequence 1.5 s (30 label frames) at 100 Hz rendering: 24 sequences x 1.5 s
 = 36 s of sensor time per configuration. Many short sequences rather than a
 few long ones: at a fixed build cost the detector sees 18 street layouts,
 traffic mixes and lightings instead of 8, and the test split has 4 scenes.
@@ -55,8 +60,9 @@ derives it from the seeds. Validation and test towns are never looked at
 when choosing the recipe. (Earlier versions: 8 towns x 3 s; before that 4
 towns, which over-fitted within 400 steps, and a night-trained / day-tested
 split that did not transfer.)
-Cost: 6 distinct FoVs x 36 s x 200 Hz = 43 200 rendered frames plus 14
-simulator runs over 7 200 frames each; `benchmarks/bench_dataset.py`
+Cost: 6 distinct FoVs x 36 s x 100 Hz = 21 600 rendered frames of 360x640
+plus 14 simulator runs over 3 600 frames each (2x the pixel-frames of the
+180x320 / 200 Hz version 1.4.0); `benchmarks/bench_dataset.py`
 measures it."""
 
 SMOKE_NOTE = """\
@@ -83,6 +89,11 @@ class Preset:
     label_hz: label rate (Hz); each label frame ends one event window.
     window_ms: event window length in milliseconds (windows are half-open
       [t_end - window, t_end) and end at each label frame).
+    sensor_scale: the DVS pixel array is `sensor_scale` times `height` x
+      `width`; the world is rendered and the sensor simulated at that size,
+      and each event's (x, y) is then divided by `sensor_scale` (integer
+      division), as RVT bins 1 Mpx events by 2. Thresholds and the
+      refractory period act on the sensor's own pixels. 1 = no binning.
     note: why the preset has this size.
   """
 
@@ -95,6 +106,7 @@ class Preset:
   render_hz: int = 200
   label_hz: int = 20
   window_ms: int = 50
+  sensor_scale: int = 1
   note: str = ""
 
   def __post_init__(self):
@@ -124,6 +136,10 @@ class Preset:
           or any(not 0 <= r < 12 for r in routes)):
         raise ValueError(f"preset {self.name!r}: routes of town {town} must "
                          f"be distinct indices in 0..11, got {routes}")
+    if (isinstance(self.sensor_scale, bool)
+        or not isinstance(self.sensor_scale, int) or self.sensor_scale < 1):
+      raise ValueError(f"preset {self.name!r}: sensor_scale must be an int "
+                       f">= 1, got {self.sensor_scale!r}")
     if self.label_hz <= 0 or self.render_hz % self.label_hz:
       raise ValueError(
           f"preset {self.name!r}: render_hz={self.render_hz} must be a "
@@ -158,6 +174,16 @@ class Preset:
   def substeps(self) -> int:
     """Rendered frames per label period (10 at 200 Hz / 20 Hz)."""
     return self.render_hz // self.label_hz
+
+  @property
+  def sensor_height(self) -> int:
+    """Rows of the simulated pixel array (height * sensor_scale)."""
+    return self.height * self.sensor_scale
+
+  @property
+  def sensor_width(self) -> int:
+    """Columns of the simulated pixel array (width * sensor_scale)."""
+    return self.width * self.sensor_scale
 
   @property
   def scale(self) -> float:
@@ -202,7 +228,8 @@ PRESETS: dict[str, Preset] = {
                        4: (3, 8), 5: (0, 10), 6: (2, 1), 7: (8, 0),
                        8: (0, 7), 9: (3,), 10: (2,), 11: (0, 9),
                        12: (9, 2)},
-               duration_s=1.5, note=SMALL_NOTE),
+               duration_s=1.5, render_hz=100, sensor_scale=2,
+               note=SMALL_NOTE),
         Preset(name="paper", height=PAPER_HEIGHT, width=PAPER_WIDTH,
                towns=dict(PAPER_TOWNS),
                routes={t: tuple(range(12)) for t in range(13)},

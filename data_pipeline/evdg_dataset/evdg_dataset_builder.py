@@ -141,6 +141,11 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
       "1.4.0": "Parked cars along the kerbs of most towns; small preset: "
                "all 9 training towns x 2 routes, 2 validation towns, 2 test "
                "towns x 2 routes, 1.5 s sequences.",
+      "1.5.0": "Vehicles visible and salient in the events (world 4): the "
+               "small preset simulates a 2x finer sensor (360x640) and bins "
+               "its events by 2, renders at 100 Hz, the camera response "
+               "has no tone-mapping shoulder, and ground, facade and "
+               "foliage grain are weaker than the vehicles' contrast.",
   }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,

@@ -256,10 +256,13 @@ def _shade_ground(town, wx, lay, x_e, z_e, cps, sps):
   iz = np.floor(gzw * lay["tex_scale"]).astype(np.int32) & lay["tex_mask"]
   tex = town.tex[lay["tex_off"] + (iz << lay["tex_shift"]) + ix]
   # Log-normal grain (tex has unit std): a log-contrast amplitude, as the
-  # object textures (textures.py), strong enough that asphalt and verges
-  # fire at the paper's thresholds through the tone map when they move.
-  amp = np.where(np.abs(gxw) < town.road_half, np.float32(0.9),
-                 np.float32(1.2))
+  # object textures (textures.py). Asphalt and verges still fire at the
+  # paper's thresholds through the display gamma when they move, but less
+  # than vehicles do: at 0.9 / 1.2 (world 3) the ground made as many events
+  # per pixel as the vehicles, so boxes held no more events than their
+  # surroundings (ratio 0.95); at 0.4 / 0.6 a box holds ~2x its share.
+  amp = np.where(np.abs(gxw) < town.road_half, np.float32(0.4),
+                 np.float32(0.6))
   # exp(-amp^2 / 2): the log-normal's mean is 1 (unit-std tex), so the grain
   # leaves the mean albedo unchanged.
   alb = base * np.exp(amp * tex - 0.5 * amp * amp) + marks

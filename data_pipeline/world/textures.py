@@ -6,12 +6,15 @@ window grids on buildings, a window band on buses, a windscreen band on truck
 cabs, dark glass on car cabins, a dark sill (wheels, bumper shadow) along the
 bottom of car bodies, and value noise (grain, dirt, leaves). The noise is
 log-normal, `exp(amp * u)` with u uniform in [-1, 1) (normalised to mean 1):
-its amplitude is a log-contrast of radiance. The camera's tone map and gamma
-(weather.display) compress log-contrast by ~3-4x at mid-tones before the DVS
-sees it, so the amplitudes are sized for textured surfaces to still cross
-the 0.25-1.0 thresholds of the paper's sensors when they move, as real
-street scenes do; with +-10 % grain only silhouettes fired, ~0.01 events per
-pixel per 50 ms (real driving data: ~0.1-0.5). Row
+its amplitude is a log-contrast of radiance. The camera's display gamma
+(weather.display) halves log-contrast before the DVS sees it, so the
+amplitudes are sized for textured surfaces to still cross the 0.25-1.0
+thresholds of the paper's sensors when they move, as real street scenes do;
+with +-10 % grain only silhouettes fired, ~0.01 events per pixel per 50 ms
+(real driving data: ~0.1-0.5). Facades and foliage stay below the vehicles'
+own contrast (body grain, dark glass and sill), so that vehicles stand out
+in the events as they do in real driving data instead of drowning in
+texture (world 4 halved the facade and foliage grain). Row
 TOP_ROW holds the pattern for top faces (noise only, no windows). A second
 atlas gives, for window texels, a per-window random value in [0, 1) (lit at
 night iff it is below the weather's lit fraction) and 2 elsewhere.
@@ -44,8 +47,8 @@ PARAMS = {
     parts_lib.BUS_BODY: (1.5, _BIG, 0.85, 1, 1.1, 2.5, 0.2, 0.4, 0.5, 0),
     parts_lib.TRUCK_CAB: (_BIG, _BIG, 1, 1, 1.6, 2.5, 0.2, 0.4, 0.5, 0),
     parts_lib.CARGO: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.9, 1.0, 0),
-    parts_lib.BUILDING: (4.0, 3.5, 0.5, 0.5, 3.0, _BIG, 0.2, 0.6, 0.75, 0),
-    parts_lib.FOLIAGE: (_BIG, _BIG, 0, 0, 0, 0, 1, 1.5, 0.25, 0),
+    parts_lib.BUILDING: (4.0, 3.5, 0.5, 0.5, 3.0, _BIG, 0.2, 0.35, 0.75, 0),
+    parts_lib.FOLIAGE: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.9, 0.25, 0),
     parts_lib.TRUNK: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.9, 0.25, 0),
     parts_lib.POLE: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.0, 1.0, 0),
     parts_lib.LAMP: (_BIG, _BIG, 0, 0, 0, 0, 1, 0.0, 1.0, 4.0),

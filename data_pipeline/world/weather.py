@@ -5,8 +5,8 @@ parameters with an RNG seeded by w, so `weather=3` is always fog, `weather=5`
 always night, and w and w + 6 are two variants of the same kind.
 
 The image is rendered as scalar (gray) linear radiance; `display` maps it as a
-camera would before the DVS sees it: exposure -> Reinhard tone map -> gamma
-1/2.2 -> optional read noise -> round to 8 bits. Dark scenes therefore sit on
+camera would before the DVS sees it: exposure -> linear response clipped at
+white -> gamma 1/2.2 -> optional read noise -> round to 8 bits. Dark scenes therefore sit on
 a few gray levels and produce quantisation events downstream.
 """
 
@@ -37,7 +37,7 @@ class Weather:
     headlights: ego headlight intensity (irradiance at 1 m on axis).
     lights_on: emission scale of vehicle lamps and lamp heads (0 = off).
     window_lit_prob: fraction of building windows lit.
-    exposure: linear exposure multiplier before the tone map.
+    exposure: linear exposure multiplier before the camera response.
     read_noise_dn: std of Gaussian read noise in 8-bit levels.
   """
 
@@ -118,6 +118,11 @@ def make_weather(seed: int) -> Weather:
   return Weather(**base)
 
 
+# Exposed radiance e * L shown as white (8-bit 255): sunlit bright paint
+# (albedo 0.8 under sun 1.1 + sky 0.4) at exposure 2 reaches ~0.7 of it.
+WHITE = 10.0 / 3.0
+
+
 def display(radiance: np.ndarray, weather: Weather,
             noise: np.ndarray | None = None) -> np.ndarray:
   """Linear radiance -> 8-bit display gray, as the camera feeds the DVS.
@@ -129,11 +134,16 @@ def display(radiance: np.ndarray, weather: Weather,
       the gamma (before rounding).
 
   Returns:
-    uint8 [...] gray = round(255 * clip(tm(e * L) ** (1 / 2.2), 0, 1) + n),
-    tm(x) = x / (1 + x).
+    uint8 [...] gray = round(255 * min(e * L / WHITE, 1) ** (1 / 2.2) + n):
+    a linear response clipped at white, then the 2.2 display gamma.
   """
-  x = np.maximum(radiance, 0.0) * np.float32(weather.exposure)
-  x = x / (1.0 + x)
+  # No tone-mapping shoulder: a Reinhard curve x / (1 + x) before the gamma
+  # compressed mid-tone log-contrast ~4.4x (slope 0.23 at mid-grey), so a car
+  # against the road -- a 2x radiance ratio -- moved the log by ~0.16, below
+  # every threshold of the paper; with the gamma alone the slope is 0.45
+  # (1 / 2.2) up to white, as a camera image fed to CARLA's DVS.
+  x = np.minimum(np.maximum(radiance, 0.0)
+                 * np.float32(weather.exposure / WHITE), np.float32(1.0))
   g = np.power(x, np.float32(1.0 / 2.2)) * np.float32(255.0)
   if noise is not None:
     g = g + noise

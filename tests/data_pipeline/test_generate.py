@@ -338,3 +338,30 @@ def test_dataset_built_before_fine_labels_still_reads(tmp_path,
   ds = reader.open_split("smoke", "e1", "train", str(tmp_path))
   assert all(ex["fine_labels"].tolist() == [0] for ex in
              ds.__getitems__(range(len(ds))))
+
+
+def test_sensor_scale_bins_a_finer_sensor():
+  """sensor_scale = 2 is the 2x-finer sensor with its events and boxes
+  expressed on the stored grid: x // 2, y // 2 and boxes / 2, exactly."""
+  fine = dataclasses.replace(SMOKE, duration_s=0.1)           # 90 x 160
+  coarse = dataclasses.replace(SMOKE, height=45, width=80, sensor_scale=2,
+                               duration_s=0.1)
+  assert (coarse.sensor_height, coarse.sensor_width) == (90, 160)
+  sc = sensors.get("base")
+  a = generate.produce_group(fine, 2, 0, [sc])["base"]
+  b = generate.produce_group(coarse, 2, 0, [sc])["base"]
+  assert len(a) == len(b) == 2
+  n_boxes = 0
+  for ea, eb in zip(a, b):
+    schema.validate_example(eb)
+    assert (eb["height"], eb["width"]) == (45, 80)
+    assert len(eb["events"]) > 0
+    assert eb["events"]["x"].max() < 80 and eb["events"]["y"].max() < 45
+    np.testing.assert_array_equal(generate.bin_events(ea["events"], 2),
+                                  eb["events"])
+    np.testing.assert_array_equal(eb["boxes"], ea["boxes"] / 2)
+    np.testing.assert_array_equal(eb["track_ids"], ea["track_ids"])
+    n_boxes += len(eb["boxes"])
+  assert n_boxes > 0
+  with pytest.raises(ValueError, match="sensor_scale"):
+    dataclasses.replace(SMOKE, sensor_scale=0)
