@@ -47,9 +47,12 @@ def example_stats(examples: Iterable[dict[str, Any]]) -> dict[str, Any]:
   Returns:
     dict with `events_per_window` and `boxes_per_frame` summaries (n, mean,
     p10..p90), `on_fraction` (float, ON events / all events), and
-    `box_size_px` (summary of sqrt(w*h) in pixels), `box_height_px`.
+    `box_size_px` (summary of sqrt(w*h) in pixels), `box_height_px`,
+    `events_per_box`, the shares of boxes with < 10 events and cut by the
+    border, and `box_saliency` (`saliency`; NaN without boxes and events).
   """
   n_ev, n_on, n_box, size, height, in_box, at_edge = [], 0, [], [], [], [], []
+  sal = np.zeros(4)  # events in boxes, events, box pixels, pixels
   for ex in examples:
     ev = ex["events"]
     n_ev.append(len(ev))
@@ -60,6 +63,8 @@ def example_stats(examples: Iterable[dict[str, Any]]) -> dict[str, Any]:
     height.append(b[:, 3])
     in_box.append(diagnostics.events_in_boxes(ev["x"], ev["y"], b))
     w, h = ex["width"], ex["height"]
+    if len(b) and len(ev):
+      sal += saliency_counts(ev["x"], ev["y"], b, h, w)
     at_edge.append((b[:, 0] <= 0.5) | (b[:, 1] <= 0.5)
                    | (b[:, 0] + b[:, 2] >= w - 0.5)
                    | (b[:, 1] + b[:, 3] >= h - 0.5))
@@ -75,7 +80,49 @@ def example_stats(examples: Iterable[dict[str, Any]]) -> dict[str, Any]:
           "share_boxes_lt10_events": (float(np.mean(ib < 10)) if ib.size
                                       else float("nan")),
           "share_boxes_at_border": (float(np.mean(edge)) if edge.size
-                                    else float("nan"))}
+                                    else float("nan")),
+          "box_saliency": saliency(sal)}
+
+
+def saliency_counts(x: np.ndarray, y: np.ndarray, boxes: np.ndarray,
+                    height: int, width: int) -> np.ndarray:
+  """One window's counts for `saliency`.
+
+  Args:
+    x, y: int [N] event pixel coordinates of the window.
+    boxes: float [M, 4] (x, y, w, h) pixels; a pixel (u, v) is inside when
+      x0 <= u < x0 + w and y0 <= v < y0 + h (`diagnostics.events_in_boxes`).
+    height, width: the frame size in pixels.
+
+  Returns:
+    float64 [4]: events inside the union of the boxes, all events, pixels
+    of the union, all pixels.
+  """
+  inside = np.zeros((height, width), bool)
+  for x0, y0, bw, bh in np.asarray(boxes, np.float64).reshape(-1, 4):
+    u0, u1 = (int(np.clip(np.ceil(v), 0, width)) for v in (x0, x0 + bw))
+    v0, v1 = (int(np.clip(np.ceil(v), 0, height)) for v in (y0, y0 + bh))
+    inside[v0:v1, u0:u1] = True
+  hit = inside[np.asarray(y, np.int64), np.asarray(x, np.int64)]
+  return np.array([hit.sum(), hit.size, inside.sum(), inside.size],
+                  np.float64)
+
+
+def saliency(counts: np.ndarray) -> float:
+  """How much denser the events are on the labelled vehicles than around.
+
+  Args:
+    counts: float [4], `saliency_counts` summed over windows with boxes.
+
+  Returns:
+    (events in boxes / events) / (box pixels / pixels): 1 when a box holds
+    no more events per pixel than the rest of the frame, NaN without events
+    or box pixels.
+  """
+  e_in, e_all, p_in, p_all = (float(c) for c in counts)
+  if e_all == 0 or p_in == 0:
+    return float("nan")
+  return (e_in / e_all) / (p_in / p_all)
 
 
 def matched_box_scale(examples_a: Iterable[dict[str, Any]],
@@ -202,7 +249,7 @@ def format_table(stats: dict[str, Any]) -> str:
            f"{'config':>6} {'C+':>5} {'C-':>5} {'T_r ms':>7} {'FoV':>5} "
            f"{'ev/win mean':>12} {'p50':>9} {'p90':>9} {'ON %':>6} "
            f"{'box/frame':>9} {'ev/box p50':>10} {'<10 ev %':>8} "
-           f"{'border %':>8}"]
+           f"{'border %':>8} {'saliency':>8}"]
   for name, st in stats["configs"].items():
     s, e = st["sensor"], st["events_per_window"]
     lines.append(
@@ -213,7 +260,8 @@ def format_table(stats: dict[str, Any]) -> str:
         f"{st['boxes_per_frame'].get('mean', 0):9.2f} "
         f"{st['events_per_box'].get('p50', 0):10.0f} "
         f"{100 * st['share_boxes_lt10_events']:8.1f} "
-        f"{100 * st['share_boxes_at_border']:8.1f}")
+        f"{100 * st['share_boxes_at_border']:8.1f} "
+        f"{st['box_saliency']:8.2f}")
   lines.append("")
   lines.append(f"{'FoV':>5} {'boxes':>6} {'sqrt(wh) p10':>13} {'p50':>7} "
                f"{'p90':>7} {'height p50':>11}")

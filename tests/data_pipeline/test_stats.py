@@ -41,6 +41,23 @@ def test_example_stats_closed_form():
   assert st["box_height_px"]["p50"] == pytest.approx(4.0)
 
 
+def test_saliency_closed_form():
+  # Window 1: 4 events at x = 0..3, y = 0, all inside the union of its boxes
+  # (36 of 100 pixels); window 2 has no box (left out); window 3: 2 events,
+  # 1 inside its 4-pixel box. (5 / 6) / (40 / 200) = 25 / 6.
+  exs = [_example(3, 1, [[0, 0, 4, 9], [1, 1, 2, 2]]), _example(0, 6, []),
+         _example(2, 0, [[0, 0, 1, 4]])]
+  assert stats.example_stats(exs)["box_saliency"] == pytest.approx(25 / 6)
+  # Uniform events: saliency 1 whatever the box.
+  ev = make_events(np.arange(100), np.arange(100) % 10, np.arange(100) // 10,
+                   np.ones(100, np.uint8))
+  c = stats.saliency_counts(ev["x"], ev["y"], np.array([[2.5, 1, 3, 4]]),
+                            10, 10)
+  np.testing.assert_array_equal(c, [12, 100, 12, 100])
+  assert stats.saliency(c) == pytest.approx(1.0)
+  assert np.isnan(stats.saliency(np.zeros(4)))
+
+
 def test_example_stats_empty():
   st = stats.example_stats([_example(0, 0, [])])
   assert st["events_per_window"]["mean"] == 0
