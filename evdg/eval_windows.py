@@ -58,10 +58,11 @@ def record_window_us(source, config: str) -> int:
   return int(first["t_end_us"] - first["t_start_us"])
 
 
-def scaled_model_config(model_config, window_us: int, trained_us: int):
+def scaled_model_config(model_config, window_us: float, trained_us: float):
   """The model block for windows of `window_us` on a model trained on
   `trained_us`: S5 backbones get `backbone.s5.step_scale` x window /
-  trained; other backbones are returned unchanged.
+  trained; other backbones are returned unchanged. (Any common unit:
+  `recording.step_scaled_model` passes the ratio over 1.)
 
   Returns:
     (model config, the S5 step_scale used or None).

@@ -27,13 +27,13 @@ float pixels of the input frame, top-left x, y and size w, h.
 
 from __future__ import annotations
 
-import copy
 import time
 from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np
 
 from evdg import errors
+from evdg import eval_windows
 from evdg import evaluation
 from evdg import train_state as train_state_lib
 from evdg.events import io as evio
@@ -57,11 +57,9 @@ def step_scaled_model(model_config, scale: float):
   """
   if not scale > 0:
     raise ValueError(f"step scale must be > 0, got {scale}")
-  if not train_state_lib.uses_s5(model_config):
-    return train_state_lib.build_model(model_config)
-  c = copy.deepcopy(model_config)
-  c.backbone.s5.step_scale = float(c.backbone.s5.step_scale) * float(scale)
-  return train_state_lib.build_model(c)
+  # One rule for every re-windowed run (`eval_windows`): step_scale x scale.
+  config, _ = eval_windows.scaled_model_config(model_config, scale, 1.0)
+  return train_state_lib.build_model(config)
 
 
 def open_recording(path, *, height: int, width: int, crop: bool = False,
