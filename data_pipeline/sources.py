@@ -187,6 +187,11 @@ class RVTDataset:
     from data_pipeline import rvt_source  # pylint: disable=g-import-not-at-top
     return rvt_source.frame_size(self.root, self.repr_name)
 
+  def window_us(self) -> int:
+    """The representation's window, its `dt` (microseconds)."""
+    from data_pipeline import rvt_source  # pylint: disable=g-import-not-at-top
+    return rvt_source.parse_repr(self.repr_name)[0] * 1000
+
   def split(self, split: str, names: Sequence[str]):
     from data_pipeline import rvt_source  # pylint: disable=g-import-not-at-top
     if len(names) != 1:

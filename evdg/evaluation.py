@@ -149,7 +149,8 @@ def run_chunk(eval_step, variables, rnn, frames, *, reset: bool,
 
 
 def predict_split(model, variables, source, config_name: str, *, eval_cfg,
-                  data_cfg, height: int, width: int, eval_step=None):
+                  data_cfg, height: int, width: int, eval_step=None,
+                  with_events: bool = False):
   """Streams every sequence of one configuration; returns per-frame GT and
   detections in a stable order (sequence id, frame index).
 
@@ -162,7 +163,8 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
     (frames, eval_step): frames is a list of dicts with `sequence_id`,
     `frame_index`, `t_end_us`, `gt_boxes` [M, 4] xywh, `gt_labels` [M],
     `det_boxes` [K, 4] xywh, `det_scores` [K] (class confidence),
-    `det_labels` [K].
+    `det_labels` [K]; with `with_events` also the frame's `events`
+    (EVENT_DTYPE) and `t_start_us` (what a prediction video draws).
   """
   if eval_step is None:
     eval_step = eval_step_from_config(model, eval_cfg=eval_cfg,
@@ -209,6 +211,8 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
               "gt_boxes": f["boxes"], "gt_labels": f["labels"],
               "det_boxes": d_boxes, "det_scores": d_scores,
               "det_labels": d_labels})
+          if with_events:
+            out[-1].update(events=f["events"], t_start_us=f["t_start_us"])
   return out, eval_step
 
 
@@ -225,10 +229,7 @@ def predict_sequence(model, variables, source, config_name: str,
   sub = input_pipeline.SubsetSource(source, [position])
   frames, _ = predict_split(model, variables, sub, config_name,
                             eval_cfg=eval_cfg, data_cfg=data_cfg,
-                            height=height, width=width)
-  for f in frames:
-    ex = source.frame(config_name, f["sequence_id"], f["frame_index"])
-    f["events"], f["t_start_us"] = ex["events"], ex["t_start_us"]
+                            height=height, width=width, with_events=True)
   return frames
 
 

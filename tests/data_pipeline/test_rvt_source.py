@@ -30,6 +30,7 @@ def test_sampler_feeds_the_stored_histograms_exactly(rvt_dir):
   data = sources.from_config(c)
   assert not data.names_are_sensors
   assert data.frame_size() == (HEIGHT, WIDTH)
+  assert data.window_us() == 50_000  # the representation's dt
   src = data.split("train", ["gen1"])
   assert src.sequences("gen1") == ["train_seq0", "train_seq1"]
   assert data.split("validation", ["gen1"]).sequences("gen1") == [
