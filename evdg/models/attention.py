@@ -141,7 +141,7 @@ class TorchDense(nn.Module):
 
 
 class LayerScale(nn.Module):
-  """Per-channel learnable scale gamma (init 1e-5)."""
+  """Per-channel learnable scale gamma (init `init_value`, RVT 1e-5)."""
   init_value: float = LAYER_SCALE_INIT
 
   @nn.compact
@@ -202,12 +202,14 @@ class PartitionAttentionBlock(nn.Module):
     skip_first_norm: drop LN1 (the first block of a stage follows the
       downsample's LayerNorm, so RVT omits it there).
     mlp_ratio: hidden width factor of the MLP.
+    layer_scale_init: initial LayerScale gamma of both branches (RVT 1e-5).
   """
   partition: str
   partition_size: Tuple[int, int]
   dim_head: int
   skip_first_norm: bool = False
   mlp_ratio: int = 4
+  layer_scale_init: float = LAYER_SCALE_INIT
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
@@ -225,8 +227,8 @@ class PartitionAttentionBlock(nn.Module):
     y = x if self.skip_first_norm else nn.LayerNorm(
         epsilon=LN_EPS, name="norm1")(x)
     y = MultiHeadSelfAttention(self.dim_head, name="attn")(y)
-    x = x + LayerScale(name="ls1")(y)
+    x = x + LayerScale(self.layer_scale_init, name="ls1")(y)
     y = nn.LayerNorm(epsilon=LN_EPS, name="norm2")(x)
     y = Mlp(self.mlp_ratio, name="mlp")(y)
-    x = x + LayerScale(name="ls2")(y)
+    x = x + LayerScale(self.layer_scale_init, name="ls2")(y)
     return unpart(x, size, hw)

@@ -157,6 +157,7 @@ class RecurrentStage(nn.Module):
     temporal: "lstm" or "s5".
     lstm_scan: see make_temporal.
     s5_kwargs: see make_temporal.
+    layer_scale_init: initial LayerScale gamma of the attention blocks.
   """
   dim: int
   stride: int
@@ -165,6 +166,7 @@ class RecurrentStage(nn.Module):
   temporal: str = "lstm"
   lstm_scan: bool = False
   s5_kwargs: Any = None
+  layer_scale_init: float = attention.LAYER_SCALE_INIT
 
   @nn.compact
   def __call__(self, x: jax.Array, state: Any,
@@ -184,9 +186,10 @@ class RecurrentStage(nn.Module):
     # The downsample ends in a LayerNorm, so the window block skips its own.
     y = attention.PartitionAttentionBlock(
         "window", self.partition_size, self.dim_head, skip_first_norm=True,
-        name="window_block")(y)
+        layer_scale_init=self.layer_scale_init, name="window_block")(y)
     y = attention.PartitionAttentionBlock(
-        "grid", self.partition_size, self.dim_head, name="grid_block")(y)
+        "grid", self.partition_size, self.dim_head,
+        layer_scale_init=self.layer_scale_init, name="grid_block")(y)
     y = y.reshape((l, b) + y.shape[1:])
     layer = make_temporal(self.temporal, self.dim, lstm_scan=self.lstm_scan,
                           s5_kwargs=self.s5_kwargs, name="temporal")
@@ -205,6 +208,8 @@ class RecurrentBackbone(nn.Module):
     lstm_scan: LSTM time loop as lax.scan (default: Python loop).
     s5_kwargs: keyword arguments of S5Block (None = its defaults).
     dim_multipliers: stage width factors.
+    layer_scale_init: initial LayerScale gamma of every attention block
+      (RVT 1e-5: the blocks start as near-identities).
   """
   embed_dim: int
   dim_head: int
@@ -214,6 +219,7 @@ class RecurrentBackbone(nn.Module):
   lstm_scan: bool = False
   s5_kwargs: Any = None
   dim_multipliers: Sequence[int] = (1, 2, 4, 8)
+  layer_scale_init: float = attention.LAYER_SCALE_INIT
 
   @property
   def stage_dims(self) -> Tuple[int, ...]:
@@ -265,7 +271,8 @@ class RecurrentBackbone(nn.Module):
       x, s = RecurrentStage(
           dim, STRIDES[0] if i == 0 else 2, self.dim_head, psize,
           temporal=self.temporal, lstm_scan=self.lstm_scan,
-          s5_kwargs=self.s5_kwargs, name=f"stage{i + 1}")(x, state[i], reset)
+          s5_kwargs=self.s5_kwargs, layer_scale_init=self.layer_scale_init,
+          name=f"stage{i + 1}")(x, state[i], reset)
       feats.append(x)
       new_state.append(s)
     return tuple(feats), tuple(new_state)

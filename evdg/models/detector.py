@@ -23,6 +23,7 @@ import ml_collections
 import numpy as np
 from flax import linen as nn
 
+from evdg.models import attention as attention_lib
 from evdg.models import backbone as backbone_lib
 from evdg.models import pafpn
 from evdg.models import yolox_head
@@ -45,6 +46,8 @@ class RecurrentDetector(nn.Module):
     lstm_scan: LSTM time loop as lax.scan instead of a Python loop.
     s5_kwargs: keyword arguments of S5Block (scan, carry_bug, bandlimit,
       discretization, step_scale); None for its defaults.
+    layer_scale_init: initial LayerScale gamma of the backbone's attention
+      blocks (RVT and SSMS: 1e-5).
   """
   num_classes: int
   embed_dim: int
@@ -55,13 +58,15 @@ class RecurrentDetector(nn.Module):
   temporal: str = "lstm"
   lstm_scan: bool = False
   s5_kwargs: Any = None
+  layer_scale_init: float = attention_lib.LAYER_SCALE_INIT
 
   def _backbone(self, name: Optional[str] = None):
     return backbone_lib.RecurrentBackbone(
         embed_dim=self.embed_dim, dim_head=self.dim_head,
         partition_split=self.partition_split, in_channels=self.in_channels,
         temporal=self.temporal, lstm_scan=self.lstm_scan,
-        s5_kwargs=self.s5_kwargs, name=name)
+        s5_kwargs=self.s5_kwargs, layer_scale_init=self.layer_scale_init,
+        name=name)
 
   @property
   def stage_dims(self) -> Tuple[int, ...]:
@@ -155,6 +160,11 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
   if bb.temporal not in backbone_lib.TEMPORAL_KINDS:
     raise ValueError(f"backbone.temporal must be one of "
                      f"{backbone_lib.TEMPORAL_KINDS}, got {bb.temporal!r}")
+  ls_init = bb.get("layer_scale_init", attention_lib.LAYER_SCALE_INIT)
+  if (isinstance(ls_init, bool) or not isinstance(ls_init, (int, float))
+      or not np.isfinite(ls_init) or ls_init < 0):
+    raise ValueError("backbone.layer_scale_init must be a finite number >= "
+                     f"0, got {ls_init!r}")
   s5_kwargs = None
   if bb.temporal == "s5":
     s5_kwargs = dict(bb.s5.to_dict())
@@ -163,7 +173,8 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
       dim_head=int(bb.dim_head), fpn_depth=float(config.fpn.depth),
       partition_split=int(bb.partition_split),
       in_channels=int(bb.in_channels), temporal=bb.temporal,
-      lstm_scan=bool(bb.lstm_scan), s5_kwargs=s5_kwargs)
+      lstm_scan=bool(bb.lstm_scan), s5_kwargs=s5_kwargs,
+      layer_scale_init=float(ls_init))
 
 
 def param_count(variables: Any) -> int:

@@ -80,6 +80,8 @@ def get(name: str, num_classes: int = 2,
   # step; set True for long inference streams.
   c.backbone.lstm_scan = False
   c.backbone.s5 = s5_config()
+  # Initial LayerScale gamma of the attention blocks (RVT / SSMS: 1e-5).
+  c.backbone.layer_scale_init = 1e-5
 
   c.fpn = ml_collections.ConfigDict()
   c.fpn.depth = depth

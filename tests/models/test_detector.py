@@ -199,3 +199,29 @@ def test_head_steps_rejects_bad_steps():
   s0 = model.initial_state(B, H, W)
   with pytest.raises(ValueError, match="head_steps"):
     model.apply(variables, x, s0, jnp.zeros((5, B), bool), head_steps=(5,))
+
+
+def test_layer_scale_init_sets_every_gamma():
+  """backbone.layer_scale_init is the initial value of all LayerScale gammas
+  (RVT's 1e-5 by default); invalid values are refused when building."""
+  cfg = presets.get("rvt_tiny", num_classes=1)
+  assert cfg.backbone.layer_scale_init == 1e-5
+  cfg.backbone.layer_scale_init = 0.1
+  model = det.from_config(cfg)
+  x = jnp.zeros((1, 1, 64, 64, 20), jnp.float32)
+  variables = jax.eval_shape(
+      lambda: model.init(jax.random.key(0), x, model.initial_state(1, 64, 64),
+                         jnp.ones((1, 1), bool)))
+  paths = [p for p, _ in jax.tree_util.tree_flatten_with_path(
+      variables["params"])[0] if "ls1" in str(p) or "ls2" in str(p)]
+  assert len(paths) == 16  # 4 stages x 2 blocks x 2 branches
+  params = jax.jit(
+      lambda: model.init(jax.random.key(0), x, model.initial_state(1, 64, 64),
+                         jnp.ones((1, 1), bool)))()["params"]
+  gammas = [v for p, v in jax.tree_util.tree_flatten_with_path(params)[0]
+            if "ls1" in str(p) or "ls2" in str(p)]
+  assert all(np.all(np.asarray(g) == np.float32(0.1)) for g in gammas)
+  for bad in (-1.0, float("nan")):
+    cfg.backbone.layer_scale_init = bad
+    with pytest.raises(ValueError, match="layer_scale_init"):
+      det.from_config(cfg)
