@@ -181,6 +181,11 @@ def _model(backbone: str, size: str, mode: str) -> ml_collections.ConfigDict:
     # cores train in the default run's time budget.
     model.backbone.embed_dim = 16
     model.backbone.dim_head = 16
+    # RVT starts every attention branch at LayerScale 1e-5, tuned for 400k
+    # steps: after the CPU run's 300-400 steps the gammas are still ~0.01, so
+    # the attention blocks barely take part. At 0.1 they do from the start;
+    # picked on validation (docs/benchmark.md, "Recipe experiments").
+    model.backbone.layer_scale_init = 0.1
   model.name = f"{backbone}_{size}"
   if mode == "paper":
     # 768x1280 padded input: partition split 2 as RVT's 1 Mpx setting.
