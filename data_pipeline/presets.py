@@ -13,6 +13,7 @@ Presets:
     frames each).
   small: the built-in default of the main training job, sized so that ALL 14
     configurations build in <= 10 minutes on 2 CPU cores (see `SMALL_NOTE`).
+  small_many: small with 4x the scenes, each 0.5 s (`SMALL_MANY_NOTE`).
   paper: the paper's dataset, 720x1280, 13 towns x 12 routes x 500 frames
     (25 s at 20 Hz). Documented; far beyond a CPU budget (~15 h of sensor
     time), not built here.
@@ -64,6 +65,17 @@ Cost: 6 distinct FoVs x 36 s x 100 Hz = 21 600 rendered frames of 360x640
 plus 14 simulator runs over 3 600 frames each (2x the pixel-frames of the
 180x320 / 200 Hz version 1.4.0); `benchmarks/bench_dataset.py`
 measures it."""
+
+SMALL_MANY_NOTE = """\
+small_many = small's resolution, sensor and rates with 4x the scenes at the
+same training sensor time: every town takes the first (up to) 6 of its 12
+routes whose weather is neither fog nor night, each 0.5 s (10 label frames)
+instead of 1.5 s (town 1 has only 4 such routes). Train 52 sequences (26 s;
+small: 27 s), validation and test 12 each (6 s; small has 2 and 4 scenes). For experiments: more street layouts,
+traffic mixes and lightings per training step, and validation / test AP
+averaged over 12 scenes instead of 2 or 4 (less noise when choosing a
+recipe). Measured 2026-12-16 (static RVT, 300 steps): training on it did not
+beat training on small (docs/benchmark.md), so small stays the default."""
 
 SMOKE_NOTE = """\
 smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split
@@ -215,6 +227,16 @@ class Preset:
 
 
 
+# small_many's routes: per town the first <= 6 routes (of 0..11) whose
+# weather (drawn from the town and route seeds) is neither fog nor night
+# (tests/data_pipeline/test_generate.py checks it against the world).
+SMALL_MANY_ROUTES = {
+    0: (2, 3, 4, 5, 6, 7), 1: (1, 2, 4, 10), 2: (1, 2, 3, 4, 5, 8),
+    3: (0, 2, 3, 4, 5, 6), 4: (0, 1, 2, 3, 4, 7), 5: (0, 1, 2, 4, 5, 7),
+    6: (0, 1, 2, 3, 7, 8), 7: (0, 1, 3, 5, 6, 7), 8: (0, 1, 2, 4, 5, 7),
+    9: (0, 1, 2, 3, 4, 8), 10: (1, 2, 5, 6, 7, 8), 11: (0, 1, 3, 4, 5, 6),
+    12: (0, 2, 4, 6, 7, 8)}
+
 PRESETS: dict[str, Preset] = {
     p.name: p for p in [
         Preset(name="smoke", height=90, width=160,
@@ -230,6 +252,11 @@ PRESETS: dict[str, Preset] = {
                        12: (9, 2)},
                duration_s=1.5, render_hz=100, sensor_scale=2,
                note=SMALL_NOTE),
+        Preset(name="small_many", height=180, width=320,
+               towns={"train": tuple(range(9)), "validation": (9, 10),
+                      "test": (11, 12)},
+               routes=SMALL_MANY_ROUTES, duration_s=0.5, render_hz=100,
+               sensor_scale=2, note=SMALL_MANY_NOTE),
         Preset(name="paper", height=PAPER_HEIGHT, width=PAPER_WIDTH,
                towns=dict(PAPER_TOWNS),
                routes={t: tuple(range(12)) for t in range(13)},

@@ -1,7 +1,7 @@
 """The TFDS builder: one builder config per (size preset, sensor config).
 
 Layout decision: a builder config is named `<preset>_<sensor>` (e.g.
-`small_e3`, 3 presets x 14 sensors = 42 configs), each with the splits
+`small_e3`, 4 presets x 14 sensors = 56 configs), each with the splits
 `train`, `validation` and `test`. Reading one configuration's split therefore
 opens exactly one array_record file; building one configuration never touches
 another's files, so `generate --configs=e3` can add a configuration to a preset

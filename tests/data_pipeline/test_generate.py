@@ -64,6 +64,22 @@ def test_cli_bad_arguments(argv, message, capsys):
   assert message in capsys.readouterr().err
 
 
+def test_small_many_takes_the_first_clear_routes_of_each_town():
+  """small_many: per town the first <= 6 routes whose weather, as the world
+  draws it, is neither fog nor night; small's sensor and rates."""
+  from data_pipeline import world  # pylint: disable=g-import-not-at-top
+  many, small = presets.get("small_many"), presets.get("small")
+  for town in range(13):
+    kinds = [world.Scene.create(town, r, duration_s=0.5).weather.kind
+             for r in range(12)]
+    ok = [r for r, k in enumerate(kinds) if k not in ("fog", "night")]
+    assert many.routes[town] == tuple(ok[:6]), town
+  assert [len(many.sequences(s)) for s in presets.SPLITS] == [52, 12, 12]
+  assert many.frames_per_sequence == 10
+  for field in ("height", "width", "render_hz", "sensor_scale", "towns"):
+    assert getattr(many, field) == getattr(small, field), field
+
+
 def test_presets_are_valid_and_split_by_town():
   for p in presets.PRESETS.values():
     towns = [set(p.towns[s]) for s in presets.SPLITS]
