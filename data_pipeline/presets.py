@@ -13,7 +13,7 @@ Presets:
     frames each).
   small: the built-in default of the main training job, sized so that ALL 14
     configurations build in <= 10 minutes on 2 CPU cores (see `SMALL_NOTE`).
-  small_many: small with 4x the scenes, each 0.5 s (`SMALL_MANY_NOTE`).
+  small_many: small with ~3x the scenes, each 0.5 s (`SMALL_MANY_NOTE`).
   paper: the paper's dataset, 720x1280, 13 towns x 12 routes x 500 frames
     (25 s at 20 Hz). Documented; far beyond a CPU budget (~15 h of sensor
     time), not built here.
@@ -67,12 +67,13 @@ plus 14 simulator runs over 3 600 frames each (2x the pixel-frames of the
 measures it."""
 
 SMALL_MANY_NOTE = """\
-small_many = small's resolution, sensor and rates with 4x the scenes at the
-same training sensor time: every town takes the first (up to) 6 of its 12
-routes whose weather is neither fog nor night, each 0.5 s (10 label frames)
-instead of 1.5 s (town 1 has only 4 such routes). Train 52 sequences (26 s;
-small: 27 s), validation and test 12 each (6 s; small has 2 and 4 scenes). For experiments: more street layouts,
-traffic mixes and lightings per training step, and validation / test AP
+small_many = small's resolution, sensor and rates with ~3x the scenes at
+about the same training sensor time: every town takes the first (up to) 6 of
+its 12 routes whose weather is neither fog nor night, each 0.5 s (10 label
+frames) instead of 1.5 s (town 1 has only 4 such routes). Train 52 sequences
+(26 s; small: 27 s), validation and test 12 each (6 s; small has 2 and 4
+scenes). For experiments: more street layouts, traffic mixes and lightings
+per training step, and validation / test AP
 averaged over 12 scenes instead of 2 or 4 (less noise when choosing a
 recipe). Measured 2026-12-16 (static RVT, 300 steps): training on it did not
 beat training on small (docs/benchmark.md), so small stays the default."""

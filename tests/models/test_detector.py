@@ -209,17 +209,12 @@ def test_layer_scale_init_sets_every_gamma():
   cfg.backbone.layer_scale_init = 0.1
   model = det.from_config(cfg)
   x = jnp.zeros((1, 1, 64, 64, 20), jnp.float32)
-  variables = jax.eval_shape(
-      lambda: model.init(jax.random.key(0), x, model.initial_state(1, 64, 64),
-                         jnp.ones((1, 1), bool)))
-  paths = [p for p, _ in jax.tree_util.tree_flatten_with_path(
-      variables["params"])[0] if "ls1" in str(p) or "ls2" in str(p)]
-  assert len(paths) == 16  # 4 stages x 2 blocks x 2 branches
   params = jax.jit(
       lambda: model.init(jax.random.key(0), x, model.initial_state(1, 64, 64),
                          jnp.ones((1, 1), bool)))()["params"]
   gammas = [v for p, v in jax.tree_util.tree_flatten_with_path(params)[0]
             if "ls1" in str(p) or "ls2" in str(p)]
+  assert len(gammas) == 16  # 4 stages x 2 blocks x 2 branches
   assert all(np.all(np.asarray(g) == np.float32(0.1)) for g in gammas)
   for bad in (-1.0, float("nan")):
     cfg.backbone.layer_scale_init = bad
