@@ -150,7 +150,9 @@ class _GroupRun:
     # (`preset.sensor_scale` times the stored grid); events and boxes are
     # then expressed on the stored grid (`bin_events`, boxes / scale).
     h, w = preset.sensor_height, preset.sensor_width
-    self.scene = world.Scene.create(town, route, duration_s=preset.duration_s)
+    self.scene = world.Scene.create(town, route, duration_s=preset.duration_s,
+                                    ego_speed=preset.ego_speed,
+                                    parking=preset.parking)
     self.camera = world.Camera(w, h, fov_deg)
     self.times = _render_times_us(preset)
     self.sims = {s.name: simulator.DVSSimulator(s, h, w) for s in sensors}

@@ -22,6 +22,7 @@ Presets:
 from __future__ import annotations
 
 import dataclasses
+import math
 
 # The paper's town split (docs/dataset.md): 13 towns, 70/15/15 % -> 9/2/2.
 PAPER_TOWNS: dict[str, tuple[int, ...]] = {
@@ -85,6 +86,25 @@ the tests. The towns are picked within each split so that the sequences are
 not fog-bound (town 2 route 0 is a night scene with lamps: plenty of events at
 every threshold), so the premise checks have events and boxes to compare."""
 
+# Ego speeds above this are no town driving (and the traffic model's gaps
+# assume the ego does not outrun the lanes).
+MAX_EGO_SPEED_MPS = 30.0
+
+
+def check_ego_speed(ego_speed) -> tuple[float, float]:
+  """Validates an ego speed range (lo, hi) in m/s; returns it as floats."""
+  try:
+    lo, hi = (float(v) for v in ego_speed)
+  except (TypeError, ValueError) as e:
+    raise ValueError(f"ego_speed must be a pair (lo, hi) of m/s, got "
+                     f"{ego_speed!r}") from e
+  if not (math.isfinite(lo) and math.isfinite(hi)
+          and 0.0 <= lo <= hi <= MAX_EGO_SPEED_MPS):
+    raise ValueError(f"ego_speed must satisfy 0 <= lo <= hi <= "
+                     f"{MAX_EGO_SPEED_MPS} m/s, got {ego_speed!r}")
+  return lo, hi
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
   """A dataset size preset.
@@ -107,6 +127,9 @@ class Preset:
       and each event's (x, y) is then divided by `sensor_scale` (integer
       division), as RVT bins 1 Mpx events by 2. Thresholds and the
       refractory period act on the sensor's own pixels. 1 = no binning.
+    ego_speed: (lo, hi) m/s range of the ego's speed per sequence (the
+      world's default 6-13 m/s: driving through town).
+    parking: whether the towns' parking strips hold parked cars.
     note: why the preset has this size.
   """
 
@@ -120,6 +143,8 @@ class Preset:
   label_hz: int = 20
   window_ms: int = 50
   sensor_scale: int = 1
+  ego_speed: tuple = (6.0, 13.0)
+  parking: bool = True
   note: str = ""
 
   def __post_init__(self):
@@ -153,6 +178,13 @@ class Preset:
         or not isinstance(self.sensor_scale, int) or self.sensor_scale < 1):
       raise ValueError(f"preset {self.name!r}: sensor_scale must be an int "
                        f">= 1, got {self.sensor_scale!r}")
+    try:
+      check_ego_speed(self.ego_speed)
+    except ValueError as e:
+      raise ValueError(f"preset {self.name!r}: {e}") from None
+    if not isinstance(self.parking, bool):
+      raise ValueError(f"preset {self.name!r}: parking must be a bool, got "
+                       f"{self.parking!r}")
     if self.label_hz <= 0 or self.render_hz % self.label_hz:
       raise ValueError(
           f"preset {self.name!r}: render_hz={self.render_hz} must be a "

@@ -48,7 +48,9 @@ def render_instance(preset: presets_lib.Preset, example: dict[str, Any],
   """The instance map at an example's label time, at the given FoV."""
   world = world or importlib.import_module("data_pipeline.world")
   scene = world.Scene.create(example["town"], example["route"],
-                             duration_s=preset.duration_s)
+                             duration_s=preset.duration_s,
+                             ego_speed=preset.ego_speed,
+                             parking=preset.parking)
   cam = world.Camera(example["width"], example["height"], fov_deg)
   return world.render(scene, cam, example["t_end_us"] / 1e6).instance
 

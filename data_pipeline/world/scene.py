@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from data_pipeline import presets as presets_lib
 from data_pipeline.world import town as town_lib
 from data_pipeline.world import traffic as traffic_lib
 from data_pipeline.world import weather as weather_lib
@@ -44,7 +45,9 @@ class Scene:
 
   @classmethod
   def create(cls, town: int, route: int, weather: int | None = None,
-             duration_s: float = 25.0) -> "Scene":
+             duration_s: float = 25.0,
+             ego_speed: tuple[float, float] = traffic_lib.EGO_SPEED_MPS,
+             parking: bool = True) -> "Scene":
     """Builds a scene deterministically from its seeds.
 
     Args:
@@ -54,6 +57,11 @@ class Scene:
       weather: weather seed (>= 0; kind = weather_lib.KINDS[w % 6]) or None
         to draw it from (town, route).
       duration_s: sequence length in seconds, in (0, 120].
+      ego_speed: (lo, hi) range of the ego's speed in m/s, 0 <= lo <= hi
+        <= presets.MAX_EGO_SPEED_MPS (lo = hi = 0: the ego stands). The
+        town, the weather and the ego's lane and start do not depend on it
+        (the traffic does: it is placed around the ego's path).
+      parking: fill the parking strips with parked cars.
 
     Returns:
       A `Scene`.
@@ -66,13 +74,15 @@ class Scene:
         or not 0 < duration_s <= MAX_DURATION_S):
       raise ValueError(
           f"duration_s must be in (0, {MAX_DURATION_S}], got {duration_s!r}")
+    ego_speed = presets_lib.check_ego_speed(ego_speed)
     rng = np.random.default_rng([0x5CE4, town, route])
     if weather is None:
       weather = int(rng.integers(0, 2 ** 31 - 1))
     weather = _check_seed("weather", weather)
     t = town_lib.make_town(town)
-    ego = traffic_lib.make_ego(t, float(duration_s), rng)
-    traffic = traffic_lib.make_traffic(t, ego, float(duration_s), rng)
+    ego = traffic_lib.make_ego(t, float(duration_s), rng, ego_speed)
+    traffic = traffic_lib.make_traffic(t, ego, float(duration_s), rng,
+                                       parking=bool(parking))
     return cls(town_id=town, route_id=route, weather_id=weather, town=t,
                ego=ego, traffic=traffic,
                weather=weather_lib.make_weather(weather),

@@ -236,7 +236,7 @@ def _lane_speeds(rng, n_lanes):
 
 
 def make_traffic(town, ego: Trajectories, duration_s: float,
-                 rng: np.random.Generator) -> Traffic:
+                 rng: np.random.Generator, parking: bool = True) -> Traffic:
   """Populates a town's lanes around an ego trajectory.
 
   Args:
@@ -244,6 +244,8 @@ def make_traffic(town, ego: Trajectories, duration_s: float,
     ego: the ego's `Trajectories` (length 1).
     duration_s: sequence length in seconds.
     rng: the route's generator (so traffic differs per route).
+    parking: fill the town's parking strips (if it has any) with parked
+      cars; False leaves them empty (the moving traffic is the same).
 
   Returns:
     A `Traffic` with track ids 1..V.
@@ -323,7 +325,7 @@ def make_traffic(town, ego: Trajectories, duration_s: float,
   seed = rng.integers(0, 2 ** 31 - 1, (v, 2)).astype(np.int32)
   # Parked cars are drawn last, so the moving traffic of a route is the
   # same with or without them.
-  parked = _parked(town, ego, d, rng)
+  parked = _parked(town, ego, d, rng) if parking else None
   if parked is not None:
     p_traj, p_kind, p_lc, p_half, p_mat, p_alb, p_seed = parked
     traj = _concat_traj([traj, p_traj])
@@ -398,7 +400,11 @@ def _parked(town, ego: Trajectories, duration_s: float,
           rng.integers(0, 2 ** 31 - 1, (p, 2)).astype(np.int32))
 
 
-def make_ego(town, duration_s: float, rng: np.random.Generator
+EGO_SPEED_MPS = (6.0, 13.0)  # the world's default ego speed range, m/s
+
+
+def make_ego(town, duration_s: float, rng: np.random.Generator,
+             speed_range: tuple[float, float] = EGO_SPEED_MPS
              ) -> Trajectories:
   """The ego's route: a lane, a start, a speed and maybe a lane change.
 
@@ -406,6 +412,9 @@ def make_ego(town, duration_s: float, rng: np.random.Generator
     town: the `Town`.
     duration_s: sequence length in seconds.
     rng: the route's generator.
+    speed_range: (lo, hi) m/s; the speed is uniform in it (lo == hi: that
+      speed; 0: the ego stands, e.g. waiting at a junction). One draw either
+      way, so the rest of the route does not depend on the range.
 
   Returns:
     `Trajectories` of length 1 (direction +1).
@@ -419,7 +428,11 @@ def make_ego(town, duration_s: float, rng: np.random.Generator
     t_c = rng.uniform(1.0, duration_s - 5.0)
     change = rng.uniform(3.0, 5.0)
   a = lambda v: np.array([float(v)])
-  return Trajectories(direction=a(1), z0=a(rng.uniform(0, 150)),
-                      speed=a(rng.uniform(6, 13)), x_from=a(x0), x_to=a(x1),
-                      t_change=a(t_c), change_s=a(change), length=a(4.6),
-                      width=a(1.9))
+  z0 = rng.uniform(0, 150)
+  speed = rng.uniform(*speed_range)
+  if speed < 1.0:
+    # A (nearly) standing car does not change lanes.
+    x1, t_c, change = x0, 0.0, 1.0
+  return Trajectories(direction=a(1), z0=a(z0), speed=a(speed), x_from=a(x0),
+                      x_to=a(x1), t_change=a(t_c), change_s=a(change),
+                      length=a(4.6), width=a(1.9))

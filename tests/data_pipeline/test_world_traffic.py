@@ -1,6 +1,9 @@
 """Traffic and routes: kinds, oncoming traffic, lane changes, no collisions."""
 
+import dataclasses
+
 import numpy as np
+import pytest
 
 from data_pipeline import world
 from data_pipeline.world import traffic
@@ -107,3 +110,47 @@ def test_parked_cars_stand_in_the_parking_strip():
   assert not np.any(
       scene_lib.Scene.create(without, 0, duration_s=2.0).traffic.traj.speed
       == 0)
+
+
+def test_ego_speed_range_and_parking_switch():
+  from data_pipeline.world import scene as scene_lib
+  from data_pipeline.world import town as town_lib
+  town = next(t for t in range(13) if town_lib.make_town(t).park_w > 0)
+  default = scene_lib.Scene.create(town, 1, duration_s=1.5)
+  explicit = scene_lib.Scene.create(town, 1, duration_s=1.5,
+                                    ego_speed=(6.0, 13.0), parking=True)
+  # The default range is the world's: the same scene, draw for draw.
+  for f in ("z0", "speed", "x_from"):
+    np.testing.assert_array_equal(getattr(default.ego, f),
+                                  getattr(explicit.ego, f))
+  np.testing.assert_array_equal(default.traffic.traj.z0,
+                                explicit.traffic.traj.z0)
+  assert 6.0 <= default.ego.speed[0] <= 13.0
+  still = scene_lib.Scene.create(town, 1, duration_s=1.5, ego_speed=(0, 0))
+  assert still.ego.speed[0] == 0.0
+  # Same town, weather, lane and start; the ego does not move.
+  assert still.weather == default.weather
+  assert still.ego.z0[0] == default.ego.z0[0]
+  assert still.ego.x_from[0] == default.ego.x_from[0]
+  _, z, _ = still.ego_pose(np.array([0.0, 1.5]))
+  assert z[0] == z[1]
+  slow = scene_lib.Scene.create(town, 1, duration_s=1.5, ego_speed=(1, 4))
+  assert 1.0 <= slow.ego.speed[0] <= 4.0
+  # Without parking: the same moving traffic, no parked car.
+  empty = scene_lib.Scene.create(town, 1, duration_s=1.5, parking=False)
+  moving = default.traffic.traj.speed > 0
+  assert (~moving).sum() > 0 and np.all(empty.traffic.traj.speed > 0)
+  np.testing.assert_array_equal(empty.traffic.traj.z0,
+                                default.traffic.traj.z0[moving])
+  for bad in [(-1, 2), (5, 4), (0, 31), (0, float("nan")), (3,), "fast"]:
+    with pytest.raises(ValueError, match="ego_speed"):
+      scene_lib.Scene.create(town, 1, duration_s=1.5, ego_speed=bad)
+
+
+def test_preset_checks_ego_speed_and_parking():
+  from data_pipeline import presets
+  small = presets.get("small")
+  with pytest.raises(ValueError, match="ego_speed"):
+    dataclasses.replace(small, ego_speed=(4.0, 2.0))
+  with pytest.raises(ValueError, match="parking"):
+    dataclasses.replace(small, parking="no")
