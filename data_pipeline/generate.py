@@ -3,6 +3,7 @@
   python -m data_pipeline.generate --preset=small --configs=all
   python -m data_pipeline.generate --preset=smoke --configs=base,e3 \\
       --data_dir=/tmp/evdg
+  python -m data_pipeline.generate --preset=small --configs=all --keep_frames
   python -m data_pipeline.generate --preset=paper --configs=all \\
       --beam_runner=DirectRunner --direct_num_workers=16 \\
       --direct_running_mode=multi_processing
@@ -18,7 +19,17 @@ frame; boxes come from `world.ground_truth` at the label frame, filtered by
 `world.filter_boxes`, with the fine class merged by `schema.FINE_TO_MERGED`
 into `labels` and kept, unmerged, as `fine_labels`.
 
-Resumability. Work happens in two stages with atomic completion markers:
+Keeping the frames (`--keep_frames`, opt-in). The rendered gray frames of
+each (sequence, FoV) and their times are also stored, compressed, under
+`<data_dir>/evdg_frames/<preset>/fov<deg>/<split>/` (`layout.FramesWriter`):
+exactly what the simulators consumed, so `python -m data_pipeline.resimulate`
+can run any sensor setting of a stored FoV on them and get the events this
+build would have stored for it. The dataset's bytes do not depend on the
+flag. With it, a (sequence, FoV) whose frames file is missing is rendered
+(only rendered, when its configurations are already built).
+
+Resumability. Work happens in two stages with atomic completion markers
+(frames files, when kept, are written like the raw shards):
   1. raw shards, one file per (config, split, sequence) under
      `<data_dir>/evdg_raw/<preset>/<config>/<split>/`, written to a temporary
      name and renamed (`os.replace`) when complete: a file with its final name
@@ -55,6 +66,7 @@ import shutil
 import sys
 import time
 import zipfile
+import zlib
 from typing import Any, Callable, Iterable, Sequence
 
 from absl import flags
@@ -97,7 +109,9 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
                   sensors: Sequence[sensors_lib.SensorConfig], *,
                   world=None, simulator=None,
                   on_frame: Callable[[], None] | None = None,
-                  timings: dict[str, float] | None = None
+                  timings: dict[str, float] | None = None,
+                  frames: layout.FramesWriter | None = None,
+                  fov_deg: float | None = None
                   ) -> dict[str, list[dict[str, Any]]]:
   """Renders one sequence at one FoV and simulates each sensor on it.
 
@@ -105,7 +119,8 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
     preset: the size preset (resolution, duration, rates, window).
     town: town index (seed of layout, textures and traffic).
     route: route index within the town.
-    sensors: sensor configurations, all with the same `fov_deg`.
+    sensors: sensor configurations, all with the same `fov_deg` (may be
+      empty when `frames` is given: only render).
     world: the world module (default `data_pipeline.world`): `Scene`,
       `Camera`, `render` (and `render_many` if it has one), `ground_truth`,
       `filter_boxes`.
@@ -114,19 +129,28 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
     on_frame: called after each label frame (progress).
     timings: if given, wall seconds are added under "render",
       "ground_truth" and "simulate/<config>" (benchmarks).
+    frames: if given, receives every frame the simulators consume, as
+      `frames.add(gray [n, H_s, W_s], times int64 [n] us)` chunks: frame 0,
+      then one chunk per label period (H_s x W_s = the sensor's pixel
+      array, `preset.sensor_height` x `preset.sensor_width`).
+    fov_deg: the FoV to render; needed only when `sensors` is empty.
 
   Returns:
     config name -> the sequence's schema examples, in frame order.
   """
-  if not sensors:
-    raise ValueError("produce_group needs at least one sensor")
-  fovs = {s.fov_deg for s in sensors}
+  if not sensors and frames is None:
+    raise ValueError("produce_group needs at least one sensor (or frames to "
+                     "keep)")
+  fovs = {s.fov_deg for s in sensors} | (
+      set() if fov_deg is None else {float(fov_deg)})
   if len(fovs) != 1:
-    raise ValueError(f"sensors of one group must share the FoV, got {fovs}")
+    raise ValueError(f"sensors of one group must share the FoV, got {fovs}"
+                     if fovs else "produce_group without sensors needs "
+                     "fov_deg")
   run = _GroupRun(preset, town, route, sensors, fovs.pop(),
                   world or _default_world(),
                   simulator or _default_simulator(),
-                  {} if timings is None else timings)
+                  {} if timings is None else timings, frames)
   run.start()
   out = {s.name: [] for s in sensors}
   for k in range(preset.frames_per_sequence):
@@ -137,15 +161,61 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
   return out
 
 
+class EventStream:
+  """One sensor's streaming simulator and its events not yet windowed.
+
+  The generator runs one per configuration of a rendered FoV and
+  `data_pipeline.resimulation` one on the kept frames: the same simulator
+  calls on the same frames and the same window cut, hence the same events.
+  """
+
+  def __init__(self, simulator, sensor: sensors_lib.SensorConfig,
+               preset: presets_lib.Preset):
+    """Args:
+      simulator: the simulator module (`DVSSimulator`).
+      sensor: the sensor configuration.
+      preset: gives the sensor's pixel array and `sensor_scale`.
+    """
+    # The DVS runs on the sensor's own pixel array (`preset.sensor_scale`
+    # times the stored grid); its events are binned to the stored grid.
+    self.sim = simulator.DVSSimulator(sensor, preset.sensor_height,
+                                      preset.sensor_width)
+    self.scale = preset.sensor_scale
+    self.pending = empty_events()
+
+  def reset(self, log_frame: np.ndarray, t_us: int) -> None:
+    """Sets the reference from the first frame (float [H_s, W_s] log
+    intensity at t_us); no events."""
+    self.sim.reset(log_frame, t_us)
+
+  def step(self, log_frames: np.ndarray, times_us: np.ndarray) -> None:
+    """Simulates float [n, H_s, W_s] log frames at int64 [n] us times and
+    buffers their events, binned to the stored grid."""
+    ev = bin_events(self.sim.step(log_frames, times_us), self.scale)
+    self.pending = (np.concatenate([self.pending, ev]) if self.pending.size
+                    else ev)
+
+  def window(self, t_start: int, t_end: int) -> np.ndarray:
+    """EVENT_DTYPE [N], the buffered events in [t_start, t_end) (us).
+
+    Earlier events are dropped (windows shorter than the label period leave
+    gaps); later ones stay buffered for the next window.
+    """
+    ev = self.pending
+    i0, i1 = np.searchsorted(ev["t"], [t_start, t_end], side="left")
+    window, self.pending = ev[i0:i1], ev[i1:]
+    return np.ascontiguousarray(window)
+
+
 class _GroupRun:
-  """The state of `produce_group`: one scene and camera, one simulator and
-  one buffer of not yet windowed events per sensor, the wall-time tally."""
+  """The state of `produce_group`: one scene and camera, one `EventStream`
+  per sensor, the frames sink, the wall-time tally."""
 
   def __init__(self, preset, town, route, sensors, fov_deg, world, simulator,
-               timings):
+               timings, frames=None):
     self.preset, self.town, self.route = preset, town, route
     self.sensors, self.world, self.simulator = sensors, world, simulator
-    self.timings = timings
+    self.timings, self.frames = timings, frames
     # The world and the DVS run on the sensor's own pixel array
     # (`preset.sensor_scale` times the stored grid); events and boxes are
     # then expressed on the stored grid (`bin_events`, boxes / scale).
@@ -153,9 +223,9 @@ class _GroupRun:
     self.scene = world.Scene.create(town, route, duration_s=preset.duration_s)
     self.camera = world.Camera(w, h, fov_deg)
     self.times = _render_times_us(preset)
-    self.sims = {s.name: simulator.DVSSimulator(s, h, w) for s in sensors}
+    self.streams = {s.name: EventStream(simulator, s, preset)
+                    for s in sensors}
     self.eps = {s.name: s.log_eps for s in sensors}
-    self.pending = {s.name: empty_events() for s in sensors}
 
   def _tick(self, key, t0):
     self.timings[key] = self.timings.get(key, 0.0) + time.perf_counter() - t0
@@ -178,9 +248,13 @@ class _GroupRun:
     t0 = time.perf_counter()
     frame0 = self.world.render(self.scene, self.camera, 0.0)
     self._tick("render", t0)
+    if self.frames is not None:
+      t0 = time.perf_counter()
+      self.frames.add(frame0.gray[None], self.times[:1])
+      self._tick("keep_frames", t0)
     t0 = time.perf_counter()
     for n, lg in self._logs_of(frame0.gray).items():
-      self.sims[n].reset(lg, int(self.times[0]))
+      self.streams[n].reset(lg, int(self.times[0]))
     self._tick("simulate", t0)
 
   def label_frame(self, k: int) -> dict[str, dict[str, Any]]:
@@ -191,14 +265,18 @@ class _GroupRun:
     frames = self._render_many(ts / 1e6)
     gray = np.stack([f.gray for f in frames])
     self._tick("render", t0)
+    if self.frames is not None:
+      t0 = time.perf_counter()
+      self.frames.add(gray, ts)
+      self._tick("keep_frames", t0)
+    if not self.sensors:  # only keeping the frames: no events, no boxes
+      return {}
     t0 = time.perf_counter()
     logs = self._logs_of(gray)
     self._tick("simulate", t0)
     for n, lg in logs.items():
       t0 = time.perf_counter()
-      ev = bin_events(self.sims[n].step(lg, ts), preset.sensor_scale)
-      self.pending[n] = (np.concatenate([self.pending[n], ev])
-                         if self.pending[n].size else ev)
+      self.streams[n].step(lg, ts)
       self._tick(f"simulate/{n}", t0)
     t_end = int(ts[-1])
     t_start = t_end - preset.window_us
@@ -213,11 +291,9 @@ class _GroupRun:
     self._tick("ground_truth", t0)
     out = {}
     for s in self.sensors:
-      ev = self.pending[s.name]
-      i0, i1 = np.searchsorted(ev["t"], [t_start, t_end], side="left")
-      window, self.pending[s.name] = ev[i0:i1], ev[i1:]
       out[s.name] = schema.make_example(
-          events=np.ascontiguousarray(window), boxes=boxes, labels=labels,
+          events=self.streams[s.name].window(t_start, t_end), boxes=boxes,
+          labels=labels,
           track_ids=tids, fine_labels=fine, config=s.name,
           town=int(self.town), route=int(self.route),
           sequence_id=layout.sequence_id(preset.name, s.name, self.town,
@@ -277,12 +353,14 @@ def _filter_gt(world, gt: dict, height: int, width: int):
 
 @dataclasses.dataclass(frozen=True)
 class WorkUnit:
-  """One rendering pass: a sequence at one FoV, for the listed configs."""
+  """One rendering pass: a sequence at one FoV, for the listed configs
+  (possibly none), keeping its frames if `frames`."""
   split: str
   town: int
   route: int
   fov_deg: float
   configs: tuple[str, ...]
+  frames: bool = False
 
 
 def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:
@@ -302,34 +380,89 @@ def shard_is_current(path: str, preset: presets_lib.Preset) -> bool:
           and frames == preset.frames_per_sequence)
 
 
+def frames_meta(preset: presets_lib.Preset, split: str, town: int,
+                route: int, fov_deg: float) -> dict[str, Any]:
+  """What a frames file records about its rendering (`layout.FramesWriter`'s
+  meta): the sequence, the FoV, the world version and the preset fields
+  that the frames or their resimulation depend on."""
+  p = preset
+  return {"preset": p.name, "split": split, "town": int(town),
+          "route": int(route), "fov_deg": float(fov_deg),
+          "world_version": WORLD_VERSION, "duration_s": float(p.duration_s),
+          "render_hz": p.render_hz, "label_hz": p.label_hz,
+          "window_us": p.window_us, "height": p.height, "width": p.width,
+          "sensor_scale": p.sensor_scale}
+
+
+def frames_are_current(path: str, preset: presets_lib.Preset, split: str,
+                       town: int, route: int, fov_deg: float) -> bool:
+  """Whether the frames file at `path` exists and is this world's and
+  preset's rendering of (split, town, route, fov_deg).
+
+  A file of another world version or preset definition, or whose index
+  cannot be read (a truncated file), counts as missing and is rendered
+  again; damage inside a chunk is found when the chunk is read
+  (`data_pipeline.resimulation`).
+  """
+  if not os.path.exists(path):
+    return False
+  try:
+    with layout.FramesReader(path) as r:
+      meta = r.meta
+  except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile,
+          zlib.error):
+    return False
+  want = frames_meta(preset, split, town, route, fov_deg)
+  return {k: meta.get(k) for k in want} == want
+
+
 def plan(preset: presets_lib.Preset, configs: Sequence[str],
-         raw_dir: str, built: Iterable[str] = ()) -> list[WorkUnit]:
+         raw_dir: str, built: Iterable[str] = (),
+         frames_dir: str | None = None) -> list[WorkUnit]:
   """The rendering passes still needed: (sequence, FoV) -> missing configs.
 
   Ordered FoV group by group (largest group first), so whole configurations
   finish, and can be packed, as early as possible.
+
+  Args:
+    preset: the preset.
+    configs: the configurations asked for.
+    raw_dir: the raw shards' root.
+    built: the configurations already packed (nothing to simulate).
+    frames_dir: the frames root when keeping frames: a (sequence, FoV) of
+      `configs` whose frames file is not current is a unit too (with
+      `frames` set, and no configs if they are all done).
   """
   built = set(built)
   groups: dict[float, list[str]] = {}
   for c in configs:
+    names = groups.setdefault(sensors_lib.get(c).fov_deg, [])
     if c not in built:
-      groups.setdefault(sensors_lib.get(c).fov_deg, []).append(c)
+      names.append(c)
   units = []
   for fov, names in sorted(groups.items(), key=lambda kv: (-len(kv[1]),
                                                             kv[0])):
+    if not names and frames_dir is None:
+      continue
     for split in presets_lib.SPLITS:
       for town, route in preset.sequences(split):
         missing = tuple(n for n in names if not shard_is_current(
             layout.shard_path(raw_dir, preset.name, n, split, town, route),
             preset))
-        if missing:
-          units.append(WorkUnit(split, town, route, fov, missing))
+        frames = frames_dir is not None and not frames_are_current(
+            layout.frames_path(frames_dir, preset.name, fov, split, town,
+                               route), preset, split, town, route, fov)
+        if missing or frames:
+          units.append(WorkUnit(split, town, route, fov, missing, frames))
   return units
 
 
 def _clean_stale(raw_dir: str, preset: str, data_dir: str) -> None:
   """Removes temporary files a killed run left behind (never complete)."""
-  for p in glob.glob(os.path.join(raw_dir, preset, "*", "*", "*.tmp-*")):
+  frames_root = layout.frames_dir(data_dir)
+  for p in (glob.glob(os.path.join(raw_dir, preset, "*", "*", "*.tmp-*"))
+            + glob.glob(os.path.join(frames_root, preset, "*", "*",
+                                     "*.tmp-*"))):
     with contextlib.suppress(FileNotFoundError):
       os.remove(p)
   for p in glob.glob(os.path.join(data_dir, layout.BUILDER_NAME,
@@ -353,8 +486,10 @@ def pack(preset: str, config: str, data_dir: str, raw_dir: str) -> None:
 
 
 def _do_unit(preset: str, u: WorkUnit, raw_dir: str, world=None,
-             simulator=None, on_frame=None) -> tuple[WorkUnit, float, dict]:
-  """Renders + simulates one work unit and writes its shards atomically.
+             simulator=None, on_frame=None, frames_dir: str | None = None
+             ) -> tuple[WorkUnit, float, dict]:
+  """Renders + simulates one work unit and writes its shards atomically
+  (and its frames file under `frames_dir`, if `u.frames`).
 
   Returns:
     (unit, wall seconds, timings). A top-level function so that worker
@@ -364,9 +499,21 @@ def _do_unit(preset: str, u: WorkUnit, raw_dir: str, world=None,
   tu = time.perf_counter()
   timings: dict[str, float] = {}
   sens = [sensors_lib.get(n) for n in u.configs]
-  examples = produce_group(p, u.town, u.route, sens, world=world,
-                           simulator=simulator, on_frame=on_frame,
-                           timings=timings)
+  keep = contextlib.nullcontext()
+  if u.frames:
+    if frames_dir is None:
+      raise ValueError(f"{u} keeps frames but no frames_dir was given")
+    keep = layout.FramesWriter(
+        layout.frames_path(frames_dir, p.name, u.fov_deg, u.split, u.town,
+                           u.route),
+        frames_meta(p, u.split, u.town, u.route, u.fov_deg))
+  # The frames file is renamed into place when the pass is complete (before
+  # the shards): a killed pass leaves only temporary files.
+  with keep as frames:
+    examples = produce_group(p, u.town, u.route, sens, world=world,
+                             simulator=simulator, on_frame=on_frame,
+                             timings=timings, frames=frames,
+                             fov_deg=u.fov_deg)
   for n in u.configs:
     layout.write_shard(
         layout.shard_path(raw_dir, p.name, n, u.split, u.town, u.route),
@@ -376,22 +523,25 @@ def _do_unit(preset: str, u: WorkUnit, raw_dir: str, world=None,
   return u, time.perf_counter() - tu, timings
 
 
-def _units_in_process(p, units, raw_dir, world, simulator, bar):
+def _units_in_process(p, units, raw_dir, world, simulator, bar,
+                      frames_dir):
   for u in units:
     step = 1 + len(u.configs)
     yield _do_unit(p.name, u, raw_dir, world, simulator,
-                   on_frame=lambda s=step: bar.update(s))
+                   on_frame=lambda s=step: bar.update(s),
+                   frames_dir=frames_dir)
 
 
-def _beam_unit(unit: dict[str, Any], preset: str, raw_dir: str) -> str:
+def _beam_unit(unit: dict[str, Any], preset: str, raw_dir: str,
+               frames_dir: str | None = None) -> str:
   """One work unit inside a Beam worker; its report as a JSON line."""
   u = WorkUnit(**dict(unit, configs=tuple(unit["configs"])))
-  _, sec, tim = _do_unit(preset, u, raw_dir)
+  _, sec, tim = _do_unit(preset, u, raw_dir, frames_dir=frames_dir)
   return json.dumps({"unit": dataclasses.asdict(u), "seconds": sec,
                      "timings": tim}, sort_keys=True)
 
 
-def _units_in_beam(p, units, raw_dir, runner, options, bar):
+def _units_in_beam(p, units, raw_dir, runner, options, bar, frames_dir):
   """Runs the work units as an Apache Beam pipeline, then reports them.
 
   The pipeline is Create(units) -> Reshuffle (so that the runner spreads the
@@ -418,7 +568,8 @@ def _units_in_beam(p, units, raw_dir, runner, options, bar):
     _ = (pipeline
          | "units" >> beam.Create([dataclasses.asdict(u) for u in units])
          | "spread" >> beam.Reshuffle()
-         | "render_and_simulate" >> beam.Map(_beam_unit, p.name, raw_dir)
+         | "render_and_simulate" >> beam.Map(_beam_unit, p.name, raw_dir,
+                                             frames_dir)
          | "reports" >> beam.io.WriteToText(
              os.path.join(report_dir, "units"), file_name_suffix=".jsonl"))
   reports = []
@@ -439,7 +590,7 @@ def _units_in_beam(p, units, raw_dir, runner, options, bar):
     yield u, sec, tim
 
 
-def _units_in_workers(p, units, raw_dir, workers, bar):
+def _units_in_workers(p, units, raw_dir, workers, bar, frames_dir):
   import concurrent.futures as cf  # pylint: disable=g-import-not-at-top
   import multiprocessing  # pylint: disable=g-import-not-at-top
   import queue as queue_lib  # pylint: disable=g-import-not-at-top
@@ -449,7 +600,8 @@ def _units_in_workers(p, units, raw_dir, workers, bar):
       workers, mp_context=ctx) as ex:
     ticks = manager.Queue()  # per-label-frame progress from the workers
     futures = {ex.submit(_do_unit, p.name, u, raw_dir, None, None,
-                         _Tick(ticks, 1 + len(u.configs))): u for u in units}
+                         _Tick(ticks, 1 + len(u.configs)), frames_dir): u
+               for u in units}
     pending = set(futures)
     try:
       while pending:
@@ -477,6 +629,7 @@ class _Tick:
 
 def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
         data_dir: str | None = None, *, keep_raw: bool = False,
+        keep_frames: bool = False,
         progress: bool = True, workers: int = 1, world=None, simulator=None,
         after_unit: Callable[[WorkUnit], None] | None = None,
         beam_runner: str | None = None, beam_options: Sequence[str] = ()
@@ -488,6 +641,10 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
     configs: "all", a comma-separated string or a list of config names.
     data_dir: dataset root (default `layout.default_data_dir()`).
     keep_raw: keep the raw shards after packing.
+    keep_frames: also store each (sequence, FoV)'s rendered frames under
+      `layout.frames_dir(data_dir)` for `data_pipeline.resimulation`;
+      frames files that are missing are rendered even for configurations
+      that are already built. The dataset's bytes do not depend on it.
     progress: show a tqdm progress bar with an ETA (stderr).
     workers: processes rendering/simulating work units in parallel (1 = in
       this process, progress per label frame; > 1 = spawned workers,
@@ -505,7 +662,8 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
   Returns:
     A summary: {"built": [...], "skipped": [...], "seconds": float,
     "pack_seconds": {config: s}, "unit_seconds": [(unit, s), ...],
-    "timings": {"render" | "ground_truth" | "simulate/<config>": s}}.
+    "timings": {"render" | "ground_truth" | "simulate/<config>" |
+    "keep_frames": s}}.
   """
   p = presets_lib.get(preset)
   names = sensors_lib.parse_names(configs)
@@ -520,11 +678,12 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
                      "beam_runner")
   data_dir = os.path.abspath(data_dir or layout.default_data_dir())
   raw_dir = layout.raw_dir(data_dir)
+  frames_dir = layout.frames_dir(data_dir) if keep_frames else None
   t0 = time.perf_counter()
   os.makedirs(data_dir, exist_ok=True)
   _clean_stale(raw_dir, p.name, data_dir)
   built = [n for n in names if layout.is_built(p.name, n, data_dir)]
-  units = plan(p, names, raw_dir, built)
+  units = plan(p, names, raw_dir, built, frames_dir)
   todo = [n for n in names if n not in built]
   remaining = {n: sum(n in u.configs for u in units) for n in todo}
   # Progress in cost units: a label frame costs one render + one simulation
@@ -541,11 +700,12 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
         summary["built"].append(n)
     if beam_runner:
       done = _units_in_beam(p, units, raw_dir, beam_runner, beam_options,
-                            bar)
+                            bar, frames_dir)
     elif workers == 1:
-      done = _units_in_process(p, units, raw_dir, world, simulator, bar)
+      done = _units_in_process(p, units, raw_dir, world, simulator, bar,
+                               frames_dir)
     else:
-      done = _units_in_workers(p, units, raw_dir, workers, bar)
+      done = _units_in_workers(p, units, raw_dir, workers, bar, frames_dir)
     for u, sec, tim in done:
       summary["unit_seconds"].append((u, sec))
       for k, v in tim.items():
@@ -592,6 +752,12 @@ flags.DEFINE_string("data_dir", None,
 flags.DEFINE_bool("keep_raw", False,
                   "keep the raw per-sequence shards after packing",
                   flag_values=FLAGS)
+flags.DEFINE_bool("keep_frames", False,
+                  "also store the rendered frames of every (sequence, FoV) "
+                  "under <data_dir>/evdg_frames, for python -m "
+                  "data_pipeline.resimulate (any sensor setting of a stored "
+                  "FoV); the dataset is the same with or without it",
+                  flag_values=FLAGS)
 flags.DEFINE_bool("no_progress", False, "no progress bar", flag_values=FLAGS)
 flags.DEFINE_integer("workers", 1,
                      "parallel worker processes (2 uses both cores of a "
@@ -632,7 +798,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   # whose functions Beam workers cannot look up by name when unpickling.
   gen = importlib.import_module("data_pipeline.generate")
   s = gen.run(f.preset, f.configs, f.data_dir, keep_raw=f.keep_raw,
-              progress=not f.no_progress, workers=f.workers,
+              keep_frames=f.keep_frames, progress=not f.no_progress,
+              workers=f.workers,
               beam_runner=f.beam_runner, beam_options=beam_options)
   print(f"built {len(s['built'])} configuration(s) "
         f"{','.join(s['built']) or '-'}; already built: "

@@ -204,6 +204,65 @@ def parse_names(spec: str | Sequence[str]) -> list[str]:
   return out
 
 
+# The short keys of a sensor setting on a command line (`parse_setting`),
+# beside the field names themselves.
+SETTING_KEYS: dict[str, str] = {
+    "th_p": "pos_threshold", "th_n": "neg_threshold",
+    "refractory_us": "refractory_us", "fov": "fov_deg",
+    "log_eps": "log_eps", "sigma_pos": "sigma_pos", "sigma_neg": "sigma_neg",
+    "noise_seed": "noise_seed"}
+_REQUIRED_SETTING = ("pos_threshold", "neg_threshold", "refractory_us",
+                     "fov_deg")
+
+
+def parse_setting(spec: str, name: str = "custom") -> SensorConfig:
+  """A sensor setting written on a command line -> a validated config.
+
+  Args:
+    spec: a paper configuration name ("base", "e3", "E_base") or
+      comma-separated `key=value` pairs, e.g.
+      "th_p=0.4,th_n=0.7,refractory_us=3000,fov=90": th_p / th_n the ON /
+      OFF contrast thresholds (log-intensity units), refractory_us the
+      refractory period (us), fov the horizontal field of view (degrees),
+      all four required; optional log_eps, sigma_pos, sigma_neg, noise_seed.
+      The `SensorConfig` field names (pos_threshold, ...) work as keys too.
+    name: the config's name when `spec` is key=value pairs.
+
+  Returns:
+    The `SensorConfig` (validated by its constructor).
+
+  Raises:
+    ValueError: an unknown, repeated or missing key, a value that is not a
+      number, or a value out of range (the constructor's message).
+  """
+  spec = spec.strip()
+  if "=" not in spec:
+    return get(spec)
+  fields = {f.name for f in dataclasses.fields(SensorConfig)} - {"name"}
+  values: dict = {}
+  for item in spec.split(","):
+    key, sep, raw = item.partition("=")
+    key = key.strip()
+    field = SETTING_KEYS.get(key, key if key in fields else None)
+    if not sep or field is None:
+      raise ValueError(
+          f"sensor setting {spec!r}: {item.strip()!r} is not key=value with "
+          f"a key of {', '.join(SETTING_KEYS)}")
+    if field in values:
+      raise ValueError(f"sensor setting {spec!r}: {key} given twice")
+    try:
+      values[field] = (int(raw) if field == "noise_seed" else float(raw))
+    except ValueError:
+      raise ValueError(f"sensor setting {spec!r}: {key}={raw.strip()!r} is "
+                       "not a number") from None
+  missing = [k for k, f in SETTING_KEYS.items()
+             if f in _REQUIRED_SETTING and f not in values]
+  if missing:
+    raise ValueError(f"sensor setting {spec!r} lacks {', '.join(missing)} "
+                     "(th_p, th_n, refractory_us and fov are required)")
+  return SensorConfig(name=name, **values)
+
+
 def distinct_fovs(names: Sequence[str] = ALL_CONFIGS) -> tuple[float, ...]:
   """The distinct fields of view among `names`: only these need rendering."""
   return tuple(sorted({get(n).fov_deg for n in names}))
