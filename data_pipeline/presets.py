@@ -11,9 +11,14 @@ so train/validation/test towns stay disjoint in every preset.
 Presets:
   smoke: seconds, for tests. 90x160, one 0.5 s sequence per split (10 label
     frames each).
-  small: the built-in default of the main training job, sized so that ALL 14
-    configurations build in <= 10 minutes on 2 CPU cores (see `SMALL_NOTE`).
-  small_many: small with ~3x the scenes, each 0.5 s (`SMALL_MANY_NOTE`).
+  small: the built-in default of the main training job: a standing camera
+    watching traffic, 90x160 on a 360x640 sensor, 76 scenes of 0.5 s, sized
+    so that ALL 14 configurations build in about 10 minutes on 2 CPU cores
+    (see `SMALL_NOTE`).
+  small_driving: the default of dataset 1.5.0, a camera driving through
+    town at 180x320 (`SMALL_DRIVING_NOTE`); harder, for experiments.
+  small_many: small_driving with ~3x the scenes, each 0.5 s
+    (`SMALL_MANY_NOTE`).
   paper: the paper's dataset, 720x1280, 13 towns x 12 routes x 500 frames
     (25 s at 20 Hz). Documented; far beyond a CPU budget (~15 h of sensor
     time), not built here.
@@ -37,8 +42,42 @@ SPLITS: tuple[str, ...] = ("train", "validation", "test")
 PAPER_HEIGHT, PAPER_WIDTH = 720, 1280
 
 SMALL_NOTE = """\
-small = 180x320 (the paper's 720x1280 scaled by 1/4; the focal length scales
-with the width, so every FoV keeps its geometry). A car 4.5 m long, 1.8 m wide
+small (dataset 1.6.0) = a standing camera watching traffic, 90x160 stored
+grid (the paper's 720x1280 scaled by 1/8; the focal length scales with the
+width, so every FoV keeps its geometry) on a 360x640 sensor (sensor_scale =
+4: each stored pixel collects the events of 4x4 sensor pixels; the
+thresholds, the refractory period and the pinhole FoV act on the sensor's
+own pixels, the same sensor array as 1.5.0). The box filter scaled by 1/8
+keeps boxes with side >= 2.5 px and diagonal >= 7.5 px (the same vehicles as
+the 1/4 filter of 1.5.0: >= 10 x 10 sensor pixels).
+Why the ego stands (ego_speed = 0, parking strips empty): events come from
+relative motion. With the ego driving at 6-13 m/s (1.5.0, `small_driving`)
+the ground and facades stream past the camera faster than vehicles that
+drive along with it, so the background fires more than the labelled cars
+(a box held only 2.4x its area's share of the events) and the CPU detector
+was still a location prior after 400 steps (validation AP ~1 %); at 0-4
+m/s it learnt no faster (validation AP 0.7 % at step 100 against 5.0 % with
+a standing ego, 2-scene validation). Standing, as at a junction or in a
+queue, only the traffic fires: parked cars would not (no relative motion),
+so none are parked. Why 1/8 and not 1/4: with the standing ego a static
+model learnt at least as fast per step at 90x160 as at 180x320 (validation
+AP 3.8 % vs 1.8 % at step 200, same 12 scenes) at about a third of the step
+time, so more steps fit the run's budget.
+Size: small_many's scenes (per town the first <= 6 of its routes whose
+weather is neither fog nor night, SMALL_MANY_ROUTES), each 0.5 s (10 label
+frames) at 100 Hz rendering: train 52 sequences, validation 12, test 12 (76
+x 0.5 s = 38 s of sensor time per configuration, about 1.5.0's 36 s); 12
+test scenes give tighter intervals than 1.5.0's 4. Validation and test towns
+are never looked at when choosing the recipe.
+Cost: 6 distinct FoVs x 38 s x 100 Hz = 22 800 rendered frames of 360x640
+plus 14 simulator runs over 3 800 frames each; `benchmarks/bench_dataset.py`
+measures it."""
+
+SMALL_DRIVING_NOTE = """\
+small_driving = the default benchmark of dataset 1.5.0, kept for
+experiments on a moving camera: 180x320 (the paper's 720x1280 scaled by
+1/4; the focal length scales with the width, so every FoV keeps its
+geometry). A car 4.5 m long, 1.8 m wide
 at 20 m spans about 0.09*f px wide: at 90 deg f = 160 px -> ~14 px, at 160 deg
 f = 28 px -> ~3 px, at 45 deg ~35 px. The box filter scaled by 1/4 keeps boxes
 with side >= 5 px and diagonal >= 15 px, so near and mid-range vehicles are
@@ -68,16 +107,16 @@ plus 14 simulator runs over 3 600 frames each (2x the pixel-frames of the
 measures it."""
 
 SMALL_MANY_NOTE = """\
-small_many = small's resolution, sensor and rates with ~3x the scenes at
-about the same training sensor time: every town takes the first (up to) 6 of
-its 12 routes whose weather is neither fog nor night, each 0.5 s (10 label
-frames) instead of 1.5 s (town 1 has only 4 such routes). Train 52 sequences
-(26 s; small: 27 s), validation and test 12 each (6 s; small has 2 and 4
-scenes). For experiments: more street layouts, traffic mixes and lightings
-per training step, and validation / test AP
-averaged over 12 scenes instead of 2 or 4 (less noise when choosing a
-recipe). Measured 2026-12-16 (static RVT, 300 steps): training on it did not
-beat training on small (docs/benchmark.md), so small stays the default."""
+small_many = small_driving's resolution, sensor, rates and moving camera
+with ~3x the scenes at about the same training sensor time: every town takes
+the first (up to) 6 of its 12 routes whose weather is neither fog nor night,
+each 0.5 s (10 label frames) instead of 1.5 s (town 1 has only 4 such
+routes). Train 52 sequences (26 s; small_driving: 27 s), validation and test
+12 each (6 s; small_driving has 2 and 4 scenes). For experiments: more
+street layouts, traffic mixes and lightings per training step, and
+validation / test AP averaged over 12 scenes instead of 2 or 4. Measured
+2026-12-16 (static RVT, 300 steps): training on it did not beat training on
+small_driving (docs/benchmark.md). small (1.6.0) uses the same scenes."""
 
 SMOKE_NOTE = """\
 smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split
@@ -276,7 +315,13 @@ PRESETS: dict[str, Preset] = {
                towns={"train": (2,), "validation": (9,), "test": (11,)},
                routes={2: (0,), 9: (0,), 11: (0,)}, duration_s=0.5,
                render_hz=100, note=SMOKE_NOTE),
-        Preset(name="small", height=180, width=320,
+        Preset(name="small", height=90, width=160,
+               towns={"train": tuple(range(9)), "validation": (9, 10),
+                      "test": (11, 12)},
+               routes=SMALL_MANY_ROUTES, duration_s=0.5, render_hz=100,
+               sensor_scale=4, ego_speed=(0.0, 0.0), parking=False,
+               note=SMALL_NOTE),
+        Preset(name="small_driving", height=180, width=320,
                towns={"train": tuple(range(9)), "validation": (9, 10),
                       "test": (11, 12)},
                routes={0: (3, 2), 1: (4, 10), 2: (3, 4), 3: (2, 0),
@@ -284,7 +329,7 @@ PRESETS: dict[str, Preset] = {
                        8: (0, 7), 9: (3,), 10: (2,), 11: (0, 9),
                        12: (9, 2)},
                duration_s=1.5, render_hz=100, sensor_scale=2,
-               note=SMALL_NOTE),
+               note=SMALL_DRIVING_NOTE),
         Preset(name="small_many", height=180, width=320,
                towns={"train": tuple(range(9)), "validation": (9, 10),
                       "test": (11, 12)},

@@ -48,7 +48,8 @@ def config_names(config, sensor_names: bool = True) -> list[str]:
 
 
 # Candidates entering NMS per image (top by objectness x class confidence);
-# at 180x320 (padded to 192x320) the detector has 1260 anchors.
+# at 180x320 (padded to 192x320) the detector has 1260 anchors, at 90x160
+# (96x160) 315, so the cap only bites at larger inputs.
 PRE_NMS_TOPK = 1000
 
 

@@ -146,6 +146,10 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
                "its events by 2, renders at 100 Hz, the camera response "
                "has no tone-mapping shoulder, and ground, facade and "
                "foliage grain are weaker than the vehicles' contrast.",
+      "1.6.0": "A standing camera watching traffic: the small preset's ego "
+               "stands and no cars are parked, 90x160 on a 360x640 sensor "
+               "(events binned by 4), 76 scenes of 0.5 s (52 / 12 / 12); "
+               "the 1.5.0 preset is kept as small_driving.",
   }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,

@@ -29,8 +29,9 @@ class Scene:
   route: int
 
   @classmethod
-  def create(cls, town, route, weather=None, duration_s=25.0):
-    del weather, duration_s
+  def create(cls, town, route, weather=None, duration_s=25.0,
+             ego_speed=(6.0, 13.0), parking=True):
+    del weather, duration_s, ego_speed, parking
     return cls(town, route)
 
 

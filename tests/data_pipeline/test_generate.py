@@ -64,20 +64,31 @@ def test_cli_bad_arguments(argv, message, capsys):
   assert message in capsys.readouterr().err
 
 
-def test_small_many_takes_the_first_clear_routes_of_each_town():
-  """small_many: per town the first <= 6 routes whose weather, as the world
-  draws it, is neither fog nor night; small's sensor and rates."""
+def test_small_and_small_many_take_the_first_clear_routes_of_each_town():
+  """small and small_many: per town the first <= 6 routes whose weather, as
+  the world draws it, is neither fog nor night; small_many has
+  small_driving's sensor and rates, small the standing camera at 1/8."""
   from data_pipeline import world  # pylint: disable=g-import-not-at-top
   many, small = presets.get("small_many"), presets.get("small")
+  driving = presets.get("small_driving")
   for town in range(13):
     kinds = [world.Scene.create(town, r, duration_s=0.5).weather.kind
              for r in range(12)]
     ok = [r for r, k in enumerate(kinds) if k not in ("fog", "night")]
     assert many.routes[town] == tuple(ok[:6]), town
-  assert [len(many.sequences(s)) for s in presets.SPLITS] == [52, 12, 12]
-  assert many.frames_per_sequence == 10
-  for field in ("height", "width", "render_hz", "sensor_scale", "towns"):
-    assert getattr(many, field) == getattr(small, field), field
+    assert small.routes[town] == many.routes[town], town
+  for p in (many, small):
+    assert [len(p.sequences(s)) for s in presets.SPLITS] == [52, 12, 12]
+    assert p.frames_per_sequence == 10
+  for field in ("height", "width", "render_hz", "sensor_scale", "towns",
+                "ego_speed", "parking"):
+    assert getattr(many, field) == getattr(driving, field), field
+  # The standing camera: the same 360x640 sensor array, binned by 4.
+  assert (small.height, small.width, small.sensor_scale) == (90, 160, 4)
+  assert (small.sensor_height, small.sensor_width) == (
+      driving.sensor_height, driving.sensor_width)
+  assert small.ego_speed == (0.0, 0.0) and small.parking is False
+  assert driving.ego_speed == (6.0, 13.0) and driving.parking is True
 
 
 def test_presets_are_valid_and_split_by_town():
