@@ -163,7 +163,7 @@ def _fovs_text(fovs) -> str:
   return ", ".join(f"{f:g}" for f in fovs) or "none"
 
 
-def _store_hint(p: presets_lib.Preset, fov: float, data_dir: str) -> str:
+def store_hint(p: presets_lib.Preset, fov: float, data_dir: str) -> str:
   """How to store the frames of `fov`, or why the build cannot."""
   try:
     return f"store them with: {layout.frames_command(p.name, fov, data_dir)}"
@@ -186,7 +186,7 @@ def _open_frames(p, split, town, route, sensor, data_dir):
         f"no frames of {p.name}/{split}/t{town:02d}r{route:02d} at FoV "
         f"{fov:g} deg under {data_dir} ({path} does not exist); stored "
         f"FoVs of this sequence: {_fovs_text(stored)}; "
-        f"{_store_hint(p, fov, data_dir)}")
+        f"{store_hint(p, fov, data_dir)}")
 
   def damaged(why: str) -> errors.DataFileError:
     fix = (f"rebuild it with: {rebuild}" if rebuild else

@@ -271,6 +271,31 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
   return (metrics, records) if return_matches else metrics
 
 
+def config_metrics(frames, *, eval_cfg, height: int, width: int,
+                   num_classes: int, return_matches: bool = False):
+  """`frame_metrics` of one configuration's predicted frames as the
+  evaluation scores them: the box filter of `eval_cfg.protocol` at
+  height x width (pixels), `eval_cfg.skip_empty_frames`, `eval_cfg.engine`
+  and `eval_cfg.max_detections` per image.
+
+  Args:
+    frames: `predict_split` output.
+    return_matches: also return the per-image match records.
+
+  Returns:
+    {AP, AP50, ...} (fractions in [0, 1], None where undefined); with
+    `return_matches`, (metrics, records) as `frame_metrics`.
+  """
+  protocol = eval_protocol.get_protocol(eval_cfg.protocol, height=height,
+                                        width=width)
+  return frame_metrics(
+      frames, height=height, width=width, num_classes=num_classes,
+      protocol=protocol, skip_empty_frames=eval_cfg.skip_empty_frames,
+      engine=eval_cfg.engine,
+      max_dets=eval_cfg.get("max_detections", coco.MAX_DETS),
+      return_matches=return_matches)
+
+
 class ConfigResults(dict):
   """{configuration: metrics}, as `evaluate_configs` returns it, with the
   evaluation's match records beside the numbers.
@@ -295,19 +320,14 @@ def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
     `write_results`; extracting them costs well under 1 % of the COCO
     evaluation).
   """
-  protocol = eval_protocol.get_protocol(eval_cfg.protocol, height=height,
-                                        width=width)
   results, step = ConfigResults(), None
   for name in config_names:
     frames, step = predict_split(model, variables, source, name,
                                  eval_cfg=eval_cfg, data_cfg=data_cfg,
                                  height=height, width=width, eval_step=step)
-    results[name], results.matches[name] = frame_metrics(
-        frames, height=height, width=width, num_classes=num_classes,
-        protocol=protocol, skip_empty_frames=eval_cfg.skip_empty_frames,
-        engine=eval_cfg.engine,
-        max_dets=eval_cfg.get("max_detections", coco.MAX_DETS),
-        return_matches=True)
+    results[name], results.matches[name] = config_metrics(
+        frames, eval_cfg=eval_cfg, height=height, width=width,
+        num_classes=num_classes, return_matches=True)
     ap = results[name]["AP"]
     log(f"  {sensors.DISPLAY_NAMES.get(name, name):>7}: AP "
         f"{'n/a' if ap is None else f'{ap:.4f}'}")

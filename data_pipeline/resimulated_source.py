@@ -1,0 +1,249 @@
+"""The generated dataset with its events simulated again for any setting.
+
+  data = ResimulatedDataset("smoke", data_dir)
+  data.check("test", fovs=(90.0, 160.0))       # frames + boxes present?
+  src = data.split("test", [setting_name])     # an input_pipeline.FrameSource
+  src.frame(setting_name, "t11r00", 3)          # one schema example
+
+A `ResimulatedDataset` is an `input_pipeline.Dataset` whose configuration
+names are sensor settings written as `sensors.parse_setting` reads them
+("th_p=0.3,th_n=0.3,refractory_us=1000,fov=90", or a paper name): each
+frame's events are `resimulation.resimulate_windows` of the kept frames
+(`generate --keep_frames`) under that setting, and its boxes, labels and
+window times are those the dataset stores for a built paper configuration
+of the same FoV (the boxes come from the world at the label frame and do
+not depend on the sensor). For a paper configuration the frames equal the
+dataset's records field for field, so an evaluation on this source gives
+the numbers the evaluation on the dataset gives.
+
+Sequences are named "tTTrRR" (town, route), in the dataset's storage
+order. A split object resimulates a sequence once per setting, on first
+use, and keeps its windows while it lives (open one split per setting to
+hold one setting's events at a time); the boxes of a (split, FoV) are read
+once per `ResimulatedDataset`.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+from data_pipeline import layout
+from data_pipeline import presets as presets_lib
+from data_pipeline import reader
+from data_pipeline import resimulation
+from data_pipeline import schema
+from evdg import errors
+from evdg import sensors as sensors_lib
+
+
+def _fovs_text(fovs) -> str:
+  return ", ".join(f"{f:g}" for f in fovs) or "none"
+
+
+class ResimulatedDataset:
+  """The generated dataset of one preset, events resimulated per setting.
+
+  Attributes:
+    preset: the `presets.Preset`.
+    data_dir: the dataset root (absolute).
+    names_are_sensors: False: the names are settings, not paper names.
+  """
+
+  names_are_sensors = False
+
+  def __init__(self, preset: str | presets_lib.Preset,
+               data_dir: str | None = None, *, simulator=None):
+    """Args:
+      preset: the preset (name or `Preset`) the frames were built for.
+      data_dir: dataset root (default `layout.default_data_dir()`).
+      simulator: the simulator module (default `evdg.events.simulator`).
+    """
+    self.preset = presets_lib.get(preset)
+    self.data_dir = os.path.abspath(data_dir or layout.default_data_dir())
+    self.simulator = simulator
+    self._labels: dict[tuple[str, float], dict[str, list[dict]]] = {}
+
+  @classmethod
+  def from_config(cls, config) -> "ResimulatedDataset":
+    """The resimulated dataset of a run's `config.data`.
+
+    Raises:
+      errors.ConfigError: the run did not train on the generated dataset
+        (`data.source` other than synthetic): recordings have no frames.
+    """
+    if config.data.source != "synthetic":
+      raise errors.ConfigError(
+          f"data.source={config.data.source!r}: resimulated events need the "
+          "generated dataset's kept frames (data.source=synthetic)")
+    return cls(config.data.preset, config.data.get("data_dir", "") or None)
+
+  def frame_size(self) -> tuple[int, int]:
+    """(height, width) of the stored grid, pixels."""
+    return self.preset.height, self.preset.width
+
+  def window_us(self) -> int:
+    """The preset's event window (microseconds)."""
+    return self.preset.window_us
+
+  def stored_fovs(self, split: str) -> tuple[float, ...]:
+    """The FoVs (degrees, ascending) with frames of at least one sequence
+    of `split` (`check` says which sequences lack them)."""
+    found = set()
+    for town, route in self.preset.sequences(split):
+      found.update(resimulation.stored_fovs(self.preset.name, split, town,
+                                            route, self.data_dir))
+    return tuple(sorted(found))
+
+  def check(self, split: str, fovs: Sequence[float]) -> None:
+    """Checks that every sequence of `split` has frames at every FoV of
+    `fovs` and that each FoV has a built configuration to take the boxes
+    from; reads no frames.
+
+    Raises:
+      resimulation.FramesNotStoredError: frames missing; the message names
+        the sequence and FoV and the command that stores them (or, when no
+        frames are stored at all, the build command with --keep_frames).
+      reader.DatasetNotBuiltError: no built paper configuration of that
+        FoV; the message has the command that builds one.
+    """
+    p = self.preset
+    if not self.stored_fovs(split):
+      raise resimulation.FramesNotStoredError(
+          f"no kept frames of {p.name}/{split} under {self.data_dir} "
+          f"({layout.frames_dir(self.data_dir)}); resimulated events need "
+          "them: store them with "
+          f"{layout.build_command(p.name, 'all', self.data_dir, keep_frames=True)}")
+    for fov in fovs:
+      for town, route in p.sequences(split):
+        path = layout.frames_path(layout.frames_dir(self.data_dir), p.name,
+                                  fov, split, town, route)
+        if not os.path.isfile(path):
+          have = resimulation.stored_fovs(p.name, split, town, route,
+                                          self.data_dir)
+          raise resimulation.FramesNotStoredError(
+              f"no frames of {p.name}/{split}/t{town:02d}r{route:02d} at "
+              f"FoV {float(fov):g} deg under {self.data_dir}; stored FoVs "
+              f"of this sequence: {_fovs_text(have)}; "
+              f"{resimulation.store_hint(p, fov, self.data_dir)}")
+      self._reference(fov)
+
+  def _reference(self, fov: float) -> str:
+    """The first built paper configuration of FoV `fov` (its records give
+    the boxes)."""
+    names = [n for n, s in sensors_lib.PAPER_CONFIGS.items()
+             if s.fov_deg == float(fov)]
+    for n in names:
+      if layout.is_built(self.preset.name, n, self.data_dir):
+        return n
+    if not names:
+      raise reader.DatasetNotBuiltError(
+          f"no paper configuration has FoV {float(fov):g} deg, so no built "
+          "configuration holds its boxes")
+    raise reader.DatasetNotBuiltError(
+        f"the boxes of FoV {float(fov):g} deg come from a built "
+        f"configuration of that FoV ({', '.join(names)}); none is built "
+        f"under {self.data_dir}; build one with: "
+        f"{layout.build_command(self.preset.name, names[:1], self.data_dir)}")
+
+  def labels(self, split: str, fov: float) -> dict[str, list[dict]]:
+    """{sequence "tTTrRR": per label frame the record's fields other than
+    the events} of a built configuration of FoV `fov`, storage order; read
+    once per (split, FoV)."""
+    key = (split, float(fov))
+    if key not in self._labels:
+      ds = reader.open_split(self.preset.name, self._reference(fov), split,
+                             self.data_dir)
+      out = {}
+      for sid in ds.sequence_ids:
+        rows = ds.__getitems__(ds.sequence_indices(sid).tolist())
+        for r in rows:
+          del r["events"]
+        out[f"t{rows[0]['town']:02d}r{rows[0]['route']:02d}"] = rows
+      self._labels[key] = out
+    return self._labels[key]
+
+  def split(self, split: str, names: Sequence[str]) -> "ResimulatedSplit":
+    """The frames of `split` under each setting of `names`
+    (`sensors.parse_setting` specs).
+
+    Raises:
+      ValueError: a name that is not a valid setting.
+    """
+    return ResimulatedSplit(self, split, names)
+
+
+class ResimulatedSplit:
+  """One split under some sensor settings (an `input_pipeline.FrameSource`);
+  resimulated windows are kept per (setting, sequence) while it lives."""
+
+  def __init__(self, data: ResimulatedDataset, split: str,
+               names: Sequence[str]):
+    """Args:
+      data: the dataset.
+      split: "train", "validation" or "test".
+      names: settings (`sensors.parse_setting` specs), used as the
+        configuration names.
+    """
+    self._data, self._split = data, split
+    self._sensors = {n: sensors_lib.parse_setting(n) for n in names}
+    self._windows: dict[tuple[str, str], resimulation.Windows] = {}
+
+  def _sensor(self, config: str) -> sensors_lib.SensorConfig:
+    if config not in self._sensors:
+      raise ValueError(f"setting {config!r} not opened; have "
+                       f"{', '.join(self._sensors)}")
+    return self._sensors[config]
+
+  def _labels(self, config: str) -> dict[str, list[dict]]:
+    return self._data.labels(self._split, self._sensor(config).fov_deg)
+
+  def sequences(self, config: str) -> list[str]:
+    """Sequence names "tTTrRR", the dataset's storage order."""
+    return list(self._labels(config))
+
+  def num_frames(self, config: str, sequence_id: str) -> int:
+    """Label frames of a sequence."""
+    return len(self._labels(config)[sequence_id])
+
+  def windows(self, config: str, sequence_id: str) -> resimulation.Windows:
+    """The sequence's resimulated windows under `config` (simulated on
+    first use), checked against the dataset's window times.
+
+    Raises:
+      errors.DataFileError: frames whose windows are not the dataset's
+        (frames of another build).
+    """
+    key = (config, sequence_id)
+    if key not in self._windows:
+      d = self._data
+      w = resimulation.resimulate_windows(
+          d.preset, self._split, sequence_id, self._sensor(config),
+          d.data_dir, simulator=d.simulator)
+      rows = self._labels(config)[sequence_id]
+      if [r["t_end_us"] for r in rows] != w.t_end_us.tolist():
+        raise errors.DataFileError(
+            f"the kept frames of {d.preset.name}/{self._split}/"
+            f"{sequence_id} end their windows at other times than the "
+            f"dataset's records; rebuild them with: "
+            f"{layout.frames_command(d.preset.name, self._sensor(config).fov_deg, d.data_dir)}"
+            " (after deleting the frames file)")
+      self._windows[key] = w
+    return self._windows[key]
+
+  def frame(self, config: str, sequence_id: str, index: int) -> dict[str, Any]:
+    """Label frame `index` of a sequence: a schema example (the dataset's
+    record of that frame with the resimulated events, `config` = the
+    setting, `sequence_id` = "tTTrRR")."""
+    rows = self._labels(config)[sequence_id]
+    if not 0 <= index < len(rows):
+      raise IndexError(f"frame {index} out of range: {sequence_id} has "
+                       f"{len(rows)}")
+    r = rows[index]
+    fields = {k: v for k, v in r.items()
+              if k in schema.SCALAR_FIELDS}
+    fields.update(config=config, sequence_id=sequence_id)
+    return schema.make_example(
+        events=self.windows(config, sequence_id).events[index],
+        boxes=r["boxes"], labels=r["labels"], track_ids=r["track_ids"],
+        fine_labels=r["fine_labels"], **fields)
