@@ -81,7 +81,7 @@ case "$cmd" in
   # Two workers, one test file each at a time (module fixtures are built
   # once): XLA compiles on one core, so one process leaves the other idle.
   # EVDG_TEST_WORKERS=0 runs them in this process.
-  test) exec "$PYBIN" -m pytest -q -n "${EVDG_TEST_WORKERS:-2}" --dist loadfile "$@" ;;
+  test) exec "$PYBIN" -m pytest -q -n "${EVDG_TEST_WORKERS:-2}" --dist loadfile --durations=20 "$@" ;;
   test-slow) exec "$PYBIN" -m pytest -q -n "${EVDG_TEST_WORKERS:-2}" --dist loadfile -m "slow or not slow" "$@" ;;
   bench)
     name=${1:-all}; shift || true

@@ -5,8 +5,10 @@ Runs the real jitted train step of `evdg.train` (histograms + augmentation
 collate, on an in-memory source of random events and boxes at the given
 resolution (so any resolution can be timed without building a dataset).
 
-Rows (issue 5): the default CPU config (RVT, E = 16, batch 4 x L 5,
-180x320) and RVT-T / SSMS-S at 256x320 (same batch and L).
+Rows: the default CPU config (RVT, E = 16, batch 4 x L 5) at the `small`
+preset's 90x160 (dataset 1.6.0) and at 180x320 (the size of datasets up to
+1.5.0, the row the speed issue's targets refer to), and RVT-T / SSMS-S at
+256x320 (same batch and L).
 
   ./run.sh bench train            # all rows, 6 timed steps each
   ./run.sh bench train --quick    # the default config, 2 timed steps
@@ -32,7 +34,8 @@ from evdg import train
 from evdg import train_state
 from evdg.events.types import make_events
 
-ROWS = (("default (rvt cpu)", "", 180, 320),
+ROWS = (("default (rvt cpu)", "", 90, 160),
+        ("rvt cpu 180x320", "", 180, 320),
         ("rvt_t", "size=t", 256, 320),
         ("ssms_s", "backbone=ssms,size=s", 256, 320))
 

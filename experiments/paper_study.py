@@ -27,10 +27,10 @@ and the figures into <base>/figures/ (of each model's lowest seed).
   python -m experiments.paper_study --preset=paper --dry_run
 
 Presets (the config argument after the colon, plus field overrides):
-  cpu    The CPU-sized default configs (`small` dataset at 180x320, E = 16,
-         batch 4 x L 5) with train.steps = CPU_STEPS = 400 per model: its
-         rvt_joint run is exactly the default main job. ~1 h on 2 CPU
-         cores per seed, measured (see CPU_BUDGET_NOTE for the scaling).
+  cpu    The CPU-sized default configs (`small` dataset at 90x160, E = 16,
+         batch 4 x L 5) with train.steps = CPU_STEPS = 1500 per model: its
+         rvt_joint run is exactly the default main job (see CPU_BUDGET_NOTE
+         for the time per seed and the scaling).
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
          tests.
   paper  `:paper`, the paper's recipe (RVT-B / SSMS-B, 720x1280, batch 8,
@@ -64,31 +64,33 @@ MODELS: tuple[tuple[str, str, str], ...] = (
 
 # Steps per model of the cpu preset: the configs' own default, so the
 # study's rvt_joint is the default main job and its numbers are the README's.
-CPU_STEPS = 400
+CPU_STEPS = 1500
 
 CPU_BUDGET_NOTE = """\
 cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
-CPU_STEPS = 400 steps of batch 4 x L 5 at 180x320 (the configs' cpu model,
-E = 16), validation every 200 steps, the final streaming evaluation of all
-14 configurations per model (14 x 120 test frames), plus building the
-`small` dataset once (10.5 min with one worker). Measured 2026-12-15 on 2 cores: 10.8 /
-11.9 / 14.2 / 15.4 min per model (RVT static / joint, SSMS static / joint;
-an RVT step ~1.35 s, an SSMS step ~1.9 s), 52 min for the four, ~1 h with
-the dataset. The study prints each run's wall time and records it in
-<base>/study.json, and metrics.jsonl has `perf/frames_per_s`: on a slower
-machine pass --steps.
+CPU_STEPS = 1500 steps of batch 4 x L 5 at 90x160 (the configs' cpu model,
+E = 16, the `small` dataset 1.6.0), validation every 500 steps, the final
+streaming evaluation of all 14 configurations per model (14 x 120 test
+frames), plus building `small` once. Measured 2026-12-17 on 2 cores: the
+RVT joint run took 15.7 min (0.45 s per step, quiet); the build took 22
+min beside other jobs. SSMS steps were ~1.4x RVT's at 180x320 (1.35 vs 1.9
+s, 2026-12-15) and were not timed at 90x160, so one seed of the four
+models is ~70 min by that ratio (estimated). The study prints each run's
+wall time and records it in <base>/study.json, and metrics.jsonl has
+`perf/frames_per_s`: on a slower machine pass --steps.
 
 With --seeds=N the study is 4 N runs and its time grows N-fold (the
-dataset is built once): ~N x 52 min + 10.5 min at 400 steps (--seeds=3:
-~2.8 h). One run costs about steps x its step time (RVT ~1.35 s, SSMS
-~1.9 s) plus ~1.5-2 min of compilation, validation and final evaluation
-(nearly independent of the steps), so a budget of T minutes allows about
-  steps ~ (T - 10.5 - 4 N x 1.8) x 60 / (2 N x (1.35 + 1.9))
-per model (T = 240, N = 3: ~640). The bootstrap adds ~0.6 s per run and
-configuration at B = 1000 (measured on synthetic records of the cpu scale's
-size, 120 frames and 12 000 detections per configuration): ~2 min for 12
-runs x 14 configurations; it scales with B and the number of true
-positives."""
+dataset is built once): ~N x 70 min + the build at 1500 steps (--seeds=3:
+~3.5-4 h, estimated). One run costs about steps x its step time (RVT ~0.45
+s, SSMS ~0.65 s estimated) plus ~4 min of compilation, validation and
+final evaluation (nearly independent of the steps), so a budget of T
+minutes and a build of D minutes allow about
+  steps ~ (T - D - 4 N x 4) x 60 / (2 N x (0.45 + 0.65))
+per model (T = 240, D = 20, N = 3: ~1560). The bootstrap adds ~0.6 s per
+run and configuration at B = 1000 (measured on synthetic records of the
+cpu scale's size, 120 frames and 12 000 detections per configuration): ~2
+min for 12 runs x 14 configurations; it scales with B and the number of
+true positives."""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
