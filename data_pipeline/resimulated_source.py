@@ -247,3 +247,104 @@ class ResimulatedSplit:
         events=self.windows(config, sequence_id).events[index],
         boxes=r["boxes"], labels=r["labels"], track_ids=r["track_ids"],
         fine_labels=r["fine_labels"], **fields)
+
+
+class ScheduledDataset:
+  """The resimulated dataset under sensor schedules (an
+  `input_pipeline.Dataset` whose configuration names are schedules).
+
+  A name is a schedule written as `parse_schedule` reads it ("base@0;e3@0.25":
+  entries `SETTING@SECONDS` separated by ";"); each window's events are
+  `resimulation.resimulate_schedule` of the kept frames, its boxes those of
+  the FoV active in that window (`ResimulatedDataset.labels`). Frames carry
+  `schedule_entry`, the index of the entry they were simulated with.
+  """
+
+  names_are_sensors = False
+
+  def __init__(self, data: ResimulatedDataset, parse_schedule):
+    """Args:
+      data: the resimulated dataset (frames, boxes, simulator).
+      parse_schedule: text -> [(t_us, SensorConfig)] (validated against
+        the preset; `evdg.switch_eval.parse_schedule` bound to it).
+    """
+    self.data, self.preset = data, data.preset
+    self.data_dir = data.data_dir
+    self._parse = parse_schedule
+
+  def frame_size(self) -> tuple[int, int]:
+    """(height, width) of the stored grid, pixels."""
+    return self.data.frame_size()
+
+  def window_us(self) -> int:
+    """The preset's event window (microseconds)."""
+    return self.data.window_us()
+
+  def split(self, split: str, names: Sequence[str]) -> "ScheduledSplit":
+    """The frames of `split` under each schedule of `names`."""
+    return ScheduledSplit(self, split, names)
+
+
+class ScheduledSplit:
+  """One split under some schedules (an `input_pipeline.FrameSource`);
+  each (schedule, sequence) is simulated once, on first use."""
+
+  def __init__(self, data: ScheduledDataset, split: str,
+               names: Sequence[str]):
+    self._data, self._split = data, split
+    self._schedules = {n: data._parse(n) for n in names}  # pylint: disable=protected-access
+    self._windows: dict[tuple[str, str], tuple] = {}
+
+  def _schedule(self, config: str):
+    if config not in self._schedules:
+      raise ValueError(f"schedule {config!r} not opened; have "
+                       f"{', '.join(self._schedules)}")
+    return self._schedules[config]
+
+  def _labels(self, config: str, entry: int = 0) -> dict[str, list[dict]]:
+    fov = self._schedule(config)[entry][1].fov_deg
+    return self._data.data.labels(self._split, fov)
+
+  def sequences(self, config: str) -> list[str]:
+    """Sequence names "tTTrRR", the dataset's storage order."""
+    return list(self._labels(config))
+
+  def num_frames(self, config: str, sequence_id: str) -> int:
+    """Label frames of a sequence."""
+    return len(self._labels(config)[sequence_id])
+
+  def windows(self, config: str, sequence_id: str):
+    """(`resimulation.Windows`, int32 [F] active entry) of a sequence."""
+    key = (config, sequence_id)
+    if key not in self._windows:
+      d = self._data.data
+      w, active = resimulation.resimulate_schedule(
+          d.preset, self._split, sequence_id, self._schedule(config),
+          d.data_dir, simulator=d.simulator)
+      rows = self._labels(config)[sequence_id]
+      if [r["t_end_us"] for r in rows] != w.t_end_us.tolist():
+        raise errors.DataFileError(
+            f"the kept frames of {d.preset.name}/{self._split}/"
+            f"{sequence_id} end their windows at other times than the "
+            "dataset's records; rebuild them (after deleting the frames "
+            "files)")
+      self._windows[key] = (w, active)
+    return self._windows[key]
+
+  def frame(self, config: str, sequence_id: str, index: int) -> dict[str, Any]:
+    """Label frame `index`: a schema example with the scheduled events,
+    the boxes of the active entry's FoV, `config` = the schedule,
+    `sequence_id` = "tTTrRR", plus `schedule_entry` (int)."""
+    w, active = self.windows(config, sequence_id)
+    if not 0 <= index < len(w.events):
+      raise IndexError(f"frame {index} out of range: {sequence_id} has "
+                       f"{len(w.events)}")
+    j = int(active[index])
+    r = self._labels(config, j)[sequence_id][index]
+    fields = {k: v for k, v in r.items() if k in schema.SCALAR_FIELDS}
+    fields.update(config=config, sequence_id=sequence_id)
+    ex = schema.make_example(
+        events=w.events[index], boxes=r["boxes"], labels=r["labels"],
+        track_ids=r["track_ids"], fine_labels=r["fine_labels"], **fields)
+    ex["schedule_entry"] = j
+    return ex

@@ -328,3 +328,114 @@ def write_events(path: str, windows: Windows, meta: dict[str, Any]) -> None:
   finally:
     if os.path.exists(tmp):
       os.remove(tmp)
+
+
+def resimulate_schedule(preset: str | presets_lib.Preset, split: str,
+                        sequence: int | str, schedule,
+                        data_dir: str | None = None, *,
+                        simulator=None) -> tuple[Windows, np.ndarray]:
+  """A sequence's events with the sensor switched at window boundaries.
+
+  The schedule's first entry is the sensor from the sequence start; at each
+  later entry's time the sensor changes before the next window's frames
+  are fed:
+
+    * same FoV and log_eps (thresholds, their noise, refractory period):
+      the running simulator keeps its state (`DVSSimulator.switch_sensor`:
+      per-pixel reference levels and last-event times, the previous frame),
+      as a real sensor keeps them when its biases are reprogrammed; events
+      the old setting made at exactly the switch time stay in the next
+      window;
+    * another FoV (or log_eps): other frames (the kept frames of that FoV),
+      so a fresh simulator starts at the switch, its reference set by that
+      FoV's frame at the switch time (no events in its first instant); the
+      old stream's not yet windowed events are dropped.
+
+  Args:
+    preset, split, sequence, data_dir, simulator: as `resimulate_windows`.
+    schedule: [(t_us, sensor)] sorted by time, the first at 0; each t_us a
+      label time of the preset (a multiple of `preset.label_period_us`)
+      before the sequence end; sensors as `sensor_setting` reads them.
+
+  Returns:
+    (windows, active): `Windows` as `resimulate_windows` gives them, and
+    int32 [F] the schedule entry each window was simulated with.
+
+  Raises:
+    ValueError: a schedule not as above, or bad preset, split, sequence or
+      sensor.
+    FramesNotStoredError, errors.DataFileError: as `resimulate_windows`.
+  """
+  p = presets_lib.get(preset)
+  entries = [(int(t), sensor_setting(s)) for t, s in schedule]
+  period, n_win = p.label_period_us, p.frames_per_sequence
+  times_ok = [t for t, _ in entries]
+  if not entries or times_ok[0] != 0:
+    raise ValueError("a schedule starts with an entry at time 0")
+  if any(b <= a for a, b in zip(times_ok, times_ok[1:])):
+    raise ValueError(f"schedule times must increase strictly: {times_ok} us")
+  for t in times_ok:
+    if t % period or not 0 <= t < n_win * period:
+      raise ValueError(f"switch time {t} us is not a window boundary "
+                       f"(multiple of {period} us) inside [0, "
+                       f"{n_win * period}) us")
+  town, route = parse_sequence(p, split, sequence)
+  data_dir = _data_dir(data_dir)
+  sim_mod = simulator or importlib.import_module("evdg.events.simulator")
+  readers: dict[float, tuple] = {}
+  # Switch before feeding chunk c = t / period + 1 (window c - 1).
+  at_chunk = {t // period + 1: j for j, (t, _) in enumerate(entries)}
+  try:
+    for _, s in entries:
+      if s.fov_deg not in readers:
+        readers[s.fov_deg] = _open_frames(p, split, town, route, s, data_dir)
+
+    def chunk(fov, c):
+      reader, damaged = readers[fov]
+      try:
+        return reader.chunk(c)
+      except _DAMAGE as e:
+        raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
+
+    ref_times = None
+    for reader, _ in readers.values():
+      if ref_times is None:
+        ref_times = reader.times_us
+      elif not np.array_equal(ref_times, reader.times_us):
+        raise errors.DataFileError(
+            f"the kept frames of {p.name}/{split}/t{town:02d}r{route:02d} "
+            "have other frame times at different FoVs; rebuild them")
+    first_reader = next(iter(readers.values()))[0]
+    times, off = first_reader.times_us, first_reader.chunk_offsets
+    stream, cur, j = None, None, -1
+    out, starts, ends, active = [], [], [], []
+    for c in range(1, first_reader.num_chunks):
+      if c in at_chunk:
+        j = at_chunk[c]
+        s = entries[j][1]
+        if stream is None or (s.fov_deg, s.log_eps) != (cur.fov_deg,
+                                                         cur.log_eps):
+          stream = generate.EventStream(sim_mod, s, p)
+          # The frame at the switch time: chunk c - 1's last (the first
+          # frame for c = 1).
+          stream.reset(sim_mod.log_intensity(chunk(s.fov_deg, c - 1)[-1],
+                                             s.log_eps),
+                       int(times[off[c] - 1]))
+        else:
+          stream.sim.switch_sensor(s)
+        cur = s
+      ts = times[off[c]:off[c + 1]]
+      stream.step(sim_mod.log_intensity(chunk(cur.fov_deg, c), cur.log_eps),
+                  ts)
+      t_end = int(ts[-1])
+      t_start = t_end - p.window_us
+      out.append(stream.window(t_start, t_end))
+      starts.append(t_start)
+      ends.append(t_end)
+      active.append(j)
+  finally:
+    for reader, _ in readers.values():
+      reader.close()
+  return (Windows(out, np.asarray(starts, np.int64),
+                  np.asarray(ends, np.int64)),
+          np.asarray(active, np.int32))

@@ -8,8 +8,8 @@ Layers, bottom up (docs/architecture.md):
   3 library         the rest of evdg: input, training, evaluation, results
   4 data, configs   data_pipeline.*, configs.*
   5 entry points    evdg.main, evdg.evaluate, evdg.predict,
-                    evdg.visualize_predictions, evdg.sensitivity (thin
-                    wiring)
+                    evdg.visualize_predictions, evdg.sensitivity,
+                    evdg.switch (thin wiring)
   6 studies         experiments.*, benchmarks.*
 
 A module imports only from its own layer or below (imports inside
@@ -27,9 +27,12 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("evdg", "data_pipeline", "configs", "experiments", "benchmarks")
 FOUNDATION = {"evdg", "evdg.errors", "evdg.sensors", "evdg.boxes"}
 # evdg.sensitivity: flags and wiring; its maps are evdg.sensitivity_maps
-# and its resimulated events data_pipeline.resimulated_source.
+# and its resimulated events data_pipeline.resimulated_source. evdg.switch
+# likewise: its bins are evdg.switch_eval, its scheduled events
+# data_pipeline.resimulated_source.ScheduledDataset.
 ENTRY_POINTS = {"evdg.main", "evdg.evaluate", "evdg.predict",
-                "evdg.visualize_predictions", "evdg.sensitivity"}
+                "evdg.visualize_predictions", "evdg.sensitivity",
+                "evdg.switch"}
 # "A couple of hundred lines at most": entry points only wire.
 ENTRY_POINT_MAX_LINES = 250
 

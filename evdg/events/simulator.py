@@ -500,6 +500,45 @@ class DVSSimulator:
             "last_us": np.array(self._last).reshape(shape),
             "time_us": self._t_prev}
 
+  def switch_sensor(self, sensor) -> "DVSSimulator":
+    """Changes the sensor's biases between two `step`s, keeping the state.
+
+    A real sensor keeps its per-pixel reference levels and refractory
+    clocks when its thresholds or refractory period are reprogrammed: the
+    next `step` compares against the same reference (float64 log units)
+    and last-event times (us) with the new contrast thresholds (and their
+    noise maps) and refractory period. The pixel array, the previous
+    frame and its time are unchanged.
+
+    Args:
+      sensor: a `SensorConfig` (or a paper configuration name) with the
+        same `fov_deg` and `log_eps` as the current one (another FoV is
+        other frames, another log_eps another log image: start a fresh
+        simulator for those).
+
+    Returns:
+      self.
+
+    Raises:
+      ValueError: another FoV or log_eps, or an invalid sensor.
+    """
+    new = _check_sensor(sensor)
+    for field in ("fov_deg", "log_eps"):
+      if getattr(new, field) != getattr(self.sensor, field):
+        raise ValueError(
+            f"switch_sensor keeps the pixel state, so {field} must stay "
+            f"{getattr(self.sensor, field)!r} (got {getattr(new, field)!r});"
+            " start a fresh simulator for another FoV or log_eps")
+    cp, cn = threshold_maps(new, self.height, self.width)
+    c_min = float(min(np.min(cp), np.min(cn)))
+    with jax.enable_x64(True):
+      maps = tuple(c if np.ndim(c) == 0 else jnp.asarray(c.reshape(-1))
+                   for c in (cp, cn))
+    self.sensor, self._c_min = new, c_min
+    self._cp, self._cn = maps
+    self._refractory = float(new.refractory_us)
+    return self
+
   def reset(self, log_frame, t_us: int) -> "DVSSimulator":
     """Starts a sequence: the first frame sets the reference, no events.
 
