@@ -19,8 +19,8 @@ def get_config(arg=None):
   c.data.train_sequences = "0"
   c.augment.random.enabled = False
   c.augment.stream.enabled = False
-  if c.train.steps == 400:  # the cpu default; `steps=N` in arg overrides
-    c.train.steps = 300
+  if c.train.steps == common.BY_MODE["cpu"]["steps"]:
+    c.train.steps = 300  # the cpu default is replaced; `steps=N` overrides
   c.train.eval_every = 0  # no validation: the check is on the train split
   c.train.checkpoint_every = 100
   c.eval.checkpoint = "last"
