@@ -160,6 +160,11 @@ def _main_cmd(data_dir, workdir):
           "--config.train.checkpoint_every=2"]
 
 
+# Three training processes compiling at once: 2.5-3.5 min on 2 cores, the
+# slowest test of the suite. The sharded step itself is checked in the
+# default run (tests/test_train.py: 1 vs 2 fake devices) and the
+# multi-process helpers above; run this with ./run.sh test-slow.
+@pytest.mark.slow
 def test_two_processes_train_like_one_process(mixture_data, tmp_path):
   port = _free_port()
   pipe = dict(cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -15,8 +15,6 @@ import jax
 import numpy as np
 import pytest
 
-from configs import static
-from data_pipeline import generate
 from data_pipeline import layout
 from data_pipeline import reader
 from data_pipeline import resimulated_source
@@ -26,7 +24,6 @@ from evdg import evaluation
 from evdg import sensitivity
 from evdg import sensitivity_maps as maps_lib
 from evdg import sensors
-from evdg import train
 
 pytestmark = pytest.mark.usefixtures("fast_compiles")
 
@@ -36,25 +33,9 @@ FIELDS = {"map", "row", "col", "setting", "th_p", "th_n", "refractory_us",
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
+def built(kept_run):
   """(data dir, trained workdir): smoke base + e9 with kept frames."""
-  d = tmp_path_factory.mktemp("sens")
-  data = d / "data"
-  generate.run("smoke", ["base", "e9"], str(data), progress=False,
-               keep_frames=True)
-  c = static.get_config("smoke")
-  c.data.data_dir = str(data)
-  c.data.build_if_missing = False
-  c.progress = False
-  c.train.steps = 2
-  c.train.eval_every = 0
-  c.eval.at_end = False
-  # Every candidate reaches NMS: a 2-step model scores no candidate above
-  # the usual 0.001, which would make every AP a trivial 0.
-  c.eval.conf_threshold = 0.0
-  out = train.train_and_evaluate(c, str(d / "wd"), sources.from_config(c))
-  assert out["final_step"] == 2
-  return data, d / "wd"
+  return kept_run
 
 
 @pytest.fixture(scope="module")

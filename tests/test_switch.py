@@ -10,17 +10,14 @@ import json
 import numpy as np
 import pytest
 
-from configs import static
 from data_pipeline import generate
 from data_pipeline import layout
 from data_pipeline import presets
 from data_pipeline import resimulation
-from data_pipeline import sources
 from evdg import evaluate
 from evdg import sensors
 from evdg import switch
 from evdg import switch_eval
-from evdg import train
 from evdg.events import simulator as sim_lib
 from evdg.events.types import empty_events
 
@@ -31,24 +28,9 @@ PERIOD, DURATION = SMOKE.label_period_us, 500_000
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-  """(data dir, trained workdir): smoke base with kept frames."""
-  d = tmp_path_factory.mktemp("switch")
-  data = d / "data"
-  generate.run("smoke", ["base"], str(data), progress=False,
-               keep_frames=True)
-  c = static.get_config("smoke")
-  c.data.data_dir = str(data)
-  c.data.build_if_missing = False
-  c.progress = False
-  c.train.steps = 2
-  c.train.eval_every = 0
-  c.eval.at_end = False
-  c.eval.conf_threshold = 0.0  # a 2-step model: every candidate reaches NMS
-  c.eval.configs = "base"
-  out = train.train_and_evaluate(c, str(d / "wd"), sources.from_config(c))
-  assert out["final_step"] == 2
-  return data, d / "wd"
+def built(kept_run):
+  """(data dir, trained workdir): smoke base + e9 with kept frames."""
+  return kept_run
 
 
 @pytest.fixture(scope="module")
@@ -203,9 +185,9 @@ def test_cli_errors(built, tmp_path, capsys):
                       f"--data_dir={tmp_path}"]) == 1
   err = capsys.readouterr().err
   assert "no kept frames" in err and "--keep_frames" in err
-  # A FoV switch to frames that were not kept.
-  assert switch.main([f"--workdir={wd}", "--schedule=base@0;e9@0.25"]) == 1
-  assert "FoV 160 deg" in capsys.readouterr().err
+  # A FoV switch to frames that were not kept (45 deg: e7's).
+  assert switch.main([f"--workdir={wd}", "--schedule=base@0;e7@0.25"]) == 1
+  assert "FoV 45 deg" in capsys.readouterr().err
 
 
 def test_switch_sensor_keeps_state_and_refuses_another_fov():

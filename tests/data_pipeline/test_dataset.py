@@ -22,11 +22,10 @@ SMOKE = presets.get("smoke")
 
 
 @pytest.fixture(scope="module")
-def smoke_dir(tmp_path_factory):
-  d = tmp_path_factory.mktemp("evdg_smoke")
-  assert generate.main(["--preset=smoke", "--configs=all",
-                        f"--data_dir={d}", "--no_progress"]) == 0
-  return str(d)
+def smoke_dir(smoke_kept_all):
+  """All 14 smoke configurations (built once per run, with kept frames,
+  which leave the records as they are)."""
+  return smoke_kept_all
 
 
 def test_smoke_builds_all_configs_in_sequence_order(smoke_dir):

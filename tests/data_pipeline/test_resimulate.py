@@ -1,8 +1,9 @@
 """Kept frames (`generate --keep_frames`) and resimulation on them.
 
-One module-scoped build of the smoke preset with --keep_frames for all 14
-configurations (~30 s on two loaded cores), and one plain build of base and
-e9 (two FoVs) to show that the flag leaves the records alone.
+One build of the smoke preset with --keep_frames for all 14 configurations
+(~30 s on two loaded cores; conftest's `smoke_kept_all`, shared with the
+dataset tests), and one plain build of base and e9 (two FoVs) to show that
+the flag leaves the records alone.
 The resume and planning tests use the fake world of `fakes.py`.
 """
 
@@ -30,12 +31,10 @@ ASYMMETRIC = "th_p=0.4,th_n=0.7,refractory_us=3000,fov=90"
 
 
 @pytest.fixture(scope="module")
-def kept(tmp_path_factory):
-  """The smoke preset, all 14 configurations, built with keep_frames."""
-  d = tmp_path_factory.mktemp("evdg_kept")
-  assert generate.main(["--preset=smoke", "--configs=all", f"--data_dir={d}",
-                        "--no_progress", "--keep_frames"]) == 0
-  return str(d)
+def kept(smoke_kept_all):
+  """The smoke preset, all 14 configurations, built with keep_frames
+  (shared with the dataset tests: read only)."""
+  return smoke_kept_all
 
 
 @pytest.fixture(scope="module")

@@ -209,7 +209,7 @@ def test_layer_scale_init_sets_every_gamma():
   cfg.backbone.layer_scale_init = 0.1
   model = det.from_config(cfg)
   x = jnp.zeros((1, 1, 64, 64, 20), jnp.float32)
-  params = jax.jit(
+  params = jit(
       lambda: model.init(jax.random.key(0), x, model.initial_state(1, 64, 64),
                          jnp.ones((1, 1), bool)))()["params"]
   gammas = [v for p, v in jax.tree_util.tree_flatten_with_path(params)[0]
