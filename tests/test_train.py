@@ -82,16 +82,31 @@ def _check_run(workdir, out, expect_keys):
   assert (pathlib.Path(workdir) / "checkpoints" / "3").is_dir()
 
 
-def test_smoke_rvt_joint(smoke_data, tmp_path):
-  cfg = _config(joint, "smoke", smoke_data)
-  out = train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
-  _check_run(tmp_path, out, TRAIN_KEYS)
+@pytest.fixture(scope="module")
+def joint_run(smoke_data, tmp_path_factory):
+  """(workdir, train_and_evaluate's output) of the joint smoke run (3
+  steps, validation at 3, evaluation at the end): the reference of the
+  resume and multi-device tests too, so it is trained once."""
+  wd = tmp_path_factory.mktemp("joint") / "wd"
+  out = train.train_and_evaluate(_config(joint, "smoke", smoke_data), str(wd),
+                                 smoke_data)
+  return wd, out
+
+
+def _train_losses(workdir) -> list[float]:
+  rows = metrics_log.read_metrics(pathlib.Path(workdir) / "metrics.jsonl")
+  return [r["train/total_loss"] for r in rows if "train/total_loss" in r]
+
+
+def test_smoke_rvt_joint(joint_run):
+  wd, out = joint_run
+  _check_run(wd, out, TRAIN_KEYS)
   # The saved config records the input size: the trained model restores
   # without its data.
-  saved = checkpoint.load_config(tmp_path)
+  saved = checkpoint.load_config(wd)
   assert checkpoint.input_size(saved) == (in_memory_data.HEIGHT,
                                           in_memory_data.WIDTH)
-  _, _, variables, step, size = checkpoint.load_trained(tmp_path, "last")
+  _, _, variables, step, size = checkpoint.load_trained(wd, "last")
   assert step == 3 and size == (in_memory_data.HEIGHT, in_memory_data.WIDTH)
   assert set(variables) == {"params", "batch_stats"}
 
@@ -107,13 +122,12 @@ def test_smoke_ssms_static_with_h2(smoke_data, tmp_path):
   _check_run(tmp_path, out, TRAIN_KEYS | {"train/h2"})
 
 
-def test_killed_run_resumes_to_the_same_numbers(smoke_data, tmp_path,
-                                                 monkeypatch):
-  cfg = lambda: _config(joint, "smoke", smoke_data,
-                        **{"train.eval_every": 0})
-  run = lambda wd: train.train_and_evaluate(cfg(), str(wd), smoke_data)
-  ref = run(tmp_path / "ref")
-  # Kill the second run in the middle of step 3 (after the step-2 save).
+def test_killed_run_resumes_to_the_same_numbers(smoke_data, joint_run,
+                                                 tmp_path, monkeypatch):
+  ref_dir, ref = joint_run
+  run = lambda wd: train.train_and_evaluate(
+      _config(joint, "smoke", smoke_data), str(wd), smoke_data)
+  # Kill the run in the middle of step 3 (after the step-2 save).
   calls = {"n": 0}
   orig = train.input_pipeline.BatchIterator.__next__
 
@@ -131,32 +145,37 @@ def test_killed_run_resumes_to_the_same_numbers(smoke_data, tmp_path,
   assert sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints")
                 .iterdir() if p.name.isdigit()) == [2]
   resumed = run(tmp_path / "run")
-  # Same numbers exactly (timing figures aside).
+  # Same numbers exactly (timing figures aside): training, validation and
+  # the final evaluation.
   strip = lambda d: {k: v for k, v in d.items() if not k.startswith("perf")}
   assert strip(resumed["train"]) == strip(ref["train"])
   assert resumed["results"]["per_config"] == ref["results"]["per_config"]
-  rows = metrics_log.read_metrics(tmp_path / "run" / "metrics.jsonl")
-  assert [r["step"] for r in rows] == [1, 2, 3]
+  rows = [strip(r) for r in metrics_log.read_metrics(
+      tmp_path / "run" / "metrics.jsonl")]
+  assert rows == [strip(r) for r in metrics_log.read_metrics(
+      ref_dir / "metrics.jsonl")]
+  assert [r["step"] for r in rows if "train/loss" in r] == [1, 2, 3]
 
 
 def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
                                                    monkeypatch):
-  orig = train.make_train_step
+  orig = train.jit_train_step
 
   def poisoned(*a, **k):
-    step_fn = orig(*a, **k)
+    # The compiled step is the joint run's (no new program to compile);
+    # its loss from step 2 on is replaced outside it.
+    compiled = orig(*a, **k)
 
     def fn(state, batch):
-      new, m = step_fn(state, batch)
-      m = dict(m)
-      m["train/total_loss"] = jnp.where(state.step >= 2, jnp.nan,
-                                        m["train/total_loss"])
+      poison = int(state.step) >= 2  # read before the state is donated
+      new, m = compiled(state, batch)
+      if poison:
+        m = dict(m, **{"train/total_loss": jnp.float32(jnp.nan)})
       return new, m
     return fn
 
-  monkeypatch.setattr(train, "make_train_step", poisoned)
-  cfg = _config(joint, "smoke", smoke_data,
-                **{"train.eval_every": 0})
+  monkeypatch.setattr(train, "jit_train_step", poisoned)
+  cfg = _config(joint, "smoke", smoke_data, **{"train.eval_every": 0})
   with pytest.raises(train.NonFiniteLossError, match="step 2"):
     train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
   ck = sorted(p.name for p in (tmp_path / "checkpoints").iterdir()
@@ -171,28 +190,28 @@ import jax
 jax.config.update("jax_platforms", "cpu")
 jax.config.update("jax_disable_most_optimizations", True)
 from configs import joint
-from evdg import sensors
+from evdg import metrics_log
 from evdg import train
 from tests import in_memory_data
-import numpy as np
+from tests.test_train import SMOKE_CONFIGS
 assert len(jax.devices()) == 2, jax.devices()
-data = in_memory_data.dataset(sensors.TRAIN_SET)
-out = {}
-for n in (1, 2):
-  c = joint.get_config("smoke")
-  c.data.build_if_missing = False
-  c.progress = False
-  c.num_devices = n
-  c.train.steps = 2
-  c.train.eval_every = 0
-  c.eval.at_end = False
-  r = train.train_and_evaluate(c, os.path.join(sys.argv[1], str(n)), data)
-  out[n] = r["train"]["train/total_loss"]
-print(json.dumps(out))
+data = in_memory_data.dataset(SMOKE_CONFIGS)
+c = joint.get_config("smoke")
+c.data.build_if_missing = False
+c.progress = False
+c.num_devices = 2
+c.train.eval_every = 0  # training only: the losses are compared
+c.eval.at_end = False
+train.train_and_evaluate(c, sys.argv[1], data)
+rows = metrics_log.read_metrics(os.path.join(sys.argv[1], "metrics.jsonl"))
+print(json.dumps([r["train/total_loss"] for r in rows
+                  if "train/total_loss" in r]))
 """
 
 
-def test_two_fake_devices_give_the_same_loss(tmp_path):
+def test_two_fake_devices_give_the_same_loss(joint_run, tmp_path):
+  """The joint smoke run on a 2-device mesh (batch split over 2 virtual CPU
+  devices, in a process of its own) has the 1-device run's losses."""
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
              JAX_PLATFORMS="cpu")
   repo = pathlib.Path(__file__).resolve().parents[1]
@@ -200,5 +219,7 @@ def test_two_fake_devices_give_the_same_loss(tmp_path):
                      cwd=repo, env=env, capture_output=True, text=True,
                      timeout=900)
   assert p.returncode == 0, p.stderr[-3000:]
-  out = json.loads(p.stdout.strip().splitlines()[-1])
-  assert out["1"] == pytest.approx(out["2"], rel=1e-4)
+  two = json.loads(p.stdout.strip().splitlines()[-1])
+  one = _train_losses(joint_run[0])
+  assert len(one) == len(two) == 3
+  assert two == pytest.approx(one, rel=1e-4)
