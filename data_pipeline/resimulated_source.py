@@ -41,6 +41,36 @@ def _fovs_text(fovs) -> str:
   return ", ".join(f"{f:g}" for f in fovs) or "none"
 
 
+def _check_window_ends(rows, windows: resimulation.Windows, preset: str,
+                       split: str, sequence_id: str,
+                       fovs: Sequence[float], data_dir: str) -> None:
+  """Raises `errors.DataFileError` (with the command that renders the
+  frames again) when the resimulated windows of a sequence do not end
+  where the dataset's records do: frames of another build.
+
+  Args:
+    rows: the sequence's dataset records (dicts with "t_end_us"), in
+      frame order.
+    windows: its resimulated windows.
+    preset, split, sequence_id: name the sequence in the message.
+    fovs: the FoVs whose frames the windows were simulated from.
+    data_dir: the dataset root.
+  """
+  if [r["t_end_us"] for r in rows] == windows.t_end_us.tolist():
+    return
+  commands = []
+  for f in sorted(set(fovs)):
+    try:
+      commands.append(layout.frames_command(preset, f, data_dir))
+    except ValueError:  # a FoV no build renders: nothing to suggest
+      commands.append(f"(FoV {f:g} deg is rendered by no build)")
+  commands = "; ".join(commands)
+  raise errors.DataFileError(
+      f"the kept frames of {preset}/{split}/{sequence_id} end their windows "
+      f"at other times than the dataset's records; delete the frames "
+      f"file(s) and render them again with: {commands}")
+
+
 class ResimulatedDataset:
   """The generated dataset of one preset, events resimulated per setting.
 
@@ -220,14 +250,9 @@ class ResimulatedSplit:
       w = resimulation.resimulate_windows(
           d.preset, self._split, sequence_id, self._sensor(config),
           d.data_dir, simulator=d.simulator)
-      rows = self._labels(config)[sequence_id]
-      if [r["t_end_us"] for r in rows] != w.t_end_us.tolist():
-        raise errors.DataFileError(
-            f"the kept frames of {d.preset.name}/{self._split}/"
-            f"{sequence_id} end their windows at other times than the "
-            f"dataset's records; rebuild them with: "
-            f"{layout.frames_command(d.preset.name, self._sensor(config).fov_deg, d.data_dir)}"
-            " (after deleting the frames file)")
+      _check_window_ends(self._labels(config)[sequence_id], w,
+                         d.preset.name, self._split, sequence_id,
+                         [self._sensor(config).fov_deg], d.data_dir)
       self._windows[key] = w
     return self._windows[key]
 
@@ -321,13 +346,10 @@ class ScheduledSplit:
       w, active = resimulation.resimulate_schedule(
           d.preset, self._split, sequence_id, self._schedule(config),
           d.data_dir, simulator=d.simulator)
-      rows = self._labels(config)[sequence_id]
-      if [r["t_end_us"] for r in rows] != w.t_end_us.tolist():
-        raise errors.DataFileError(
-            f"the kept frames of {d.preset.name}/{self._split}/"
-            f"{sequence_id} end their windows at other times than the "
-            "dataset's records; rebuild them (after deleting the frames "
-            "files)")
+      _check_window_ends(self._labels(config)[sequence_id], w,
+                         d.preset.name, self._split, sequence_id,
+                         [s.fov_deg for _, s in self._schedule(config)],
+                         d.data_dir)
       self._windows[key] = (w, active)
     return self._windows[key]
 

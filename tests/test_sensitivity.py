@@ -18,7 +18,9 @@ import pytest
 from data_pipeline import layout
 from data_pipeline import reader
 from data_pipeline import resimulated_source
+from data_pipeline import resimulation as resimulation_lib
 from data_pipeline import sources
+from evdg import errors
 from evdg import evaluate
 from evdg import evaluation
 from evdg import sensitivity
@@ -233,3 +235,37 @@ def test_compare_draws_runs_side_by_side(small_run, tmp_path):
   assert out.read_bytes()[:4] == b"\x89PNG"
   md = maps_lib.markdown(small_run)
   assert "[E_base]" in md and "[E9]" in md and "ev/s" in md
+
+
+def test_frames_of_another_build_are_refused(built, monkeypatch):
+  """Resimulated windows that end elsewhere than the dataset's records
+  (frames of another build) stop with the command that renders them
+  again, for one setting and for a schedule."""
+  from evdg import switch_eval  # pylint: disable=g-import-not-at-top
+  data, _ = built
+
+  def shifted(windows):
+    return windows._replace(t_end_us=windows.t_end_us + 1)
+
+  real_w = resimulation_lib.resimulate_windows
+  real_s = resimulation_lib.resimulate_schedule
+  monkeypatch.setattr(resimulation_lib, "resimulate_windows",
+                      lambda *a, **k: shifted(real_w(*a, **k)))
+  monkeypatch.setattr(resimulation_lib, "resimulate_schedule",
+                      lambda *a, **k: (shifted(real_s(*a, **k)[0]),
+                                       real_s(*a, **k)[1]))
+  resim = resimulated_source.ResimulatedDataset("smoke", str(data))
+  setting = maps_lib.setting_name(sensors.get("base"))
+  src = resim.split("test", [setting])
+  with pytest.raises(errors.DataFileError,
+                     match=r"smoke/test/t11r00 end their windows.*"
+                           r"--keep_frames"):
+    src.frame(setting, "t11r00", 0)
+  sched = resimulated_source.ScheduledDataset(
+      resim, lambda text: [(e.t_us, e.sensor)
+                           for e in switch_eval.parse_schedule(text)])
+  src = sched.split("test", ["base@0;e9@0.25"])
+  with pytest.raises(errors.DataFileError, match="--keep_frames") as e:
+    src.frame("base@0;e9@0.25", "t11r00", 0)
+  # Both FoVs of the schedule get their command.
+  assert "--configs=base" in str(e.value) and "e9" in str(e.value)
