@@ -11,7 +11,8 @@
 #   ./run.sh train [CONFIG] [FLAGS]  python -m evdg.main --config=CONFIG
 #                               (default configs/joint.py: the CPU joint run)
 #   ./run.sh evaluate FLAGS     python -m evdg.evaluate (--workdir=DIR | --compare DIR ...)
-#   ./run.sh generate FLAGS     python -m data_pipeline.generate (--preset=small --configs=all)
+#   ./run.sh generate FLAGS     python -m data_pipeline.generate (--preset=small --configs=all
+#                               [--splits=train,validation,test])
 #   ./run.sh sweep FLAGS        python -m experiments.sweep (--config=configs/joint.py)
 #   ./run.sh study FLAGS        python -m experiments.paper_study (the four models)
 #   ./run.sh py ARGS...         python inside the venv
@@ -98,6 +99,6 @@ case "$cmd" in
   sweep) exec "$PYBIN" -m experiments.sweep "$@" ;;
   study) exec "$PYBIN" -m experiments.paper_study "$@" ;;
   py) exec "$PYBIN" "$@" ;;
-  help|-h|--help) sed -n '2,17p' "$0" ;;
-  *) echo "run.sh: unknown command '$cmd'" >&2; sed -n '2,17p' "$0" >&2; exit 2 ;;
+  help|-h|--help) sed -n '2,18p' "$0" ;;
+  *) echo "run.sh: unknown command '$cmd'" >&2; sed -n '2,18p' "$0" >&2; exit 2 ;;
 esac

@@ -4,6 +4,7 @@
   python -m data_pipeline.generate --preset=smoke --configs=base,e3 \\
       --data_dir=/tmp/evdg
   python -m data_pipeline.generate --preset=small --configs=all --keep_frames
+  python -m data_pipeline.generate --preset=small --configs=e12 --splits=test
   python -m data_pipeline.generate --preset=paper --configs=all \\
       --beam_runner=DirectRunner --direct_num_workers=16 \\
       --direct_running_mode=multi_processing
@@ -27,6 +28,19 @@ can run any sensor setting of a stored FoV on them and get the events this
 build would have stored for it. The dataset's bytes do not depend on the
 flag. With it, a (sequence, FoV) whose frames file is missing is rendered
 (only rendered, when its configurations are already built).
+
+Splits (`--splits`, default all). A configuration can be built with a
+subset of train / validation / test (`run` also takes a per-configuration
+mapping): its TFDS dataset then holds only those splits, each the same
+records as in a full build, and a (split, FoV) that no configuration needs
+is neither rendered nor simulated. The default training run builds train,
+validation and test of its mixture and only test of the configurations it
+only evaluates (`data_pipeline.sources.ensure`), 42 % less work on
+`small`. A configuration built without a split that is asked for later is
+rebuilt with the union of its splits and the new ones: a prepared TFDS
+dataset cannot gain a split, so the new build is packed beside the old one
+and replaces it when complete (its raw shards are rendered again, unless
+--keep_raw kept them).
 
 Resumability. Work happens in two stages with atomic completion markers
 (frames files, when kept, are written like the raw shards):
@@ -67,7 +81,7 @@ import sys
 import time
 import zipfile
 import zlib
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from absl import flags
 import numpy as np
@@ -420,11 +434,14 @@ def frames_are_current(path: str, preset: presets_lib.Preset, split: str,
 
 def plan(preset: presets_lib.Preset, configs: Sequence[str],
          raw_dir: str, built: Iterable[str] = (),
-         frames_dir: str | None = None) -> list[WorkUnit]:
+         frames_dir: str | None = None,
+         splits: Mapping[str, Sequence[str]] | None = None
+         ) -> list[WorkUnit]:
   """The rendering passes still needed: (sequence, FoV) -> missing configs.
 
   Ordered FoV group by group (largest group first), so whole configurations
-  finish, and can be packed, as early as possible.
+  finish, and can be packed, as early as possible. A (split, FoV) that no
+  configuration of that FoV needs is neither rendered nor simulated.
 
   Args:
     preset: the preset.
@@ -433,29 +450,50 @@ def plan(preset: presets_lib.Preset, configs: Sequence[str],
     built: the configurations already packed (nothing to simulate).
     frames_dir: the frames root when keeping frames: a (sequence, FoV) of
       `configs` whose frames file is not current is a unit too (with
-      `frames` set, and no configs if they are all done).
+      `frames` set, and no configs if they are all done), for the splits
+      that some configuration of that FoV needs.
+    splits: config -> the splits it needs (`layout.split_needs`); a
+      configuration it does not name (or splits=None) needs all three.
+
+  Returns:
+    The work units, each a (split, sequence, FoV) with the configurations
+    still to simulate on it.
   """
   built = set(built)
+  splits = splits or {}
+  needs = {n: tuple(splits.get(n, presets_lib.SPLITS)) for n in configs}
   groups: dict[float, list[str]] = {}
   for c in configs:
-    names = groups.setdefault(sensors_lib.get(c).fov_deg, [])
-    if c not in built:
-      names.append(c)
+    groups.setdefault(sensors_lib.get(c).fov_deg, []).append(c)
+  todo = lambda group: [c for c in group if c not in built]
   units = []
-  for fov, names in sorted(groups.items(), key=lambda kv: (-len(kv[1]),
-                                                            kv[0])):
-    if not names and frames_dir is None:
+  for fov, group in sorted(groups.items(), key=lambda kv: (-len(todo(kv[1])),
+                                                           kv[0])):
+    if not todo(group) and frames_dir is None:
       continue
     for split in presets_lib.SPLITS:
-      for town, route in preset.sequences(split):
-        missing = tuple(n for n in names if not shard_is_current(
-            layout.shard_path(raw_dir, preset.name, n, split, town, route),
-            preset))
-        frames = frames_dir is not None and not frames_are_current(
-            layout.frames_path(frames_dir, preset.name, fov, split, town,
-                               route), preset, split, town, route, fov)
-        if missing or frames:
-          units.append(WorkUnit(split, town, route, fov, missing, frames))
+      names = [c for c in todo(group) if split in needs[c]]
+      keep = frames_dir is not None and any(split in needs[c] for c in group)
+      if names or keep:
+        units += _split_units(preset, split, fov, names, raw_dir,
+                              frames_dir if keep else None)
+  return units
+
+
+def _split_units(preset, split, fov, names, raw_dir, frames_dir):
+  """The units of one (split, FoV): per sequence, the configurations of
+  `names` whose shard is not current, and whether its frames (when
+  `frames_dir` is given) must be rendered."""
+  units = []
+  for town, route in preset.sequences(split):
+    missing = tuple(n for n in names if not shard_is_current(
+        layout.shard_path(raw_dir, preset.name, n, split, town, route),
+        preset))
+    frames = frames_dir is not None and not frames_are_current(
+        layout.frames_path(frames_dir, preset.name, fov, split, town,
+                           route), preset, split, town, route, fov)
+    if missing or frames:
+      units.append(WorkUnit(split, town, route, fov, missing, frames))
   return units
 
 
@@ -470,14 +508,58 @@ def _clean_stale(raw_dir: str, preset: str, data_dir: str) -> None:
   for p in glob.glob(os.path.join(data_dir, layout.BUILDER_NAME,
                                   f"{preset}_*", "incomplete.*")):
     shutil.rmtree(p, ignore_errors=True)
+  # A rebuild killed between its two renames (`pack`): the old build is
+  # put back if nothing replaced it, else dropped.
+  for p in glob.glob(os.path.join(data_dir, layout.BUILDER_NAME,
+                                  f"{preset}_*", "*.replaced-*")):
+    final = p[:p.rindex(".replaced-")]
+    if os.path.exists(final):
+      shutil.rmtree(p, ignore_errors=True)
+    else:
+      os.replace(p, final)
 
 
-def pack(preset: str, config: str, data_dir: str, raw_dir: str) -> None:
-  """Packs the finished raw shards of (preset, config) into TFDS."""
+def pack(preset: str, config: str, data_dir: str, raw_dir: str,
+         splits: Sequence[str] = presets_lib.SPLITS) -> None:
+  """Packs the finished raw shards of (preset, config) into TFDS.
+
+  Args:
+    preset, config: what to pack.
+    data_dir: the dataset root.
+    raw_dir: the raw shards' root; every shard of `splits` must exist.
+    splits: the splits to pack (the prepared dataset holds only these).
+
+  A TFDS prepared dataset cannot gain splits, so an existing build of the
+  configuration (with other splits) is replaced: the new one is packed
+  beside it and swapped in once complete, so a kill while packing leaves
+  the old build readable.
+  """
+  final = layout.built_dir(preset, config, data_dir)
+  if not os.path.isdir(final):
+    _prepare(preset, config, data_dir, raw_dir, splits)
+    return
+  # <config>/incomplete.*: what `_clean_stale` removes after a kill.
+  root = os.path.join(os.path.dirname(final), f"incomplete.rebuild-"
+                      f"{os.getpid()}")
+  shutil.rmtree(root, ignore_errors=True)
+  try:
+    _prepare(preset, config, root, raw_dir, splits)
+    old = f"{final}.replaced-{os.getpid()}"
+    os.replace(final, old)
+    os.replace(layout.built_dir(preset, config, root), final)
+    shutil.rmtree(old)
+  finally:
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def _prepare(preset, config, data_dir, raw_dir, splits) -> None:
+  """TFDS `download_and_prepare` of (preset, config, splits) under
+  data_dir."""
   from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
   builder = evdg_dataset.EvdgDataset(
       config=evdg_dataset.builder_config_name(preset, config),
-      data_dir=data_dir, file_format="array_record", raw_dir=raw_dir)
+      data_dir=data_dir, file_format="array_record", raw_dir=raw_dir,
+      build_splits=tuple(splits))
   import tensorflow_datasets as tfds  # pylint: disable=g-import-not-at-top
   tfds.disable_progress_bar()  # our own bar shows the progress
   # Statistics would need TensorFlow; skipping them also saves a pass.
@@ -629,19 +711,30 @@ class _Tick:
     self.q.put(self.step)
 
 
-def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
-        data_dir: str | None = None, *, keep_raw: bool = False,
+def run(preset: str | presets_lib.Preset,
+        configs: str | Sequence[str] | Mapping[str, Any] = "all",
+        data_dir: str | None = None, *,
+        splits: str | Sequence[str] | None = None, keep_raw: bool = False,
         keep_frames: bool = False,
         progress: bool = True, workers: int = 1, world=None, simulator=None,
         after_unit: Callable[[WorkUnit], None] | None = None,
-        beam_runner: str | None = None, beam_options: Sequence[str] = ()
+        beam_runner: str | None = None, beam_options: Sequence[str] = (),
+        log: Callable[[str], object] = print
         ) -> dict[str, Any]:
   """Builds (preset, configs) into data_dir; resumes an interrupted build.
 
   Args:
     preset: preset name or `Preset`.
-    configs: "all", a comma-separated string or a list of config names.
+    configs: "all", a comma-separated string or a list of config names, or
+      a mapping config name -> the splits it needs ("all", "test",
+      ["train", "validation"]; `layout.split_needs`).
     data_dir: dataset root (default `layout.default_data_dir()`).
+    splits: with config names, the splits to build for each ("all", "test",
+      ["train", "validation"], ...; None = all three). A configuration
+      holds only the splits it is built with; a split is the same bytes as
+      in a full build. A configuration already built without a split that
+      is asked for is rebuilt with the union of its splits and the asked
+      ones (a prepared TFDS dataset cannot gain splits; `log` says so).
     keep_raw: keep the raw shards after packing.
     keep_frames: also store each (sequence, FoV)'s rendered frames under
       `layout.frames_dir(data_dir)` for `data_pipeline.resimulation`;
@@ -660,15 +753,19 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
       of here or in `workers` processes. Results do not depend on it.
     beam_options: Beam pipeline options, e.g. ["--direct_num_workers=2",
       "--direct_running_mode=multi_processing"].
+    log: where the rebuild notices go (one line per configuration).
 
   Returns:
-    A summary: {"built": [...], "skipped": [...], "seconds": float,
-    "pack_seconds": {config: s}, "unit_seconds": [(unit, s), ...],
+    A summary: {"built": [...], "skipped": [...], "rebuilt": [configs that
+    were built with fewer splits and are built again], "splits": {config:
+    the splits it holds now, for the built and skipped ones}, "seconds":
+    float, "pack_seconds": {config: s}, "unit_seconds": [(unit, s), ...],
     "timings": {"render" | "ground_truth" | "simulate/<config>" |
     "keep_frames": s}}.
   """
   p = presets_lib.get(preset)
-  names = sensors_lib.parse_names(configs)
+  needs = layout.split_needs(configs, splits)
+  names = list(needs)
   if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
     raise ValueError(f"workers must be an int >= 1, got {workers!r}")
   if (workers > 1 or beam_runner) and (world is not None
@@ -684,22 +781,31 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
   t0 = time.perf_counter()
   os.makedirs(data_dir, exist_ok=True)
   _clean_stale(raw_dir, p.name, data_dir)
-  built = [n for n in names if layout.is_built(p.name, n, data_dir)]
-  units = plan(p, names, raw_dir, built, frames_dir)
-  todo = [n for n in names if n not in built]
+  targets, rebuilt = build_targets(p.name, needs, data_dir, log)
+  built = [n for n in names if n not in targets]
+  units = plan(p, names, raw_dir, built, frames_dir,
+               splits={**needs, **targets})
+  todo = list(targets)
   remaining = {n: sum(n in u.configs for u in units) for n in todo}
   # Progress in cost units: a label frame costs one render + one simulation
   # per configuration sharing it.
   total = sum(p.frames_per_sequence * (1 + len(u.configs)) for u in units)
-  summary = {"built": [], "skipped": built, "pack_seconds": {},
-             "unit_seconds": [], "timings": {}}
+  summary = {"built": [], "skipped": built, "rebuilt": rebuilt,
+             "splits": {n: layout.built_splits(p.name, n, data_dir)
+                        for n in built},
+             "pack_seconds": {}, "unit_seconds": [], "timings": {}}
+
+  def finish(n):
+    summary["pack_seconds"][n] = _pack_and_clean(p, n, data_dir, raw_dir,
+                                                 keep_raw, targets[n])
+    summary["built"].append(n)
+    summary["splits"][n] = targets[n]
+
   bar = _progress_bar(total, progress, f"{p.name} x {len(todo)} configs")
   try:
     for n in todo:  # configurations whose shards all exist already
       if remaining[n] == 0:
-        summary["pack_seconds"][n] = _pack_and_clean(p, n, data_dir, raw_dir,
-                                                     keep_raw)
-        summary["built"].append(n)
+        finish(n)
     if beam_runner:
       done = _units_in_beam(p, units, raw_dir, beam_runner, beam_options,
                             bar, frames_dir)
@@ -718,18 +824,51 @@ def run(preset: str | presets_lib.Preset, configs: str | Sequence[str] = "all",
         remaining[n] -= 1
         if remaining[n] == 0:
           bar.set_postfix_str(f"packing {n}")
-          summary["pack_seconds"][n] = _pack_and_clean(
-              p, n, data_dir, raw_dir, keep_raw)
-          summary["built"].append(n)
+          finish(n)
   finally:
     bar.close()
   summary["seconds"] = time.perf_counter() - t0
   return summary
 
 
-def _pack_and_clean(p, name, data_dir, raw_dir, keep_raw) -> float:
+def build_targets(preset: str, needs: Mapping[str, Sequence[str]],
+                  data_dir: str, log: Callable[[str], object] = print
+                  ) -> tuple[dict[str, tuple[str, ...]], list[str]]:
+  """What a build must (re)pack: the configurations lacking a needed split.
+
+  Args:
+    preset: the preset name.
+    needs: config -> the splits asked for (`layout.split_needs`).
+    data_dir: the dataset root.
+    log: gets one line per configuration that is built with fewer splits
+      and must be rebuilt.
+
+  Returns:
+    ({config: the splits to pack it with, `SPLITS` order}, [the configs
+    among them that are built already, with other splits]). A built
+    configuration keeps its splits: it is packed with their union with the
+    asked ones, since a prepared TFDS dataset cannot gain a split.
+  """
+  targets, rebuilt = {}, []
+  for name, want in needs.items():
+    have = layout.built_splits(preset, name, data_dir)
+    if set(want) <= set(have):
+      continue
+    targets[name] = tuple(s for s in presets_lib.SPLITS
+                          if s in want or s in have)
+    if have:
+      rebuilt.append(name)
+      log(f"{preset}/{name} is built with {', '.join(have)} only and "
+          f"{', '.join(s for s in want if s not in have)} is asked for: "
+          f"rebuilding it with {', '.join(targets[name])} (a TFDS dataset "
+          "cannot gain splits; the old build stays until the new one is "
+          "packed)")
+  return targets, rebuilt
+
+
+def _pack_and_clean(p, name, data_dir, raw_dir, keep_raw, splits) -> float:
   t = time.perf_counter()
-  pack(p.name, name, data_dir, raw_dir)
+  pack(p.name, name, data_dir, raw_dir, splits)
   if not keep_raw:
     shutil.rmtree(os.path.join(raw_dir, p.name, name), ignore_errors=True)
   return time.perf_counter() - t
@@ -747,6 +886,13 @@ flags.DEFINE_string("preset", presets_lib.DEFAULT_PRESET,
                     flag_values=FLAGS)
 flags.DEFINE_string("configs", "all",
                     "'all' or a comma-separated list, e.g. base,e3,e7",
+                    flag_values=FLAGS)
+flags.DEFINE_string("splits", "all",
+                    "'all' or a comma-separated subset of train,validation,"
+                    "test: each configuration is built with these splits "
+                    "only (the same bytes as in a full build); a "
+                    "configuration built without one of them is rebuilt "
+                    "with the union of its splits and these",
                     flag_values=FLAGS)
 flags.DEFINE_string("data_dir", None,
                     "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
@@ -786,6 +932,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     presets_lib.get(f.preset)
     sensors_lib.parse_names(f.configs)
+    presets_lib.parse_splits(f.splits)
     if f.workers < 1:
       raise ValueError(f"--workers must be >= 1, got {f.workers}")
     if beam_options and not f.beam_runner:
@@ -799,15 +946,25 @@ def main(argv: Sequence[str] | None = None) -> int:
   # The importable module's `run`: under `python -m` this file is __main__,
   # whose functions Beam workers cannot look up by name when unpickling.
   gen = importlib.import_module("data_pipeline.generate")
-  s = gen.run(f.preset, f.configs, f.data_dir, keep_raw=f.keep_raw,
-              keep_frames=f.keep_frames, progress=not f.no_progress,
-              workers=f.workers,
+  s = gen.run(f.preset, f.configs, f.data_dir, splits=f.splits,
+              keep_raw=f.keep_raw, keep_frames=f.keep_frames,
+              progress=not f.no_progress, workers=f.workers,
               beam_runner=f.beam_runner, beam_options=beam_options)
   print(f"built {len(s['built'])} configuration(s) "
-        f"{','.join(s['built']) or '-'}; already built: "
-        f"{','.join(s['skipped']) or '-'}; {s['seconds']:.1f} s; data_dir="
+        f"{_with_splits(s['built'], s['splits']) or '-'}; already built: "
+        f"{_with_splits(s['skipped'], s['splits']) or '-'}; "
+        f"{s['seconds']:.1f} s; data_dir="
         f"{os.path.abspath(f.data_dir or layout.default_data_dir())}")
   return 0
+
+
+def _with_splits(names: Sequence[str], splits: Mapping[str, Sequence[str]]
+                 ) -> str:
+  """"base,e3" for configurations with all splits, "e12(test)" for one
+  with fewer."""
+  return ",".join(
+      n if tuple(splits[n]) == presets_lib.SPLITS
+      else f"{n}({'+'.join(splits[n])})" for n in names)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,9 @@ events and boxes, concatenated, with offsets), written to a temporary name
 and renamed when complete, so a file with its final name is always whole.
 A configuration is built exactly when TFDS has written its
 `dataset_info.json` (TFDS builds into an `incomplete.*` folder and renames
-it at the end).
+it at the end). It may hold a subset of the splits (`generate --splits`);
+`dataset_info.json` lists them (`built_splits`), and it counts as built
+only for those (`is_built(..., splits)`).
 
 A frames file holds what the DVS simulators of one (sequence, rendered FoV)
 consumed: the display gray frames (uint8, before the sensor's log) and their
@@ -34,7 +36,7 @@ import json
 import os
 import shlex
 import zipfile
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -112,19 +114,91 @@ def built_dir(preset: str, config: str, data_dir: str) -> str:
                       builder_config_name(preset, config), DATASET_VERSION)
 
 
-def is_built(preset: str, config: str, data_dir: str) -> bool:
-  """Whether TFDS has finalised (preset, config) under data_dir."""
-  return os.path.isfile(os.path.join(built_dir(preset, config, data_dir),
-                                     "dataset_info.json"))
+def built_splits(preset: str, config: str, data_dir: str) -> tuple[str, ...]:
+  """The splits a finalised (preset, config) holds, in `SPLITS` order.
+
+  Read from the `splits` list of TFDS's `dataset_info.json`, which TFDS
+  writes last. Returns () when the configuration is not built. A file that
+  cannot be parsed reads as all three splits: the configuration then looks
+  built, as any damaged one does, and the reader's error names the damage
+  and the rebuild command.
+  """
+  path = os.path.join(built_dir(preset, config, data_dir), "dataset_info.json")
+  if not os.path.isfile(path):
+    return ()
+  try:
+    with open(path) as f:
+      names = {s["name"] for s in json.load(f)["splits"]}
+  except (OSError, ValueError, KeyError, TypeError):
+    return presets_lib.SPLITS
+  return tuple(s for s in presets_lib.SPLITS if s in names)
+
+
+def is_built(preset: str, config: str, data_dir: str,
+             splits: Sequence[str] = presets_lib.SPLITS) -> bool:
+  """Whether TFDS has finalised (preset, config) under data_dir with every
+  split of `splits` (default all three; () = with any splits).
+
+  A configuration built with fewer splits (`generate --splits`) is not
+  built for a split it lacks; building that split rebuilds it.
+  """
+  have = built_splits(preset, config, data_dir)
+  return bool(have) and set(splits) <= set(have)
+
+
+def split_needs(configs: str | Sequence[str] | Mapping[str, Any],
+                splits: str | Sequence[str] | None = None
+                ) -> dict[str, tuple[str, ...]]:
+  """Which splits each configuration needs, canonical.
+
+  Args:
+    configs: "all", comma-separated names, a sequence of names, or a
+      mapping name -> splits ("all", "test", ["train", "validation"]).
+    splits: with names, the splits every one of them needs (None = all
+      three); must be None with a mapping.
+
+  Returns:
+    {canonical config name: splits in `SPLITS` order}, in the order given.
+
+  Raises:
+    ValueError: an unknown or repeated name or split, an empty list.
+  """
+  if isinstance(configs, Mapping):
+    if splits is not None:
+      raise ValueError("give the splits either per configuration (a "
+                       "mapping) or for all, not both")
+    names = sensors_lib.parse_names(list(configs))
+    return {n: presets_lib.parse_splits(configs[k])
+            for n, k in zip(names, configs)}
+  wanted = presets_lib.parse_splits("all" if splits is None else splits)
+  return {n: wanted for n in sensors_lib.parse_names(configs)}
+
+
+def merge_needs(*needs: Mapping[str, Sequence[str]]
+                ) -> dict[str, tuple[str, ...]]:
+  """The union of split needs {config: splits}: every configuration of any
+  of them, with every split any of them asks for (`SPLITS` order)."""
+  out: dict[str, set[str]] = {}
+  for need in needs:
+    for name, splits in need.items():
+      out.setdefault(name, set()).update(splits)
+  return {n: tuple(s for s in presets_lib.SPLITS if s in v)
+          for n, v in out.items()}
 
 
 def build_command(preset: str, configs: Sequence[str] | str = "all",
                   data_dir: str | None = None, *,
-                  keep_frames: bool = False) -> str:
+                  keep_frames: bool = False,
+                  splits: Sequence[str] | str | None = None) -> str:
   """The shell command that builds (preset, configs) into data_dir (and
-  keeps their frames, with keep_frames)."""
+  keeps their frames, with keep_frames), with only `splits` (None or all
+  three: the default, every split; `--splits` otherwise)."""
   cfg = configs if isinstance(configs, str) else ",".join(configs)
   cmd = f"python -m data_pipeline.generate --preset={preset} --configs={cfg}"
+  if splits is not None:
+    wanted = presets_lib.parse_splits(splits)
+    if wanted != presets_lib.SPLITS:
+      cmd += f" --splits={','.join(wanted)}"
   if keep_frames:
     cmd += " --keep_frames"
   if data_dir is not None and os.path.abspath(data_dir) != os.path.abspath(
@@ -133,13 +207,26 @@ def build_command(preset: str, configs: Sequence[str] | str = "all",
   return cmd
 
 
+def build_commands(preset: str, needs: Mapping[str, Sequence[str]],
+                   data_dir: str | None = None) -> str:
+  """The shell command(s) that build `needs` ({config: splits}): one
+  `build_command` per distinct set of splits, joined with `&&`."""
+  by_splits: dict[tuple[str, ...], list[str]] = {}
+  for name, splits in needs.items():
+    by_splits.setdefault(presets_lib.parse_splits(splits), []).append(name)
+  return " && ".join(build_command(preset, names, data_dir, splits=splits)
+                     for splits, names in by_splits.items())
+
+
 def rebuild_command(preset: str, config: str,
                     data_dir: str | None = None) -> str:
   """The shell command that deletes a built (preset, config) and builds it
   again: a damaged configuration still reads as built, so `build_command`
   alone would skip it."""
   root = built_dir(preset, config, data_dir or default_data_dir())
-  build = build_command(preset, config, data_dir)
+  # The same splits again (all three when the metadata is unreadable).
+  splits = built_splits(preset, config, data_dir or default_data_dir())
+  build = build_command(preset, config, data_dir, splits=splits or None)
   return f"rm -r {shlex.quote(root)} && {build}"
 
 

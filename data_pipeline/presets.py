@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Sequence
 
 # The paper's town split (docs/dataset.md): 13 towns, 70/15/15 % -> 9/2/2.
 PAPER_TOWNS: dict[str, tuple[int, ...]] = {
@@ -355,3 +356,29 @@ def get(name: str | Preset) -> Preset:
     raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
   return PRESETS[name]
 
+
+
+def parse_splits(spec: str | Sequence[str]) -> tuple[str, ...]:
+  """A set of splits: "all", "train,test" or a sequence of split names.
+
+  Returns:
+    The splits in `SPLITS` order (train, validation, test), each once:
+    the order a build stores them in, whatever order they were given in.
+
+  Raises:
+    ValueError: an empty list, an empty or unknown name.
+  """
+  if isinstance(spec, str):
+    if spec.strip().lower() == "all":
+      return SPLITS
+    names = [s.strip() for s in spec.split(",")]
+  else:
+    names = list(spec)
+  if not names or any(not n for n in names):
+    raise ValueError("a split list must be 'all' or comma-separated split "
+                     f"names ({', '.join(SPLITS)}), got {spec!r}")
+  unknown = [n for n in names if n not in SPLITS]
+  if unknown:
+    raise ValueError(f"unknown split(s) {', '.join(map(repr, unknown))}; "
+                     f"known: {', '.join(SPLITS)}")
+  return tuple(s for s in SPLITS if s in names)

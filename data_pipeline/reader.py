@@ -14,6 +14,9 @@ Records are read through `tfds.data_source`-style array_record random access
 (first record and length of each sequence) comes from the dataset metadata
 written by the builder, and is checked against the records at open time.
 
+A configuration built without the split asked for (`generate --splits`)
+raises `DatasetNotBuiltError` naming the command that adds it.
+
 A damaged configuration (a truncated or overwritten array_record shard,
 unreadable metadata) raises `DatasetCorruptError` at open or at the read
 that meets it, naming the shard and the command that rebuilds the
@@ -63,8 +66,9 @@ class EventSplit:
 
     Raises:
       ValueError: unknown preset, config or split.
-      DatasetNotBuiltError: the configuration was never built; the message
-        names the command that builds it.
+      DatasetNotBuiltError: the configuration was never built, or was built
+        without this split (`generate --splits`); the message names the
+        command that builds it.
       DatasetCorruptError: it was built but its files are damaged; the
         message names the file and the command that rebuilds it.
     """
@@ -74,11 +78,7 @@ class EventSplit:
       raise ValueError(f"unknown split {split!r}; known: "
                        f"{', '.join(presets_lib.SPLITS)}")
     data_dir = os.path.abspath(data_dir or layout.default_data_dir())
-    if not layout.is_built(p.name, name, data_dir):
-      raise DatasetNotBuiltError(
-          f"dataset preset={p.name!r} config={name!r} is not built under "
-          f"{data_dir}; build it with: "
-          f"{layout.build_command(p.name, name, data_dir)}")
+    _check_built(p.name, name, split, data_dir)
     from data_pipeline import evdg_dataset  # pylint: disable=g-import-not-at-top
     self.preset, self.config, self.split = p.name, name, split
     self.directory = layout.built_dir(p.name, name, data_dir)
@@ -221,6 +221,26 @@ class EventSplit:
     return self._seqs[sequence_id]
 
 
+def _check_built(preset: str, config: str, split: str,
+                 data_dir: str) -> None:
+  """Raises `DatasetNotBuiltError`, with the build command, unless
+  (preset, config) is built with `split`."""
+  have = layout.built_splits(preset, config, data_dir)
+  if split in have:
+    return
+  cmd = layout.build_command(preset, config, data_dir,
+                             splits=None if not have else [split])
+  if not have:
+    raise DatasetNotBuiltError(
+        f"dataset preset={preset!r} config={config!r} is not built under "
+        f"{data_dir}; build it with: {cmd}")
+  union = [s for s in presets_lib.SPLITS if s in have or s == split]
+  raise DatasetNotBuiltError(
+      f"dataset preset={preset!r} config={config!r} under {data_dir} is "
+      f"built with the {', '.join(have)} split(s) only, not {split}; build "
+      f"it with: {cmd} (which rebuilds {config} with {', '.join(union)})")
+
+
 def _text(v) -> str:
   return v.decode() if isinstance(v, bytes) else str(v)
 
@@ -243,7 +263,8 @@ class FrameSource:
     """Args:
       preset: size preset name.
       split: split name.
-      configs: sensor configuration names (each must be built).
+      configs: sensor configuration names (each must be built with
+        `split`).
       data_dir: dataset root.
     """
     self._splits = {}

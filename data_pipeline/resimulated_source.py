@@ -126,25 +126,27 @@ class ResimulatedDataset:
               f"FoV {float(fov):g} deg under {self.data_dir}; stored FoVs "
               f"of this sequence: {_fovs_text(have)}; "
               f"{resimulation.store_hint(p, fov, self.data_dir)}")
-      self._reference(fov)
+      self._reference(fov, split)
 
-  def _reference(self, fov: float) -> str:
-    """The first built paper configuration of FoV `fov` (its records give
-    the boxes)."""
+  def _reference(self, fov: float, split: str) -> str:
+    """The first paper configuration of FoV `fov` built with `split` (its
+    records give the boxes)."""
     names = [n for n, s in sensors_lib.PAPER_CONFIGS.items()
              if s.fov_deg == float(fov)]
     for n in names:
-      if layout.is_built(self.preset.name, n, self.data_dir):
+      if layout.is_built(self.preset.name, n, self.data_dir, (split,)):
         return n
     if not names:
       raise reader.DatasetNotBuiltError(
           f"no paper configuration has FoV {float(fov):g} deg, so no built "
           "configuration holds its boxes")
+    cmd = layout.build_command(self.preset.name, names[:1], self.data_dir,
+                               splits=[split])
     raise reader.DatasetNotBuiltError(
         f"the boxes of FoV {float(fov):g} deg come from a built "
         f"configuration of that FoV ({', '.join(names)}); none is built "
-        f"under {self.data_dir}; build one with: "
-        f"{layout.build_command(self.preset.name, names[:1], self.data_dir)}")
+        f"with the {split} split under {self.data_dir}; build one with: "
+        f"{cmd}")
 
   def labels(self, split: str, fov: float) -> dict[str, list[dict]]:
     """{sequence "tTTrRR": per label frame the record's fields other than
@@ -152,8 +154,8 @@ class ResimulatedDataset:
     once per (split, FoV)."""
     key = (split, float(fov))
     if key not in self._labels:
-      ds = reader.open_split(self.preset.name, self._reference(fov), split,
-                             self.data_dir)
+      ds = reader.open_split(self.preset.name, self._reference(fov, split),
+                             split, self.data_dir)
       out = {}
       for sid in ds.sequence_ids:
         rows = ds.__getitems__(ds.sequence_indices(sid).tolist())

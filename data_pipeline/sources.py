@@ -1,7 +1,7 @@
 """Where the frames come from: the data sources, keyed by `config.data.source`.
 
   data = sources.from_config(config)       # an input_pipeline.Dataset
-  sources.ensure(data, config, names)      # build what is missing
+  sources.ensure(data, config, needs)      # build what is missing
   train.train_and_evaluate(config, workdir, data)
 
 The entry points (`evdg.main`, `python -m evdg.evaluate`) pick the source
@@ -12,7 +12,9 @@ entry in `SOURCES`; nothing in `evdg` changes.
   synthetic  the procedural dataset of `data.preset` under `data.data_dir`
              ($EVDG_DATA_DIR or <repo>/data), built by
              `data_pipeline.generate` (the entry points build a missing
-             configuration first when `data.build_if_missing`).
+             configuration, or the missing splits of one, first when
+             `data.build_if_missing`: a training run only the splits it
+             reads, `run_needs`).
   npz        converted recordings, `<data.npz_dir>/<split>/*.npz` as written
              by `python -m data_pipeline.prophesee`; their configuration
              names are the recording sources of the mixture (e.g. gen1).
@@ -26,7 +28,7 @@ entry in `SOURCES`; nothing in `evdg` changes.
 from __future__ import annotations
 
 import pathlib
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence, Union
 
 import numpy as np
 
@@ -37,6 +39,10 @@ from evdg import errors
 
 # JAX-side modules (evdg.input_pipeline, evdg.checkpoint) are imported where
 # they are used: validating a command line stays a fraction of a second.
+
+# What a caller needs built: configuration names (every split) or
+# {name: the splits it needs}.
+Needs = Union[Sequence[str], Mapping[str, Sequence[str]]]
 
 
 class SyntheticDataset:
@@ -70,19 +76,40 @@ class SyntheticDataset:
     from data_pipeline import reader  # pylint: disable=g-import-not-at-top
     return reader.FrameSource(self.preset.name, split, names, self.data_dir)
 
-  def missing(self, names: Sequence[str]) -> list[str]:
-    """The configurations of `names` that are not built yet."""
-    return [n for n in dict.fromkeys(names)
-            if not layout.is_built(self.preset.name, n, self.data_dir)]
+  def missing(self, names: Needs) -> dict[str, tuple[str, ...]]:
+    """What of `names` is not built yet.
 
-  def build(self, names: Sequence[str], *, progress: bool = True,
+    Args:
+      names: configuration names (each needs every split) or {name: the
+        splits it needs} (`layout.split_needs`, `merge_needs`).
+
+    Returns:
+      {name: its needed splits} for each configuration that lacks one of
+      them (built without it by `generate --splits`, or not built at all).
+    """
+    needs = _needs(names)
+    return {n: want for n, want in needs.items()
+            if not layout.is_built(self.preset.name, n, self.data_dir, want)}
+
+  def build(self, names: Needs, *, progress: bool = True,
             workers: int = 1) -> None:
+    """Builds `names` (as in `missing`); a configuration built with fewer
+    splits is rebuilt with the union (`generate.run`)."""
     from data_pipeline import generate  # pylint: disable=g-import-not-at-top
-    generate.run(self.preset.name, list(names), self.data_dir,
+    generate.run(self.preset.name, _needs(names), self.data_dir,
                  progress=progress, workers=workers)
 
-  def build_command(self, names: Sequence[str]) -> str:
-    return layout.build_command(self.preset.name, list(names))
+  def build_command(self, names: Needs) -> str:
+    """The shell command(s) that build `names` (as in `missing`)."""
+    return layout.build_commands(self.preset.name, _needs(names))
+
+
+def _needs(names: Needs) -> dict[str, tuple[str, ...]]:
+  """`layout.split_needs` of names (a repeated name counts once) or of a
+  {name: splits} mapping."""
+  if isinstance(names, Mapping):
+    return layout.split_needs(names)
+  return layout.split_needs(list(dict.fromkeys(names)))
 
 
 class NpzDataset:
@@ -145,9 +172,9 @@ class NpzDataset:
     return input_pipeline.InMemorySource(
         [ex for ex in examples if ex["config"] in names])
 
-  def missing(self, names: Sequence[str]) -> list[str]:
+  def missing(self, names: Needs) -> dict[str, tuple[str, ...]]:
     del names  # recordings are converted, not built
-    return []
+    return {}
 
 
 class RVTDataset:
@@ -201,9 +228,9 @@ class RVTDataset:
         repr_name=self.repr_name, n_bins=self.n_bins, size=self.size,
         num_classes=self.num_classes)
 
-  def missing(self, names: Sequence[str]) -> list[str]:
+  def missing(self, names: Needs) -> dict[str, tuple[str, ...]]:
     del names  # preprocessed by RVT's scripts, not built here
-    return []
+    return {}
 
 
 SOURCES = {"synthetic": SyntheticDataset, "npz": NpzDataset,
@@ -233,26 +260,74 @@ def from_config(config):
   return _kind(config).from_config(config)
 
 
-def ensure(data, config, names: Sequence[str],
+def ensure(data, config, names: Needs,
            log: Callable[..., object] = print) -> None:
-  """Builds the missing configurations of `names` (`data.build_if_missing`,
+  """Builds what `names` needs that is missing (`data.build_if_missing`,
   with `data.build_workers` processes) or, when building is off, raises
-  `reader.DatasetNotBuiltError` with the command that builds them.
+  `reader.DatasetNotBuiltError` with the command that builds it.
+
+  Args:
+    data: the data source (`from_config`).
+    config: the run's config (`data.build_if_missing`, `progress`).
+    names: configuration names, each needing every split, or {name: the
+      splits it needs} (`run_needs` for a training run; an evaluation asks
+      for its one split). A configuration built without a needed split is
+      rebuilt with the union of its splits and the needed ones.
+    log: progress lines.
 
   A killed build resumes where it stopped.
   """
   missing = data.missing(names)
   if not missing:
     return
+  what = _needs_text(missing)
   if not config.data.build_if_missing:
     from data_pipeline import reader  # pylint: disable=g-import-not-at-top
     raise reader.DatasetNotBuiltError(
-        f"dataset {config.data.preset!r} lacks {missing}; build it with "
+        f"dataset {config.data.preset!r} lacks {what}; build it with "
         f"{data.build_command(missing)}")
-  log(f"Building dataset {config.data.preset!r} for {missing} in "
+  log(f"Building dataset {config.data.preset!r} for {what} in "
       f"{data.data_dir} ...")
   data.build(missing, progress=config.progress,
              workers=int(config.data.get("build_workers", 1)))
+
+
+def _needs_text(needs: Mapping[str, Sequence[str]]) -> str:
+  """"base, e1 (all splits); e2 (test)": configurations grouped by the
+  splits they need."""
+  groups: dict[tuple[str, ...], list[str]] = {}
+  for name, splits in needs.items():
+    groups.setdefault(tuple(splits), []).append(name)
+  return "; ".join(
+      f"{', '.join(names)} "
+      f"({'all splits' if s == presets_lib.SPLITS else ', '.join(s)})"
+      for s, names in groups.items())
+
+
+# The splits a training run reads: the mixture trains on train and is
+# validated (val/AP, the `best` checkpoint) on validation.
+TRAIN_SPLITS: tuple[str, ...] = ("train", "validation")
+
+
+def run_needs(config, mixture: Sequence[str],
+              evaluated: Sequence[str]) -> dict[str, tuple[str, ...]]:
+  """The splits a training run (`evdg.main`) needs of each configuration.
+
+  Args:
+    config: the run's config (`eval.split`, default test).
+    mixture: the configurations it trains on.
+    evaluated: the configurations its final evaluation covers
+      (`evaluation.config_names`).
+
+  Returns:
+    {name: splits}: train and validation of the mixture, `eval.split` of
+    the evaluated configurations (the union for one in both). On `small`,
+    the default run's 7 evaluation-only configurations then need no
+    train and validation scenes: 42 % less to render and simulate.
+  """
+  split = config.eval.get("split", "test")
+  return layout.merge_needs({n: TRAIN_SPLITS for n in mixture},
+                            {n: (split,) for n in evaluated})
 
 
 def trained_input_size(workdir) -> tuple[int, int]:

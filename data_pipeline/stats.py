@@ -3,6 +3,10 @@
   python -m data_pipeline.stats --preset=small --configs=all --split=train
   python -m data_pipeline.stats --preset=smoke --json=/tmp/stats.json
   python -m data_pipeline.stats --preset=small --checksum   # data identity
+  python -m data_pipeline.stats --preset=small --checksum --per_split
+
+A configuration built with a subset of the splits (`generate --splits`) is
+checked on the splits it has; the ones it lacks are named on stderr.
 
 These are the quantities behind the paper's premise: a lower contrast
 threshold gives more events, a longer refractory period fewer, and a wider
@@ -14,11 +18,12 @@ from __future__ import annotations
 import hashlib
 import json
 import sys
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from absl import flags
 import numpy as np
 
+from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
 from data_pipeline import reader as reader_lib
@@ -159,17 +164,57 @@ def matched_box_scale(examples_a: Iterable[dict[str, Any]],
   return np.array([b[k] / a[k] for k in common], np.float64)
 
 
+def _stderr(line: str) -> None:
+  print(line, file=sys.stderr)
+
+
+def _built_splits(preset: str, name: str, data_dir: str | None,
+                  log: Callable[[str], object]) -> tuple[str, ...]:
+  """The splits (preset, name) is built with; says which are missing.
+
+  Raises:
+    reader.DatasetNotBuiltError: it is not built at all (the message has
+      the build command).
+  """
+  root = data_dir or layout.default_data_dir()
+  have = layout.built_splits(preset, name, root)
+  if not have:  # the reader's error, with the command that builds it
+    reader_lib.open_split(preset, name, presets_lib.SPLITS[0], data_dir)
+  lacking = [s for s in presets_lib.SPLITS if s not in have]
+  if lacking:
+    log(f"{preset}/{name}: built without {', '.join(lacking)} "
+        f"(generate --splits): skipped, digest over "
+        f"{', '.join(have)} only")
+  return have
+
+
 def dataset_stats(preset: str, configs: Sequence[str], split: str,
-                  data_dir: str | None = None) -> dict[str, Any]:
+                  data_dir: str | None = None,
+                  log: Callable[[str], object] = _stderr) -> dict[str, Any]:
   """Statistics of built (preset, config, split)s.
+
+  A configuration built without `split` (`generate --splits`) is skipped,
+  and `log` says so.
 
   Returns:
     {"configs": {name: example_stats + sensor parameters},
      "fov": {fov_deg: box statistics of the first configuration at that FoV
-             (boxes depend on the FoV only)}}.
+             (boxes depend on the FoV only)},
+     "skipped": [configurations built without `split`]}.
+
+  Raises:
+    reader.DatasetNotBuiltError: a configuration is not built at all.
   """
-  out = {"preset": preset, "split": split, "configs": {}, "fov": {}}
-  for name in sensors_lib.parse_names(configs):
+  out = {"preset": preset, "split": split, "configs": {}, "fov": {},
+         "skipped": []}
+  names = sensors_lib.parse_names(configs)
+  for name in names:
+    # (Raises, with the build command, for one that is not built at all.)
+    if split not in _built_splits(preset, name, data_dir, lambda _: None):
+      log(f"{preset}/{name}: built without the {split} split (generate "
+          "--splits); skipped")
+      out["skipped"].append(name)
+      continue
     ds = reader_lib.open_split(preset, name, split, data_dir)
     st = example_stats(ds[i] for i in range(len(ds)))
     sc = sensors_lib.get(name)
@@ -182,6 +227,8 @@ def dataset_stats(preset: str, configs: Sequence[str], split: str,
       out["fov"][key] = {k: st[k] for k in ("boxes_per_frame", "box_size_px",
                                             "box_height_px")}
       out["fov"][key]["config"] = name
+  if not out["configs"]:  # the reader's error, with the build command
+    reader_lib.open_split(preset, names[0], split, data_dir)
   # Same vehicles, other FoV: measured box scale vs the pinhole's f ratio,
   # relative to the first configuration's FoV.
   fovs = list(out["fov"].items())
@@ -222,25 +269,61 @@ def example_digest(ex: dict[str, Any], h) -> None:
     h.update(a.tobytes())
 
 
+def _checksums(preset, configs, data_dir, log):
+  """({config: digest over its built splits}, {config: {split: digest}}),
+  one read of every record."""
+  whole, per_split = {}, {}
+  for name in sensors_lib.parse_names(configs):
+    h, per_split[name] = hashlib.sha256(), {}
+    for split in _built_splits(preset, name, data_dir, log):
+      ds = reader_lib.open_split(preset, name, split, data_dir)
+      hs = hashlib.sha256()
+      for x in (h, hs):
+        x.update(f"[{split}:{len(ds)}]".encode())
+      for i in range(len(ds)):
+        ex = ds[i]
+        example_digest(ex, h)
+        example_digest(ex, hs)
+      per_split[name][split] = hs.hexdigest()
+    whole[name] = h.hexdigest()
+  return whole, per_split
+
+
 def dataset_checksums(preset: str, configs: Sequence[str],
-                      data_dir: str | None = None) -> dict[str, str]:
+                      data_dir: str | None = None,
+                      log: Callable[[str], object] = _stderr
+                      ) -> dict[str, str]:
   """SHA-256 of every split of each built configuration, in record order.
 
   Two builds train and evaluate on the same data iff their checksums agree.
+  A configuration built with fewer splits (`generate --splits`) is digested
+  over the splits it has (so it differs from a full build's digest; compare
+  `split_checksums` instead), and `log` says which it lacks.
 
   Returns:
-    {config name: hex digest over the train, validation and test splits}.
+    {config name: hex digest over its train, validation and test splits}.
+
+  Raises:
+    reader.DatasetNotBuiltError: a configuration is not built at all.
   """
-  out = {}
-  for name in sensors_lib.parse_names(configs):
-    h = hashlib.sha256()
-    for split in presets_lib.SPLITS:
-      ds = reader_lib.open_split(preset, name, split, data_dir)
-      h.update(f"[{split}:{len(ds)}]".encode())
-      for i in range(len(ds)):
-        example_digest(ds[i], h)
-    out[name] = h.hexdigest()
-  return out
+  return _checksums(preset, configs, data_dir, log)[0]
+
+
+def split_checksums(preset: str, configs: Sequence[str],
+                    data_dir: str | None = None,
+                    log: Callable[[str], object] = _stderr
+                    ) -> dict[str, dict[str, str]]:
+  """SHA-256 of each built split of each configuration, in record order.
+
+  A split has the same digest whichever other splits its configuration
+  was built with. Splits a configuration was built without are left out
+  (`log` says so).
+
+  Returns:
+    {config name: {split: hex digest}}, splits in train, validation, test
+    order.
+  """
+  return _checksums(preset, configs, data_dir, log)[1]
 
 
 def format_table(stats: dict[str, Any]) -> str:
@@ -290,7 +373,12 @@ flags.DEFINE_string("json", None, "also write the stats here",
                     flag_values=FLAGS)
 flags.DEFINE_bool("checksum", False,
                   "print the SHA-256 of each built configuration (all "
-                  "splits) instead of the statistics", flag_values=FLAGS)
+                  "splits it is built with) instead of the statistics",
+                  flag_values=FLAGS)
+flags.DEFINE_bool("per_split", False,
+                  "with --checksum: one SHA-256 per built split (the same "
+                  "whichever other splits a configuration was built with)",
+                  flag_values=FLAGS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -302,11 +390,16 @@ def main(argv: Sequence[str] | None = None) -> int:
   f = FLAGS
   if f.checksum:
     try:
-      sums = dataset_checksums(f.preset, f.configs, f.data_dir)
+      whole, per_split = _checksums(f.preset, f.configs, f.data_dir, _stderr)
     except (ValueError, reader_lib.DatasetNotBuiltError) as e:
       cli.usage_error(prog, str(e))
-    for name, digest in sums.items():
-      print(f"{f.preset}/{name}  sha256 {digest}")
+    sums = per_split if f.per_split else whole
+    for name, digest in whole.items():
+      if not f.per_split:
+        print(f"{f.preset}/{name}  sha256 {digest}")
+        continue
+      for split, d in per_split[name].items():
+        print(f"{f.preset}/{name}/{split}  sha256 {d}")
     if f.json:
       with open(f.json, "w") as out:
         json.dump(sums, out, indent=1)

@@ -52,7 +52,10 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   names = (sensors.parse_names(configs) if data.names_are_sensors
            else evaluation.config_names(config, sensor_names=False))
   if from_run:
-    sources.ensure(data, config, names, log)
+    # Only the split evaluated: a configuration built with test only (as
+    # the default run builds its evaluation-only ones) serves --split=test,
+    # and --split=validation rebuilds it with validation added.
+    sources.ensure(data, config, {n: (split,) for n in names}, log)
   source = input_pipeline.open_split(data, split, names,
                                      config.data.get("train_sequences", ""))
   windowed = {}

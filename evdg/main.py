@@ -13,8 +13,9 @@ process it is:
   srun python -m evdg.main --config=configs/joint.py:paper --distributed=auto
 
 Wiring only: the config is checked (`data_pipeline.sources.validate`), the
-data source of `config.data.source` is opened and its missing
-configurations are built (`data_pipeline.sources`), and
+data source of `config.data.source` is opened and what the run reads of it
+is built if missing (`data_pipeline.sources`: train and validation of the
+mixture, the evaluated split of the evaluated configurations), and
 `evdg.train.train_and_evaluate` trains and evaluates on it.
 
 Killing and re-running the same command resumes from the last readable
@@ -82,18 +83,21 @@ def parse_flags(argv):
 
 
 def prepare_data(config):
-  """The run's data source, with every configuration it trains or is
-  evaluated on built (a missing one is built first, or refused with the
-  build command when `data.build_if_missing` is off)."""
+  """The run's data source, with the splits it reads built: train and
+  validation of every configuration it trains on, `eval.split` (test) of
+  every one it is evaluated on (`sources.run_needs`). What is missing is
+  built first, or refused with the build command when
+  `data.build_if_missing` is off."""
   from data_pipeline import sources  # pylint: disable=g-import-not-at-top
   from evdg import evaluation  # pylint: disable=g-import-not-at-top
   from evdg import sensors  # pylint: disable=g-import-not-at-top
   data = sources.from_config(config)
   mixture, _ = sensors.parse_mixture(
       config.mixture, validate_names=data.names_are_sensors)
-  names = list(mixture) + evaluation.config_names(config,
-                                                  data.names_are_sensors)
-  sources.ensure(data, config, names,
+  needs = sources.run_needs(
+      config, mixture, evaluation.config_names(config,
+                                               data.names_are_sensors))
+  sources.ensure(data, config, needs,
                  log=print if config.progress else logging.info)
   return data
 

@@ -81,7 +81,7 @@ def dataset_windows(workdir, checkpoint, config_name, split, position):
   config, model, variables, _, (h, w) = sources.load_trained(workdir,
                                                              checkpoint)
   data = sources.from_config(config)
-  sources.ensure(data, config, [config_name])
+  sources.ensure(data, config, {config_name: (split,)})
   source = input_pipeline.open_split(data, split, [config_name])
   frames = evaluation.predict_sequence(
       model, variables, source, config_name, position, eval_cfg=config.eval,

@@ -311,11 +311,11 @@ def predictions_figure(workdirs: Sequence[str], out_path,
     data_dir = config.data.data_dir or layout.default_data_dir()
     if shown is None:
       have = [n for n in names
-              if layout.is_built(config.data.preset, n, data_dir)]
+              if layout.is_built(config.data.preset, n, data_dir, (split,))]
       for n in names:
         if n not in have:
           log(f"[figures] {sensors.DISPLAY_NAMES[n]}: no "
-              f"{config.data.preset!r} data in {data_dir}, skipped")
+              f"{config.data.preset!r} {split} data in {data_dir}, skipped")
       if not have:
         return None
       source = reader.FrameSource(config.data.preset, split, have, data_dir)

@@ -9,6 +9,7 @@ import json
 import os
 import pathlib
 import re
+import shutil
 import subprocess
 import sys
 
@@ -261,3 +262,51 @@ def test_cli_window_ms_writes_beside_the_default(smoke_workdir):
   assert (smoke_workdir / "matches" / "window25ms_test_base.npz").exists()
   for name, data in before.items():
     assert (smoke_workdir / name).read_bytes() == data
+
+
+def test_evaluating_a_split_not_built_builds_it_or_names_the_command(
+    smoke_workdir, tmp_path, monkeypatch):
+  """`--split=validation` on a configuration built with test only (as the
+  default run builds its evaluation-only ones): with building off, the
+  error names the command; with it on, the configuration is rebuilt with
+  both splits before the evaluation opens it (fake world: seconds; the
+  evaluation itself is stopped there, the CLI tests above cover it)."""
+  from data_pipeline import layout  # pylint: disable=g-import-not-at-top
+  from data_pipeline import reader  # pylint: disable=g-import-not-at-top
+  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  from tests.data_pipeline import fakes  # pylint: disable=g-import-not-at-top
+  monkeypatch.setattr(generate, "_default_world", fakes.World)
+  monkeypatch.setattr(generate, "_default_simulator",
+                      lambda: fakes.simulator)
+  data = tmp_path / "data"
+  generate.run("smoke", {"e12": "test"}, str(data), progress=False,
+               log=lambda _: None)
+  wd = tmp_path / "wd"
+  shutil.copytree(smoke_workdir, wd)
+  cfg = json.loads((wd / "config.json").read_text())
+  cfg["data"]["data_dir"] = str(data)
+  (wd / "config.json").write_text(json.dumps(cfg))
+  with pytest.raises(reader.DatasetNotBuiltError) as e:
+    evaluate.evaluate_workdir(wd, "last", "e12", "validation",
+                              log=lambda *_: 0)
+  assert "lacks e12 (validation)" in str(e.value)
+  assert "--configs=e12 --splits=validation" in str(e.value)
+  cfg["data"]["build_if_missing"] = True
+  (wd / "config.json").write_text(json.dumps(cfg))
+  opened = []
+
+  def open_split(data, split, names, train_sequences=""):
+    del train_sequences
+    opened.append((split, list(names), layout.built_splits(
+        "smoke", "e12", data.data_dir)))
+    raise _Opened()
+
+  monkeypatch.setattr(evaluate.input_pipeline, "open_split", open_split)
+  with pytest.raises(_Opened):
+    evaluate.evaluate_workdir(wd, "last", "e12", "validation",
+                              log=lambda *_: 0)
+  assert opened == [("validation", ["e12"], ("validation", "test"))]
+
+
+class _Opened(Exception):
+  pass

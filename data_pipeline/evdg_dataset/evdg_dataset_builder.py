@@ -2,8 +2,9 @@
 
 Layout decision: a builder config is named `<preset>_<sensor>` (e.g.
 `small_e3`, 4 presets x 14 sensors = 56 configs), each with the splits
-`train`, `validation` and `test`. Reading one configuration's split therefore
-opens exactly one array_record file; building one configuration never touches
+`train`, `validation` and `test`, or the subset it was built with
+(`build_splits`: `generate --splits`; its dataset_info lists them). Reading
+one configuration's split therefore opens exactly one array_record file; building one configuration never touches
 another's files, so `generate --configs=e3` can add a configuration to a preset
 later, and a configuration is complete exactly when TFDS has finalised its
 directory (TFDS writes into an `.incomplete` directory and renames it).
@@ -155,14 +156,19 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,
                                             "base")
 
-  def __init__(self, *, raw_dir: str | os.PathLike | None = None, **kwargs):
+  def __init__(self, *, raw_dir: str | os.PathLike | None = None,
+               build_splits: tuple[str, ...] = presets_lib.SPLITS,
+               **kwargs):
     """Args:
       raw_dir: root of the raw per-sequence shards written by
         `data_pipeline.generate` (needed to build, not to read).
+      build_splits: the splits to pack when building (default all three);
+        each is packed exactly as in a full build. Ignored when reading.
       **kwargs: `tfds.core.GeneratorBasedBuilder` arguments (`config`,
         `data_dir`, `file_format`, ...).
     """
     self._raw_dir = raw_dir
+    self._build_splits = presets_lib.parse_splits(build_splits)
     super().__init__(**kwargs)
 
   def _info(self) -> tfds.core.DatasetInfo:
@@ -190,7 +196,9 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
     preset = presets_lib.get(self.builder_config.preset)
     sensor = self.builder_config.sensor
     shards, index = {}, {}
-    for split in presets_lib.SPLITS:
+    # A split's records and index depend on that split's shards alone, so
+    # a subset packs each split as a full build does.
+    for split in self._build_splits:
       paths = []
       start = 0
       index[split] = []
@@ -198,10 +206,10 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
         path = layout.shard_path(self._raw_dir, preset.name, sensor, split,
                                  town, route)
         if not os.path.exists(path):
+          cmd = layout.build_command(preset.name, sensor,
+                                     splits=self._build_splits)
           raise FileNotFoundError(
-              f"raw shard {path} is missing: run `python -m "
-              f"data_pipeline.generate --preset={preset.name} "
-              f"--configs={sensor}` first")
+              f"raw shard {path} is missing: run `{cmd}` first")
         paths.append(path)
         n = preset.frames_per_sequence
         index[split].append(

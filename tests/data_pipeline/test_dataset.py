@@ -146,6 +146,23 @@ def test_visualize_writes_figure2(smoke_dir, tmp_path):
                     f"--data_dir={smoke_dir}"])
 
 
+def test_a_split_built_alone_equals_the_full_builds(smoke_dir, tmp_path):
+  """`--splits=test` builds e12's test split only, with the records of the
+  full build's; asking for validation later rebuilds e12 with both, the
+  test split unchanged (real world and simulator)."""
+  d, quiet = str(tmp_path), lambda _: None
+  assert generate.main(["--preset=smoke", "--configs=e12", "--splits=test",
+                        f"--data_dir={d}", "--no_progress"]) == 0
+  full = stats.split_checksums("smoke", "e12", smoke_dir)["e12"]
+  assert stats.split_checksums("smoke", "e12", d, log=quiet) == {
+      "e12": {"test": full["test"]}}
+  s = generate.run("smoke", {"e12": "validation"}, d, progress=False,
+                   log=quiet)
+  assert s["rebuilt"] == ["e12"]
+  assert stats.split_checksums("smoke", "e12", d, log=quiet) == {
+      "e12": {"validation": full["validation"], "test": full["test"]}}
+
+
 def test_reading_a_never_built_dataset_names_the_command(tmp_path):
   with pytest.raises(reader.DatasetNotBuiltError) as e:
     reader.open_split("smoke", "e3", "train", str(tmp_path))

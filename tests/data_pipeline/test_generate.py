@@ -56,6 +56,8 @@ def _assert_examples_equal(a, b):
     (["--preset=huge"], "unknown preset 'huge'"),
     (["--preset=smoke", "--configs=e14"], "unknown sensor configuration"),
     (["--preset=smoke", "--configs="], "comma-separated"),
+    (["--preset=smoke", "--splits=dev"], "unknown split(s) 'dev'"),
+    (["--preset=smoke", "--splits=train,,test"], "comma-separated split"),
 ])
 def test_cli_bad_arguments(argv, message, capsys):
   with pytest.raises(SystemExit) as e:
