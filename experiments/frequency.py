@@ -1,0 +1,212 @@
+"""AP against the evaluation rate: frequency generalisation of trained runs.
+
+  python -m experiments.frequency --workdirs=workdirs/rvt_joint,workdirs/ssms_joint
+      [--window_ms=10,25,50,100] [--configs=base] [--checkpoint=best]
+      [--out=DIR]
+
+A detector trained on windows of P ms (50 ms, 20 Hz, on the synthetic
+presets) is streamed again over the test split in windows of w ms for each
+w of --window_ms (`evdg.evaluate.evaluate_workdir(window_ms=w)`, protocol in
+`evdg.eval_windows`): the stream then advances w per model step, i.e. the
+detector runs at 1000 / w Hz. S5 backbones get the step scale w / P; an
+LSTM has no time step and runs as trained. w = P is the default evaluation.
+
+Writes to --out (default: the first workdir):
+  frequency.json  {"records": [...], "meta": {...}}: one record per
+                  (workdir, configuration, window): workdir, name (the
+                  run's config.name), model (config.model.name), h2_weight,
+                  checkpoint, step, window_ms, rate_hz, trained_window_ms,
+                  config, AP, AP50;
+  frequency.png   AP against the evaluation rate (log axis), one line per
+                  (run, configuration), the trained rate marked.
+An evaluation already on disk (a workdir's `results_window<w>ms.json`, or
+`results.json` for w = P) is reused when it is of the same checkpoint step
+and holds the configuration; otherwise it is run (and written beside the
+others, as `python -m evdg.evaluate --window_ms` writes it).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any, Callable, Sequence
+
+from absl import app
+from absl import flags
+from absl import logging
+
+from data_pipeline import sources
+from evdg import checkpoint as ckpt_lib
+from evdg import eval_windows
+from evdg import evaluate
+from evdg import input_pipeline
+from evdg import results as results_lib
+from evdg import sensors
+
+_WORKDIRS = flags.DEFINE_list("workdirs", None, "Training workdirs.")
+_WINDOWS = flags.DEFINE_list("window_ms", ["10", "25", "50", "100"],
+                             "Evaluation windows (ms); each must divide the "
+                             "trained window or be a multiple of it.")
+_CONFIGS = flags.DEFINE_string("configs", "base",
+                               "all, or comma-separated names.")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
+_OUT = flags.DEFINE_string("out", None, "Output folder (default: the first "
+                           "workdir).")
+
+
+def parse_windows(values: Sequence[str]) -> list[int]:
+  """Window lengths (ms, positive ints, sorted, distinct) from text.
+
+  Raises:
+    ValueError: a value that is not a positive integer, or a repeat.
+  """
+  out = []
+  for v in values:
+    try:
+      w = int(str(v).strip())
+    except ValueError:
+      raise ValueError(f"--window_ms takes integers (ms), got {v!r}") from None
+    if w <= 0:
+      raise ValueError(f"--window_ms values must be > 0, got {w}")
+    if w in out:
+      raise ValueError(f"--window_ms lists {w} twice")
+    out.append(w)
+  return sorted(out)
+
+
+def _stored(workdir: pathlib.Path, window_ms: int | None, step: int,
+            configs: Sequence[str]) -> dict[str, Any] | None:
+  """A results file of `workdir` at `window_ms` (None: the default
+  windows) for `step` holding every configuration, or None."""
+  path = workdir / f"{results_lib.results_stem('test', window_ms)}.json"
+  if not path.exists():
+    return None
+  res = json.loads(path.read_text())
+  if res.get("meta", {}).get("step") != step:
+    return None
+  if not all(c in res.get("per_config", {}) for c in configs):
+    return None
+  return res
+
+
+def _trained_window_ms(data, configs: Sequence[str]) -> float:
+  """The window P (ms) the run was trained on: its dataset's (a source's
+  `window_us()`, else the length of its first test record)."""
+  if hasattr(data, "window_us"):
+    return data.window_us() / 1000
+  src = input_pipeline.open_split(data, "test", list(configs), "")
+  return eval_windows.record_window_us(src, configs[0]) / 1000
+
+
+def run_curve(workdir, windows_ms: Sequence[int], configs: Sequence[str],
+              checkpoint: str = "best", *, data=None,
+              log: Callable[..., object] = print) -> list[dict[str, Any]]:
+  """AP and AP50 of one trained run at each evaluation window.
+
+  Args:
+    workdir: a training workdir.
+    windows_ms: evaluation windows in ms.
+    configs: the configurations to evaluate (paper names, or the run's
+      recording sources).
+    checkpoint: best | last | STEP.
+    data: the dataset to evaluate on (default the run's own source).
+    log: progress lines.
+
+  Returns:
+    One record per (configuration, window), as in frequency.json.
+  """
+  workdir = pathlib.Path(workdir)
+  config = ckpt_lib.load_config(workdir)
+  ck = ckpt_lib.Checkpointer(workdir, keep=config.train.keep_checkpoints)
+  try:
+    step = ck.resolve(checkpoint)
+  finally:
+    ck.close()
+  trained_ms = _trained_window_ms(data or sources.from_config(config),
+                                  configs)
+  out = []
+  for w in windows_ms:
+    # The trained window is the default evaluation (exactly: eval_windows).
+    key = None if w == trained_ms else w
+    res = _stored(workdir, key, step, configs)
+    if res is None:
+      res = evaluate.evaluate_workdir(workdir, checkpoint, ",".join(configs),
+                                      "test", log=log, window_ms=key,
+                                      data=data)
+    for c in configs:
+      m = res["per_config"][c]
+      out.append({
+          "workdir": str(workdir), "name": config.name,
+          "model": config.model.name,
+          "h2_weight": float(config.loss.get("h2_weight", 0.0)),
+          "checkpoint": checkpoint, "step": int(step), "window_ms": int(w),
+          "rate_hz": 1000.0 / w, "trained_window_ms": trained_ms,
+          "config": c, "AP": m["AP"], "AP50": m["AP50"]})
+  return out
+
+
+def plot(records: Sequence[dict[str, Any]], out_path) -> str:
+  """AP (%) against the evaluation rate (Hz, log axis): one line per (run,
+  configuration); a hollow marker at each run's trained rate."""
+  from experiments import figures  # pylint: disable=g-import-not-at-top
+  plt = figures._plt()  # pylint: disable=protected-access
+  fig, ax = plt.subplots(figsize=(5.5, 3.6))
+  lines: dict[tuple[str, str], list[dict[str, Any]]] = {}
+  for r in records:
+    lines.setdefault((r["workdir"], r["config"]), []).append(r)
+  for (wd, c), rs in lines.items():
+    rs = sorted(rs, key=lambda r: r["rate_hz"])
+    ap = [100 * r["AP"] if r["AP"] is not None else float("nan") for r in rs]
+    label = f"{rs[0]['name']} ({rs[0]['model']}"
+    label += f", H2 {rs[0]['h2_weight']:g})" if rs[0]["h2_weight"] else ")"
+    label += f" {sensors.DISPLAY_NAMES.get(c, c)}" if len(
+        {k[1] for k in lines}) > 1 else ""
+    (ln,) = ax.plot([r["rate_hz"] for r in rs], ap, "o-", label=label)
+    for r, a in zip(rs, ap):
+      if r["window_ms"] == r["trained_window_ms"]:
+        ax.plot([r["rate_hz"]], [a], "o", ms=11, mfc="none",
+                color=ln.get_color())
+  ax.set_xscale("log")
+  rates = sorted({r["rate_hz"] for r in records})
+  ax.set_xticks(rates)
+  ax.set_xticklabels([f"{v:g}" for v in rates])
+  ax.set_xlabel("evaluation rate (Hz) = 1000 / window (ms)")
+  ax.set_ylabel("AP (%)")
+  ax.set_title("Test AP against the evaluation rate (circle: trained)")
+  ax.grid(alpha=0.3)
+  ax.legend(fontsize=7)
+  fig.tight_layout()
+  return figures._save(fig, out_path)  # pylint: disable=protected-access
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  logging.set_verbosity(logging.WARNING)
+  if not _WORKDIRS.value:
+    raise app.UsageError("--workdirs is required")
+  try:
+    windows = parse_windows(_WINDOWS.value)
+    configs = sensors.parse_names(_CONFIGS.value)
+  except ValueError as e:
+    raise app.UsageError(str(e)) from None
+  records = []
+  for wd in _WORKDIRS.value:
+    records += run_curve(wd, windows, configs, _CHECKPOINT.value)
+  out = pathlib.Path(_OUT.value or _WORKDIRS.value[0])
+  out.mkdir(parents=True, exist_ok=True)
+  (out / "frequency.json").write_text(json.dumps(
+      {"records": records, "meta": {"windows_ms": windows,
+                                    "configs": list(configs),
+                                    "checkpoint": _CHECKPOINT.value}},
+      indent=1))
+  png = plot(records, out / "frequency.png")
+  for r in records:
+    ap = "-" if r["AP"] is None else f"{100 * r['AP']:.2f}"
+    print(f"{r['name']} {r['config']} {r['window_ms']:>4} ms "
+          f"({r['rate_hz']:g} Hz): AP {ap} %")
+  print(f"wrote {out / 'frequency.json'} and {png}")
+
+
+if __name__ == "__main__":
+  app.run(main)
