@@ -178,6 +178,12 @@ class ResimulatedDataset:
         f"with the {split} split under {self.data_dir}; build one with: "
         f"{cmd}")
 
+  def closed_loop(self, split: str, initial, next_setting
+                  ) -> "ClosedLoopSplit":
+    """The frames of `split` with each window's setting chosen by
+    `next_setting` from the window before (`ClosedLoopSplit`)."""
+    return ClosedLoopSplit(self, split, initial, next_setting)
+
   def labels(self, split: str, fov: float) -> dict[str, list[dict]]:
     """{sequence "tTTrRR": per label frame the record's fields other than
     the events} of a built configuration of FoV `fov`, storage order; read
@@ -371,4 +377,80 @@ class ScheduledSplit:
         events=w.events[index], boxes=r["boxes"], labels=r["labels"],
         track_ids=r["track_ids"], fine_labels=r["fine_labels"], **fields)
     ex["schedule_entry"] = j
+    return ex
+
+
+class ClosedLoopSplit:
+  """One split of the resimulated dataset with a controller choosing each
+  window's setting from the events of the window before (an
+  `input_pipeline.FrameSource` with one configuration name, `NAME`); each
+  sequence is simulated once, on first use
+  (`resimulation.resimulate_closed_loop`)."""
+
+  NAME = "adaptive"
+
+  def __init__(self, data: ResimulatedDataset, split: str, initial,
+               next_setting):
+    """Args:
+      data: the resimulated dataset (frames, boxes, simulator).
+      split: the split.
+      initial: the setting of every sequence's first window (a
+        `SensorConfig`; its FoV's frames and boxes are used throughout).
+      next_setting: (SensorConfig, number of events, window seconds) ->
+        the next window's SensorConfig (same FoV and log_eps), e.g.
+        `evdg.adaptive_eval.RateController.next_setting`.
+    """
+    self._data, self._split = data, split
+    self.initial, self._next = initial, next_setting
+    self._runs: dict[str, tuple] = {}
+
+  def _labels(self) -> dict[str, list[dict]]:
+    return self._data.labels(self._split, self.initial.fov_deg)
+
+  def sequences(self, config: str) -> list[str]:
+    """Sequence names "tTTrRR", the dataset's storage order."""
+    del config
+    return list(self._labels())
+
+  def num_frames(self, config: str, sequence_id: str) -> int:
+    """Label frames of a sequence."""
+    del config
+    return len(self._labels()[sequence_id])
+
+  def run(self, sequence_id: str):
+    """(`resimulation.Windows`, [SensorConfig] per window) of a sequence
+    under the controller."""
+    if sequence_id not in self._runs:
+      d = self._data
+      window_s = d.window_us() / 1e6
+
+      def choose(k, sensor, events):
+        del k
+        return self._next(sensor, len(events), window_s)
+
+      w, used = resimulation.resimulate_closed_loop(
+          d.preset, self._split, sequence_id, self.initial, choose,
+          d.data_dir, simulator=d.simulator)
+      _check_window_ends(self._labels()[sequence_id], w, d.preset.name,
+                         self._split, sequence_id, [self.initial.fov_deg],
+                         d.data_dir)
+      self._runs[sequence_id] = (w, used)
+    return self._runs[sequence_id]
+
+  def frame(self, config: str, sequence_id: str, index: int) -> dict[str, Any]:
+    """Label frame `index`: a schema example with the closed-loop events
+    and the dataset's boxes, plus the window's `th_p` and `th_n`."""
+    del config
+    w, used = self.run(sequence_id)
+    if not 0 <= index < len(w.events):
+      raise IndexError(f"frame {index} out of range: {sequence_id} has "
+                       f"{len(w.events)}")
+    r = self._labels()[sequence_id][index]
+    fields = {k: v for k, v in r.items() if k in schema.SCALAR_FIELDS}
+    fields.update(config=self.NAME, sequence_id=sequence_id)
+    ex = schema.make_example(
+        events=w.events[index], boxes=r["boxes"], labels=r["labels"],
+        track_ids=r["track_ids"], fine_labels=r["fine_labels"], **fields)
+    ex["th_p"] = float(used[index].pos_threshold)
+    ex["th_n"] = float(used[index].neg_threshold)
     return ex

@@ -24,6 +24,7 @@ depend on the sensor).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import os
@@ -31,7 +32,7 @@ import re
 import shlex
 import zipfile
 import zlib
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -246,6 +247,45 @@ def resimulate_windows(preset: str | presets_lib.Preset, split: str,
     errors.DataFileError: a damaged, truncated or stale frames file; the
       message names it and the command that rebuilds it.
   """
+  return resimulate_closed_loop(preset, split, sequence, sensor, None,
+                                data_dir, simulator=simulator)[0]
+
+
+def resimulate_closed_loop(preset: str | presets_lib.Preset, split: str,
+                           sequence: int | str, sensor: Any,
+                           choose: Callable[[int, sensors_lib.SensorConfig,
+                                             np.ndarray], Any] | None,
+                           data_dir: str | None = None, *, simulator=None
+                           ) -> tuple[Windows, list[sensors_lib.SensorConfig]]:
+  """A sequence's events with the setting chosen window by window from the
+  events seen so far: a sensor whose biases a controller reprograms.
+
+  Window 0 is simulated with `sensor`; after window k, `choose(k, the
+  setting of window k, its events)` gives the setting of window k + 1,
+  which takes over before that window's frames are fed, the simulator's
+  state (reference levels, last-event times, previous frame) carried, as
+  `resimulate_schedule` switches at a window boundary. With `choose` None
+  (or returning the same setting) this is `resimulate_windows`, event for
+  event; replaying the chosen settings as a schedule gives the same events
+  (tested).
+
+  Args:
+    preset, split, sequence, sensor, data_dir, simulator: as
+      `resimulate_windows` (`sensor` the setting of window 0).
+    choose: (k, SensorConfig, EVENT_DTYPE [N] events of window k) -> the
+      next window's setting (as `sensor_setting` reads it); it may change
+      the thresholds, their noise and the refractory period, not the FoV
+      or log_eps (other frames, another sensor).
+
+  Returns:
+    (windows, settings): `Windows` as `resimulate_windows` gives them, and
+    the `SensorConfig` each window was simulated with.
+
+  Raises:
+    ValueError: as `resimulate_windows`, or a chosen setting of another
+      FoV or log_eps.
+    FramesNotStoredError, errors.DataFileError: as `resimulate_windows`.
+  """
   p = presets_lib.get(preset)
   s = sensor_setting(sensor)
   town, route = parse_sequence(p, split, sequence)
@@ -265,10 +305,20 @@ def resimulate_windows(preset: str | presets_lib.Preset, split: str,
     stream = generate.EventStream(sim_mod, s, p)
     stream.reset(sim_mod.log_intensity(chunk(0)[0], s.log_eps),
                  int(times[0]))
-    out, starts, ends = [], [], []
+    out, starts, ends, used = [], [], [], []
     # Chunk c >= 1 is label period c - 1, fed in one `step` as the build
     # did; its last frame is the label frame that ends the window.
     for c in range(1, reader.num_chunks):
+      if c > 1 and choose is not None:
+        nxt = sensor_setting(choose(c - 2, s, out[-1]))
+        if (nxt.fov_deg, nxt.log_eps) != (s.fov_deg, s.log_eps):
+          raise ValueError(
+              f"a closed-loop setting keeps the FoV and log_eps of the "
+              f"frames ({s.fov_deg:g} deg, {s.log_eps:g}); got "
+              f"{nxt.fov_deg:g} deg, {nxt.log_eps:g}")
+        if dataclasses.replace(nxt, name=s.name) != s:  # names aside
+          stream.sim.switch_sensor(nxt)
+        s = nxt
       ts = times[off[c]:off[c + 1]]
       stream.step(sim_mod.log_intensity(chunk(c), s.log_eps), ts)
       t_end = int(ts[-1])
@@ -276,8 +326,9 @@ def resimulate_windows(preset: str | presets_lib.Preset, split: str,
       out.append(stream.window(t_start, t_end))
       starts.append(t_start)
       ends.append(t_end)
-  return Windows(out, np.asarray(starts, np.int64),
-                 np.asarray(ends, np.int64))
+      used.append(s)
+  return (Windows(out, np.asarray(starts, np.int64),
+                  np.asarray(ends, np.int64)), used)
 
 
 def resimulate(preset: str | presets_lib.Preset, split: str,

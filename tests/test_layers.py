@@ -9,7 +9,7 @@ Layers, bottom up (docs/architecture.md):
   4 data, configs   data_pipeline.*, configs.*
   5 entry points    evdg.main, evdg.evaluate, evdg.predict,
                     evdg.visualize_predictions, evdg.sensitivity,
-                    evdg.switch (thin wiring)
+                    evdg.switch, evdg.adaptive (thin wiring)
   6 studies         experiments.*, benchmarks.*
 
 A module imports only from its own layer or below (imports inside
@@ -29,10 +29,11 @@ FOUNDATION = {"evdg", "evdg.errors", "evdg.sensors", "evdg.boxes"}
 # evdg.sensitivity: flags and wiring; its maps are evdg.sensitivity_maps
 # and its resimulated events data_pipeline.resimulated_source. evdg.switch
 # likewise: its bins are evdg.switch_eval, its scheduled events
-# data_pipeline.resimulated_source.ScheduledDataset.
+# data_pipeline.resimulated_source.ScheduledDataset; evdg.adaptive: its
+# controller is evdg.adaptive_eval, its events ClosedLoopSplit.
 ENTRY_POINTS = {"evdg.main", "evdg.evaluate", "evdg.predict",
                 "evdg.visualize_predictions", "evdg.sensitivity",
-                "evdg.switch"}
+                "evdg.switch", "evdg.adaptive"}
 # "A couple of hundred lines at most": entry points only wire.
 ENTRY_POINT_MAX_LINES = 250
 
