@@ -172,6 +172,7 @@ def plot(records: Sequence[dict[str, Any]], out_path) -> str:
   ax.set_xticklabels([f"{v:g}" for v in rates])
   ax.set_xlabel("evaluation rate (Hz) = 1000 / window (ms)")
   ax.set_ylabel("AP (%)")
+  ax.set_ylim(bottom=0)  # differences read against the whole AP
   ax.set_title("Test AP against the evaluation rate (circle: trained)")
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
