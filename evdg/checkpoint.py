@@ -1,7 +1,10 @@
 """Checkpoints with orbax: the train state plus the data-stream position.
 
 Layout: `<workdir>/checkpoints/<step>/{state, meta}` (orbax
-`CheckpointManager`, V0 API). Preservation keeps the last `keep` checkpoints
+`CheckpointManager`, V0 API). `state` holds the train state packed into one
+flat array per dtype (`evdg.checkpoint_packing`; orbax's cost is per array,
+~6 ms each on a 2-core CPU), `meta` the packing's layout with the rest;
+checkpoints of one array per leaf (older runs) still restore. Preservation keeps the last `keep` checkpoints
 and the best one by validation AP; `best.json` beside them names the best
 step so evaluation can load it without re-ranking.
 
@@ -52,6 +55,7 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint import multihost
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
+from evdg import checkpoint_packing as packing
 from evdg import errors
 from evdg import optim
 from evdg import train_state as train_state_lib
@@ -60,6 +64,9 @@ CheckpointError = errors.CheckpointError
 
 # The key of `meta` that holds the state's checksum; stripped on restore.
 _VERIFY_KEY = "_verify"
+# The key of `meta` that holds the packed state's layout (evdg.
+# checkpoint_packing); absent in checkpoints of one array per leaf.
+_PACKING_KEY = "_packing"
 UNREADABLE_SUFFIX = ".unreadable"
 
 
@@ -143,8 +150,11 @@ class Checkpointer:
     check = state_checksum(state)
     if check is not None:
       meta = dict(meta, **{_VERIFY_KEY: check})
+    # A few large arrays, not one per leaf: orbax's cost is per array.
+    packed, layout = packing.pack(state)
+    meta = dict(meta, **{_PACKING_KEY: layout})
     self.manager.save(
-        step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+        step, args=ocp.args.Composite(state=ocp.args.StandardSave(packed),
                                       meta=ocp.args.JsonSave(meta)),
         force=True, **kwargs)
     self.manager.wait_until_finished()
@@ -164,10 +174,16 @@ class Checkpointer:
     """(state, meta) at `step`, verified; raises `_Unreadable(reason)`."""
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
     try:
-      out = self.manager.restore(
-          step, args=ocp.args.Composite(
-              state=ocp.args.StandardRestore(abstract),
-              meta=ocp.args.JsonRestore()))
+      meta = self.manager.restore(step, args=ocp.args.Composite(
+          meta=ocp.args.JsonRestore())).meta
+      meta = dict(meta or {})
+      layout = meta.pop(_PACKING_KEY, None)
+      template = (abstract if layout is None else
+                  packing.abstract(abstract, layout))
+      state = self.manager.restore(step, args=ocp.args.Composite(
+          state=ocp.args.StandardRestore(template))).state
+      if layout is not None:
+        state = packing.unpack(state, abstract, layout)
     except Exception as e:  # pylint: disable=broad-except
       # orbax, tensorstore and json raise a dozen types for damaged files;
       # whichever it is, this step cannot be used. orbax appends a repr of
@@ -176,14 +192,13 @@ class Checkpointer:
       if len(reason) > 160:
         reason = reason[:157].rstrip() + "..."
       raise _Unreadable(reason) from e
-    meta = dict(out.meta or {})
     expected = meta.pop(_VERIFY_KEY, None)
     if expected is not None:
-      got = state_checksum(out.state)
+      got = state_checksum(state)
       if got is not None and got != expected:
         raise _Unreadable("its state does not match the checksum saved "
                           "with it")
-    return out.state, meta
+    return state, meta
 
   def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
     """Restores (state, meta) at `step`, verified against its checksum.

@@ -1,0 +1,167 @@
+"""A pytree's leaves packed into one flat array per dtype, for checkpoints.
+
+orbax (through TensorStore) pays a fixed cost per array it writes or reads:
+on the 2-core CPU machines ~6 ms, whatever the array's size. A train state
+has ~870 leaves (parameters, Adam's two moments, batch statistics), so a
+save took 5-7 s and a restore 3-5 s for 3.5 MB, while the same bytes in ten
+arrays take 0.15 / 0.1 s (benchmarks/RESULTS.md, 2026-12-17). `pack` turns
+the leaves that every process holds whole (replicated, or on one device)
+into one 1-D array per dtype, in tree order; leaves split over devices or
+processes (the recurrent stream states, sharded by batch row) stay arrays
+of their own, so that each process still writes and reads only its
+shards. `unpack` inverts it against the state's abstract structure.
+
+The layout (which dtypes, which leaves kept apart) is a small JSON object
+saved with the checkpoint's metadata; `unpack` needs it, and `abstract`
+turns it into the restore template.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import numpy as np
+
+LAYOUT_VERSION = 1
+
+
+def _whole_on_host(x) -> bool:
+  """Whether this process can read the leaf's full value."""
+  if isinstance(x, jax.Array):
+    return x.is_fully_replicated or x.is_fully_addressable
+  return True
+
+
+def _host(x) -> np.ndarray:
+  """The full value of a leaf `_whole_on_host` accepts, as numpy."""
+  if isinstance(x, jax.Array) and not x.is_fully_addressable:
+    x = x.addressable_data(0)  # replicated: any local copy is all of it
+  return np.asarray(x)
+
+
+def pack(state: Any) -> tuple[dict, dict]:
+  """(packed pytree, layout) of `state`.
+
+  Args:
+    state: a pytree of arrays (jax or numpy).
+
+  Returns:
+    packed: {"flat": {dtype name: 1-D numpy array}, "apart": {"i": leaf}}:
+      the leaves in tree order, raveled and concatenated per dtype, and
+      the leaves this process does not hold whole, keyed by their index in
+      `jax.tree.leaves(state)`.
+    layout: {"version", "dtypes": names in packing order, "apart":
+      indices}: JSON, saved beside the checkpoint for `unpack`.
+  """
+  leaves = jax.tree.leaves(state)
+  whole = [_whole_on_host(x) for x in leaves]
+  by_dtype: dict[str, list[np.ndarray]] = {}
+  for x, w in zip(leaves, whole):
+    if w:
+      a = _host(x)
+      by_dtype.setdefault(a.dtype.name, []).append(a.reshape(-1))
+  # orbax refuses empty arrays: a dtype whose leaves are all empty has none.
+  flat = {name: np.concatenate(parts) for name, parts in by_dtype.items()
+          if sum(p.size for p in parts)}
+  apart = {str(i): x for i, (x, w) in enumerate(zip(leaves, whole))
+           if not w}
+  layout = {"version": LAYOUT_VERSION, "dtypes": list(flat),
+            "apart": sorted(int(i) for i in apart)}
+  return {"flat": flat, "apart": apart}, layout
+
+
+def abstract(abstract_state: Any, layout: dict) -> dict:
+  """The restore template of a packed checkpoint.
+
+  Args:
+    abstract_state: the state's structure (arrays or
+      `jax.ShapeDtypeStruct`s, with shardings where they matter).
+    layout: what `pack` returned with the saved state.
+
+  Returns:
+    {"flat": {dtype: numpy array of the packed size}, "apart": {"i":
+    ShapeDtypeStruct with the leaf's sharding}}.
+
+  Raises:
+    ValueError: the layout is of an unknown version, or does not fit the
+      structure (another model's checkpoint).
+  """
+  if layout.get("version") != LAYOUT_VERSION:
+    raise ValueError(f"packed checkpoint layout version "
+                     f"{layout.get('version')!r}; this evdg reads "
+                     f"{LAYOUT_VERSION}")
+  leaves = jax.tree.leaves(abstract_state)
+  apart = set(layout["apart"])
+  if apart and max(apart) >= len(leaves):
+    raise ValueError("the checkpoint has more leaves than the state")
+  sizes: dict[str, int] = {}
+  for i, x in enumerate(leaves):
+    n = int(np.prod(x.shape, dtype=np.int64))
+    if i not in apart and n:
+      name = np.dtype(x.dtype).name
+      sizes[name] = sizes.get(name, 0) + n
+  if sorted(sizes) != sorted(layout["dtypes"]):
+    raise ValueError(f"the checkpoint packs dtypes {layout['dtypes']}, the "
+                     f"state has {sorted(sizes)}")
+  flat = {name: np.zeros((sizes[name],), np.dtype(name))
+          for name in layout["dtypes"]}
+  parts = {}
+  for i in sorted(apart):
+    x = leaves[i]
+    parts[str(i)] = jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                         sharding=getattr(x, "sharding",
+                                                          None))
+  return {"flat": flat, "apart": parts}
+
+
+def _place(value: np.ndarray, like) -> jax.Array:
+  """`value` as a jax array with `like`'s sharding (default device when it
+  has none); every process passes the same full value."""
+  sharding = getattr(like, "sharding", None)
+  if sharding is None:
+    return jax.numpy.asarray(value)
+  return jax.make_array_from_callback(value.shape, sharding,
+                                      lambda idx: value[idx])
+
+
+def unpack(packed: dict, abstract_state: Any, layout: dict) -> Any:
+  """The state `pack` packed, shaped and placed like `abstract_state`.
+
+  Args:
+    packed: the restored {"flat", "apart"} tree.
+    abstract_state: as in `abstract`.
+    layout: as in `abstract`.
+
+  Returns:
+    A pytree with `abstract_state`'s structure; each leaf a jax array of
+    its shape and dtype, with its sharding where it has one.
+
+  Raises:
+    ValueError: the packed sizes do not add up to the structure's.
+  """
+  leaves, treedef = jax.tree.flatten(abstract_state)
+  apart = set(layout["apart"])
+  offsets = {name: 0 for name in packed["flat"]}
+  out = []
+  for i, x in enumerate(leaves):
+    if i in apart:
+      out.append(packed["apart"][str(i)])
+      continue
+    n = int(np.prod(x.shape, dtype=np.int64))
+    if n == 0:
+      out.append(_place(np.zeros(x.shape, x.dtype), x))
+      continue
+    name = np.dtype(x.dtype).name
+    if name not in packed["flat"]:
+      raise ValueError(f"the checkpoint packs no {name} array")
+    flat = np.asarray(packed["flat"][name])
+    start = offsets[name]
+    if start + n > flat.shape[0]:
+      raise ValueError(f"packed {name} array too short for the state")
+    out.append(_place(flat[start:start + n].reshape(x.shape), x))
+    offsets[name] = start + n
+  for name, used in offsets.items():
+    if used != np.asarray(packed["flat"][name]).shape[0]:
+      raise ValueError(f"packed {name} array longer than the state needs")
+  return jax.tree.unflatten(treedef, out)
