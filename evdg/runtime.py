@@ -1,4 +1,5 @@
-"""What the running process is made of: the memory allocator in use.
+"""What the running process is made of: the memory allocator in use, and
+the XLA:CPU options of the training step.
 
 XLA:CPU allocates and frees the training step's large activation buffers
 every step. glibc's malloc hands such buffers back to the operating system
@@ -7,11 +8,46 @@ allocator (tcmalloc, mimalloc) keeps them, which makes a CPU training step
 ~1.5x faster and leaves the numbers unchanged. `run.sh` preloads one
 (`EVDG_ALLOCATOR`); this module tells which one the process actually got,
 so logs and benchmark headers can say it.
+
+XLA:CPU (jax 0.10.2) hands matrix products, reductions and convolutions to
+YNNPACK. Its convolutions are the slow ones on the 2-core CPU machines: in
+the default training step the backbone's stride-4 7x7 stem and the 3x3
+layers (and the weight gradients, convolutions over an H x W window) ran
+faster as XLA's own (Eigen) convolutions. `train_compiler_options` keeps
+YNNPACK for products and reductions and leaves convolutions to XLA; the
+numbers change only by float32 rounding (benchmarks/RESULTS.md,
+2026-12-17).
 """
 
 from __future__ import annotations
 
+import os
 import pathlib
+
+# XLA:CPU's default YNNPACK fusion kinds are REDUCE, INDIVIDUAL_DOT and
+# INDIVIDUAL_CONVOLUTION; the training step drops the last.
+_YNN_FUSION_TYPE = "xla_cpu_experimental_ynn_fusion_type"
+CPU_TRAIN_COMPILER_OPTIONS = {
+    _YNN_FUSION_TYPE: ("LIBRARY_FUSION_TYPE_REDUCE,"
+                       "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"),
+}
+
+
+def train_compiler_options(platform: str) -> dict[str, str]:
+  """XLA compiler options for the jitted training step on `platform`.
+
+  Args:
+    platform: the devices' platform ("cpu", "gpu", "tpu").
+
+  Returns:
+    `CPU_TRAIN_COMPILER_OPTIONS` on "cpu", minus any option the user set in
+    XLA_FLAGS (theirs wins); {} elsewhere.
+  """
+  if platform != "cpu":
+    return {}
+  xla_flags = os.environ.get("XLA_FLAGS", "")
+  return {k: v for k, v in CPU_TRAIN_COMPILER_OPTIONS.items()
+          if f"--{k}" not in xla_flags}
 
 # Library-name fragments of the allocators run.sh may preload.
 _KNOWN = (("libtcmalloc", "tcmalloc"), ("libmimalloc", "mimalloc"),

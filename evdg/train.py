@@ -49,6 +49,7 @@ from evdg import metrics_log
 from evdg import model_input
 from evdg import optim
 from evdg import results as results_lib
+from evdg import runtime
 from evdg import sensors
 from evdg import sharding
 from evdg import train_state as train_state_lib
@@ -131,11 +132,15 @@ def make_train_step(config, model, tx, schedule, height, width):
 
 
 def jit_train_step(step_fn, mesh, state_sharding):
-  """jit with donated state, batch sharded over the mesh."""
+  """jit with donated state, batch sharded over the mesh, compiled with
+  the platform's `runtime.train_compiler_options`."""
+  platform = mesh.devices.flat[0].platform
   return jax.jit(step_fn, in_shardings=(state_sharding,
                                         sharding.batch_sharded(mesh)),
                  out_shardings=(state_sharding, sharding.replicated(mesh)),
-                 donate_argnums=(0,))
+                 donate_argnums=(0,),
+                 compiler_options=runtime.train_compiler_options(platform)
+                 or None)
 
 
 def state_shardings(state: train_state_lib.TrainState, mesh):

@@ -55,6 +55,43 @@ def _reset_state(state: LstmState, reset_t: jax.Array) -> LstmState:
   return tuple(jnp.where(keep, s, 0.0) for s in state)
 
 
+# Whether `_cell` splits the gates with `split_gates` (a concatenate in the
+# backward pass); False only to measure or test against plain slicing.
+SPLIT_GATES = True
+
+
+@jax.custom_vjp
+def split_gates(gates: jax.Array) -> Tuple[jax.Array, ...]:
+  """The four C-wide channel blocks of the gates, (f, i, o, g).
+
+  The same values as slicing `gates[..., k C:(k + 1) C]`; only the
+  gradient is built differently: one concatenate of the four cotangents,
+  where autodiff of the slices pads each back to 4C and adds the four.
+  XLA:CPU emits each padded operand with a per-element bounds branch, and
+  those add-of-pad fusions made most of the LSTM's backward pass (a
+  stage-1 LSTM fwd + bwd 1.2-1.3x faster this way; benchmarks/RESULTS.md,
+  2026-12-17).
+
+  Args:
+    gates: [..., 4C].
+  Returns:
+    (f, i, o, g) pre-activations, each [..., C].
+  """
+  dim = gates.shape[-1] // 4
+  return tuple(gates[..., k * dim:(k + 1) * dim] for k in range(4))
+
+
+def _split_gates_fwd(gates):
+  return split_gates(gates), None
+
+
+def _split_gates_bwd(_, cotangents):
+  return (jnp.concatenate(cotangents, axis=-1),)
+
+
+split_gates.defvjp(_split_gates_fwd, _split_gates_bwd)
+
+
 def _cell(gx_t: jax.Array, state: LstmState,
           kernel_h: jax.Array) -> LstmState:
   """One LSTM step given the input part of the gates.
@@ -69,9 +106,14 @@ def _cell(gx_t: jax.Array, state: LstmState,
   h, c = state
   dim = h.shape[-1]
   gates = gx_t + jnp.dot(h, kernel_h)
-  sig = jax.nn.sigmoid(gates[..., :3 * dim])
-  f, i, o = sig[..., :dim], sig[..., dim:2 * dim], sig[..., 2 * dim:]
-  g = jnp.tanh(gates[..., 3 * dim:])
+  if SPLIT_GATES:
+    f, i, o, g = split_gates(gates)
+    f, i, o = jax.nn.sigmoid(f), jax.nn.sigmoid(i), jax.nn.sigmoid(o)
+  else:
+    sig = jax.nn.sigmoid(gates[..., :3 * dim])
+    f, i, o = sig[..., :dim], sig[..., dim:2 * dim], sig[..., 2 * dim:]
+    g = gates[..., 3 * dim:]
+  g = jnp.tanh(g)
   c = f * c + i * g
   return (o * jnp.tanh(c), c)
 

@@ -12,7 +12,7 @@ False. Under `jax.jit` with a batch-sharded input, the batch mean is already
 global (SPMD), so no `axis_name` is needed.
 """
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +24,76 @@ from evdg.models.init import torch_kernel_init
 # Flax's momentum 0.9.
 BN_MOMENTUM = 0.9
 BN_EPS = 1e-5
+
+# Whether 1x1 convolutions run as matrix products (`conv`); False only to
+# measure or test against `nn.Conv` (the parameters are the same either way).
+POINTWISE_AS_DOT = True
+
+
+class PointwiseConv(nn.Module):
+  """A 1x1, stride-1 `nn.Conv` computed as a matrix product over channels.
+
+  The parameters are nn.Conv's (`kernel` [1, 1, C_in, features], then
+  `bias` [features]: same names, order and initialisers, hence the same
+  initial values) and so is the result, up to float32 rounding. Why: the
+  weight gradient of a convolution is itself a convolution, which XLA:CPU
+  runs on transposed activations ([C_in, H, W, N] with an H x W window);
+  in the default training step the 1x1 layers' weight gradients took
+  ~10 % of the step, a matrix product over the N * H * W rows a fraction
+  of that (benchmarks/RESULTS.md, 2026-12-17).
+
+  Attributes:
+    features: output channels.
+    use_bias: add a bias.
+    kernel_init, bias_init: as nn.Conv's.
+  """
+  features: int
+  use_bias: bool = False
+  kernel_init: Callable = nn.initializers.lecun_normal()
+  bias_init: Callable = nn.initializers.zeros_init()
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    """Args: x float32 [..., C_in]. Returns: [..., features]."""
+    cin = x.shape[-1]
+    kernel = self.param("kernel", self.kernel_init,
+                        (1, 1, cin, self.features), jnp.float32)
+    y = jnp.dot(x, kernel.reshape(cin, self.features))
+    if self.use_bias:
+      y = y + self.param("bias", self.bias_init, (self.features,),
+                         jnp.float32)
+    return y
+
+
+def conv(features: int, kernel_size: int, stride: int = 1,
+         use_bias: bool = False, kernel_init: Callable = torch_kernel_init,
+         bias_init: Callable = nn.initializers.zeros_init(),
+         name: str = "conv") -> nn.Module:
+  """A square NHWC convolution with padding (k - 1) // 2, as nn.Conv.
+
+  1x1 stride-1 convolutions are `PointwiseConv` (a matrix product, same
+  parameters) unless `POINTWISE_AS_DOT` is False; every other one is
+  nn.Conv.
+
+  Args:
+    features: output channels.
+    kernel_size: k.
+    stride: spatial stride.
+    use_bias: add a bias.
+    kernel_init, bias_init: the initialisers.
+    name: the module name (the parameters' path).
+  Returns:
+    An unbound module `x [N, H, W, C_in] -> [N, H', W', features]`.
+  """
+  if kernel_size == 1 and stride == 1 and POINTWISE_AS_DOT:
+    return PointwiseConv(features, use_bias=use_bias,
+                         kernel_init=kernel_init, bias_init=bias_init,
+                         name=name)
+  p = (kernel_size - 1) // 2
+  return nn.Conv(features, (kernel_size, kernel_size),
+                 strides=(stride, stride), padding=((p, p), (p, p)),
+                 use_bias=use_bias, kernel_init=kernel_init,
+                 bias_init=bias_init, name=name)
 
 
 class BaseConv(nn.Module):
@@ -48,10 +118,7 @@ class BaseConv(nn.Module):
     Returns:
       float32 [N, ceil(H/stride), ceil(W/stride), features].
     """
-    p = (self.kernel_size - 1) // 2
-    x = nn.Conv(self.features, (self.kernel_size, self.kernel_size),
-                strides=(self.stride, self.stride), padding=((p, p), (p, p)),
-                use_bias=False, kernel_init=torch_kernel_init, name="conv")(x)
+    x = conv(self.features, self.kernel_size, self.stride)(x)
     x = nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM,
                      epsilon=BN_EPS, name="bn")(x)
     return nn.silu(x)

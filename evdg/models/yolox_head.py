@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
+from evdg.models import pafpn
 from evdg.models.init import torch_bias_init, torch_kernel_init
 from evdg.models.pafpn import BaseConv
 
@@ -26,11 +27,11 @@ PRIOR_PROB = 0.01
 PRIOR_BIAS = -math.log((1.0 - PRIOR_PROB) / PRIOR_PROB)
 
 
-def _pred_conv(features: int, bias_init, name: str) -> nn.Conv:
+def _pred_conv(features: int, bias_init, name: str) -> nn.Module:
   # 1x1 prediction conv with bias; PyTorch-default weights.
-  return nn.Conv(features, (1, 1), use_bias=True,
-                 kernel_init=torch_kernel_init, bias_init=bias_init,
-                 name=name)
+  return pafpn.conv(features, 1, use_bias=True,
+                    kernel_init=torch_kernel_init, bias_init=bias_init,
+                    name=name)
 
 
 class YOLOXHead(nn.Module):

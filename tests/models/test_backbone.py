@@ -178,3 +178,27 @@ def test_backbone_rejects_bad_input():
                jnp.zeros((1, 1), bool))
   with pytest.raises(ValueError, match="temporal"):
     bb.temporal_initial_state("gru", 1, 2, 2, 4)
+
+
+def test_split_gates_keeps_the_gradients(monkeypatch):
+  """The gates split by `lstm.split_gates` (a concatenate in the backward
+  pass) give the outputs and gradients of plain slicing."""
+  l, b, hh, ww, c = 3, 2, 3, 4, 6
+  k = jax.random.split(jax.random.key(2), 3)
+  x = jax.random.normal(k[0], (l, b, hh, ww, c))
+  state = tuple(jax.random.normal(kk, (b, hh, ww, c)) for kk in k[1:])
+  reset = jnp.array([[True, False], [False, False], [False, True]])
+  layer = lstm.ConvLSTM1x1(c)
+  params = layer.init(jax.random.key(3), x, state, reset)
+
+  def loss(p, x, state):
+    y, (h, cc) = layer.apply(p, x, state, reset)
+    return jnp.sum(jnp.sin(y)) + jnp.sum(h * cc)
+
+  out = {}
+  for split in (True, False):
+    monkeypatch.setattr(lstm, "SPLIT_GATES", split)
+    out[split] = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))(
+        params, x, state)
+  for a, b_ in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
+    np.testing.assert_allclose(a, b_, rtol=1e-6, atol=1e-6)

@@ -220,3 +220,69 @@ def test_layer_scale_init_sets_every_gamma():
     cfg.backbone.layer_scale_init = bad
     with pytest.raises(ValueError, match="layer_scale_init"):
       det.from_config(cfg)
+
+
+def test_fast_formulations_keep_the_first_step_numbers(monkeypatch):
+  """The training step's speed formulations change no parameter and move
+  the loss and its gradients only by float32 rounding: 1x1 convolutions
+  as matrix products (pafpn.POINTWISE_AS_DOT), the LSTM gates split with
+  a concatenating gradient (lstm.SPLIT_GATES) and the CPU compiler options
+  of the training step (runtime.train_compiler_options), against nn.Conv,
+  sliced gates and XLA's defaults. The default CPU model (E = 16) on a
+  64 x 96 input, L = 2 (RVT runs the head on every training step), the
+  YOLOX loss against a few boxes."""
+  from configs import common  # pylint: disable=g-import-not-at-top
+  from evdg import losses  # pylint: disable=g-import-not-at-top
+  from evdg import runtime  # pylint: disable=g-import-not-at-top
+  from evdg.models import lstm  # pylint: disable=g-import-not-at-top
+  from evdg.models import pafpn  # pylint: disable=g-import-not-at-top
+
+  h, w, b, steps = 64, 96, 2, 2
+  model = det.from_config(common._model("rvt", "cpu", "cpu"))  # pylint: disable=protected-access
+  x = jax.random.randint(jax.random.key(5), (steps, b, h, w, 20), 0,
+                         11).astype(jnp.float32)
+  s0 = model.initial_state(b, h, w)
+  reset = jnp.zeros((steps, b), bool).at[0].set(True)
+  grids, strides = model.anchor_grids(h, w)
+  gt = jnp.tile(jnp.array([[[20.0, 30.0, 16.0, 12.0], [60.0, 20.0, 24.0,
+                                                       20.0]]]),
+                (steps * b, 1, 1))
+  labels = jnp.zeros((steps * b, 2), jnp.int32)
+  valid = jnp.ones((steps * b, 2), bool)
+
+  def run(fast):
+    monkeypatch.setattr(pafpn, "POINTWISE_AS_DOT", fast)
+    monkeypatch.setattr(lstm, "SPLIT_GATES", fast)
+    variables = jax.jit(model.init)(jax.random.key(0), x, s0, reset)
+
+    def loss(p):
+      (raw, _), _ = model.apply(
+          {"params": p, "batch_stats": variables["batch_stats"]}, x, s0,
+          reset, train=True, mutable=["batch_stats"])
+      terms = losses.yolox_loss(raw.reshape((-1,) + raw.shape[2:]), grids,
+                                strides, gt, labels, valid)
+      return terms["loss"], terms
+
+    options = runtime.train_compiler_options("cpu") if fast else {}
+    f = jax.jit(jax.value_and_grad(loss, has_aux=True),
+                compiler_options=options or None)
+    (_, terms), grads = f(variables["params"])
+    return jax.device_get((variables, terms, grads))
+
+  (v_new, t_new, g_new), (v_old, t_old, g_old) = run(True), run(False)
+  # The same parameters: names, shapes and initial values.
+  chex.assert_trees_all_equal(v_new, v_old)
+  assert t_old["num_fg"] > 0
+  for k in ("loss", "iou_loss", "conf_loss", "cls_loss", "num_fg"):
+    np.testing.assert_allclose(t_new[k], t_old[k], rtol=1e-5, err_msg=k)
+  # Per leaf, the largest difference relative to the leaf's largest
+  # gradient. The float32 floor: the old formulation compiled at XLA
+  # optimisation level 0 differs from itself at the default level by up to
+  # 2.6e-5, without YNNPACK by 7.3e-5; the fast one by 2-5e-5. A wrong
+  # formula gives O(1).
+  flat_new = jax.tree_util.tree_flatten_with_path(g_new)[0]
+  worst = max(
+      (float(np.abs(a - b_).max() / (np.abs(b_).max() + 1e-30)),
+       jax.tree_util.keystr(path))
+      for (path, a), b_ in zip(flat_new, jax.tree.leaves(g_old)))
+  assert worst[0] < 1e-4, worst

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import linen as nn
 
 from evdg.models import pafpn
 from evdg.models import postprocess as pp
@@ -212,3 +213,32 @@ def test_nms_is_class_aware_and_thresholds():
   np.testing.assert_allclose(dets[0, 1], [40, 40, 60, 60, 0.8, 0.9, 1])
   with pytest.raises(ValueError):
     pp.postprocess(jnp.asarray(dec[0]))
+
+
+@pytest.mark.parametrize("use_bias", [False, True])
+def test_pointwise_conv_is_nn_conv(use_bias):
+  """PointwiseConv (a matrix product) has nn.Conv's parameters, initial
+  values and outputs, and the same input and kernel gradients."""
+  from evdg.models.init import torch_bias_init, torch_kernel_init  # pylint: disable=g-import-not-at-top
+  x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 5, 7, 12)),
+                  jnp.float32)
+  kw = dict(use_bias=use_bias, kernel_init=torch_kernel_init,
+            bias_init=torch_bias_init(12))
+  ours = pafpn.PointwiseConv(8, **kw)
+  ref = nn.Conv(8, (1, 1), **kw)
+  v = ours.init(jax.random.key(1), x)
+  v_ref = ref.init(jax.random.key(1), x)
+  assert jax.tree.map(jnp.shape, v) == jax.tree.map(jnp.shape, v_ref)
+  for a, b in zip(jax.tree.leaves(v), jax.tree.leaves(v_ref)):
+    np.testing.assert_array_equal(a, b)
+
+  def grads(module):
+    return jax.grad(lambda v, x: jnp.sum(jnp.sin(module.apply(v, x))),
+                    argnums=(0, 1))(v, x)
+
+  np.testing.assert_allclose(ours.apply(v, x), ref.apply(v, x), atol=1e-6)
+  for a, b in zip(jax.tree.leaves(grads(ours)), jax.tree.leaves(grads(ref))):
+    np.testing.assert_allclose(a, b, atol=1e-5)
+  assert isinstance(pafpn.conv(8, 1), pafpn.PointwiseConv)
+  assert isinstance(pafpn.conv(8, 3), nn.Conv)
+  assert isinstance(pafpn.conv(8, 1, stride=2), nn.Conv)
