@@ -47,8 +47,8 @@ def event_histograms(batch, *, height: int, width: int, n_bins: int,
     return jnp.moveaxis(given, 2, -1).astype(jnp.float32)
   hist = histogram.stacked_histogram_batch(
       batch["events"], batch["window_us"], height=height, width=width,
-      n_bins=n_bins, clip=clip, binning=binning)
-  return jnp.moveaxis(hist, 2, -1).astype(jnp.float32)
+      n_bins=n_bins, clip=clip, binning=binning, channels_last=True)
+  return hist.astype(jnp.float32)
 
 
 def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:

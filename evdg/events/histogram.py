@@ -37,6 +37,7 @@ padding itself (`pad_events`, the padded-length rule `bucket_size`) is
 from __future__ import annotations
 
 import functools
+import math
 from typing import Mapping
 
 import jax
@@ -115,14 +116,17 @@ def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
                        binning=binning, accumulate=accumulate)
 
 
-def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
-                  valid: jax.Array, span: jax.Array, *, height: int,
-                  width: int, n_bins: int, clip: int, binning: str,
-                  accumulate: str) -> jax.Array:
-  """The histogram on integer times: dt int32 [N] microseconds from the
-  window start, span int32 scalar window length in microseconds (|dt| and
-  span < 2^22). Other arguments as `stacked_histogram_jax`.
-  Returns uint8 [2 * n_bins, H, W]."""
+def _event_channels(dt: jax.Array, x: jax.Array, y: jax.Array,
+                    p: jax.Array, valid: jax.Array, span: jax.Array, *,
+                    height: int, width: int, n_bins: int,
+                    binning: str) -> tuple[jax.Array, ...]:
+  """Where each event of one window goes: (channel, x, y, keep).
+
+  dt int32 [N] microseconds from the window start, span int32 scalar window
+  length in microseconds (|dt| and span < 2^22); other arguments as
+  `stacked_histogram_jax`. Returns int32 [N] channel `p * n_bins + bin`,
+  int32 [N] x and y, and bool [N] keep (False: the event is dropped).
+  """
   x = x.astype(jnp.int32)
   y = y.astype(jnp.int32)
   p = p.astype(jnp.int32)
@@ -145,12 +149,13 @@ def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
     t0, t1 = -ends[0], ends[1]
     b = _floor_div_bins(dt - t0, jnp.maximum(t1 - t0, 1), n_bins)
   b = jnp.clip(b, 0, n_bins - 1)
+  return p * n_bins + b, x, y, keep
 
-  size = 2 * n_bins * height * width
-  # One flat 1-D scatter is ~2x faster than a 3-D one on the CPU;
-  # dropped events get an out-of-range index and `mode='drop'`.
-  idx = ((p * n_bins + b) * height + y) * width + x
-  idx = jnp.where(keep, idx, size)
+
+def _count(idx: jax.Array, size: int, clip: int,
+           accumulate: str) -> jax.Array:
+  """uint8 [size] counts of the flat indices idx (int32 [N]), clipped at
+  `clip`; indices >= size are dropped."""
   if accumulate == "auto":
     accumulate = "saturate" if jax.default_backend() == "cpu" else "int32"
   if accumulate == "saturate":
@@ -158,13 +163,29 @@ def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
     # `np.ufunc.at`), so a saturating increment gives min(count, clip)
     # exactly and cannot wrap. On CPU it is 3-5x faster than an int32
     # scatter-add plus a clip pass: the buffer is 4x smaller.
-    hist = jnp.zeros((size,), jnp.uint8).at[idx].apply(
-        lambda c: c + (c < clip).astype(jnp.uint8),
-        mode="drop")
-  else:
-    # Plain int32 counts (atomic adds on accelerators), clipped afterwards.
-    counts = jnp.zeros((size,), jnp.int32).at[idx].add(1, mode="drop")
-    hist = jnp.minimum(counts, clip).astype(jnp.uint8)
+    return jnp.zeros((size,), jnp.uint8).at[idx].apply(
+        lambda c: c + (c < clip).astype(jnp.uint8), mode="drop")
+  # Plain int32 counts (atomic adds on accelerators), clipped afterwards.
+  counts = jnp.zeros((size,), jnp.int32).at[idx].add(1, mode="drop")
+  return jnp.minimum(counts, clip).astype(jnp.uint8)
+
+
+def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
+                  valid: jax.Array, span: jax.Array, *, height: int,
+                  width: int, n_bins: int, clip: int, binning: str,
+                  accumulate: str) -> jax.Array:
+  """The histogram on integer times: dt int32 [N] microseconds from the
+  window start, span int32 scalar window length in microseconds (|dt| and
+  span < 2^22). Other arguments as `stacked_histogram_jax`.
+  Returns uint8 [2 * n_bins, H, W]."""
+  ch, x, y, keep = _event_channels(dt, x, y, p, valid, span, height=height,
+                                   width=width, n_bins=n_bins,
+                                   binning=binning)
+  size = 2 * n_bins * height * width
+  # One flat 1-D scatter is ~2x faster than a 3-D one on the CPU;
+  # dropped events get an out-of-range index and `mode='drop'`.
+  idx = jnp.where(keep, (ch * height + y) * width + x, size)
+  hist = _count(idx, size, clip, accumulate)
   return hist.reshape(2 * n_bins, height, width)
 
 
@@ -293,7 +314,8 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
 def stacked_histogram_batch(events: Mapping[str, jax.Array],
                             t_end: jax.Array, *, height: int, width: int,
                             n_bins: int = 10, clip: int = 10,
-                            binning: str = "window") -> jax.Array:
+                            binning: str = "window",
+                            channels_last: bool = False) -> jax.Array:
   """`stacked_histogram_jax` over leading batch axes (e.g. [B, L, N]).
 
   Args:
@@ -301,15 +323,41 @@ def stacked_histogram_batch(events: Mapping[str, jax.Array],
       'p', 'valid', each [..., N] (`padding.pad_events` rows, stacked).
     t_end: int32 [...] (or scalar) window lengths in microseconds.
     height, width, n_bins, clip, binning: as in `stacked_histogram_jax`.
+    channels_last: return [..., H, W, 2 * n_bins] (the detector's NHWC
+      input) instead of [..., 2 * n_bins, H, W]: the same counts, made by
+      one flat scatter over the whole batch straight into that layout.
 
   Returns:
-    uint8 [..., 2 * n_bins, H, W].
+    uint8 [..., 2 * n_bins, H, W], or [..., H, W, 2 * n_bins] with
+    `channels_last`.
   """
+  _check_static(height, width, n_bins, clip, binning)
   lead = events["t"].shape[:-1]
   t_end = jnp.broadcast_to(jnp.asarray(t_end, jnp.int32), lead)
-  fn = functools.partial(stacked_histogram_jax, height=height, width=width,
-                         n_bins=n_bins, clip=clip, binning=binning)
+  windows = math.prod(lead)
+  per_window = 2 * n_bins * height * width
+  if not channels_last or windows * per_window >= 1 << 31:
+    fn = functools.partial(stacked_histogram_jax, height=height, width=width,
+                           n_bins=n_bins, clip=clip, binning=binning)
+    for _ in lead:
+      fn = jax.vmap(fn)
+    hist = fn(events["t"], events["x"], events["y"], events["p"],
+              events["valid"], t_end)
+    return jnp.moveaxis(hist, -3, -1) if channels_last else hist
+  # Channels last, as one scatter: a vmapped scatter carries the batch
+  # position as extra index columns ([N_all, 3] int32 for [B, L, N]) that
+  # XLA:CPU builds and reads per event, and the channel-first result would
+  # still need a transpose; a flat index `((w H + y) W + x) C + channel`
+  # over the whole batch (window w) needs neither. Same counts.
+  fn = functools.partial(_event_channels, height=height, width=width,
+                         n_bins=n_bins, binning=binning)
   for _ in lead:
     fn = jax.vmap(fn)
-  return fn(events["t"], events["x"], events["y"], events["p"],
-            events["valid"], t_end)
+  ch, x, y, keep = fn(events["t"].astype(jnp.int32), events["x"],
+                      events["y"], events["p"], events["valid"], t_end)
+  window = jnp.arange(windows, dtype=jnp.int32).reshape(lead + (1,))
+  size = windows * per_window
+  c = 2 * n_bins
+  idx = jnp.where(keep, ((window * height + y) * width + x) * c + ch, size)
+  hist = _count(idx.reshape(-1), size, clip, "auto")
+  return hist.reshape(lead + (height, width, c))

@@ -219,3 +219,27 @@ def test_bad_input():
       hist(ev, H, W, 0, t_end)
   with pytest.raises(ValueError, match="too long"):
     hist(ev, H, W, 0, 10_000_000)
+
+
+@pytest.mark.parametrize("binning", ["window", "rvt"])
+def test_batch_channels_last_is_the_transposed_batch(binning):
+  """One flat scatter over the whole batch straight into [..., H, W, C]
+  gives the vmapped per-window histograms, transposed, exactly."""
+  rng = np.random.default_rng(4)
+  b, l, n = 2, 3, 512
+  spans = rng.integers(1_000, 60_000, (b, l))
+  evs = [[_random_events(rng, int(rng.integers(0, n)), -500, spans[i, j]
+                         + 500) for j in range(l)] for i in range(b)]
+  # Several events per cell, so clipping at 3 matters.
+  pads = [[padding.pad_events(e, n, 0) for e in row] for row in evs]
+  batch = {k: np.stack([np.stack([p[k] for p in row]) for row in pads])
+           for k in pads[0][0]}
+  kw = dict(height=H, width=W, n_bins=4, clip=3, binning=binning)
+  first = jax.jit(functools.partial(histogram.stacked_histogram_batch,
+                                    **kw))(batch, spans.astype(np.int32))
+  last = jax.jit(functools.partial(histogram.stacked_histogram_batch,
+                                   channels_last=True, **kw))(
+                                       batch, spans.astype(np.int32))
+  assert last.shape == (b, l, H, W, 8) and last.dtype == np.uint8
+  np.testing.assert_array_equal(last, np.moveaxis(np.asarray(first), 2, -1))
+  assert np.asarray(last).max() == 3
