@@ -20,6 +20,7 @@ import math
 from typing import Any, Sequence, Tuple
 
 import jax
+import jax.numpy as jnp
 from flax import linen as nn
 
 from evdg.models import attention
@@ -76,23 +77,17 @@ class ConvDownsample(nn.Module):
   Attributes:
     dim: output channels.
     stride: 4 for stage 1 (7x7), 2 later (3x3).
-    extra_pad: (rows, columns) of zeros added bottom / right besides the
-      conv's own k//2 (the backbone's padding to a multiple of 32, done by
-      the conv rather than as a padded copy of the input).
   """
   dim: int
   stride: int
-  extra_pad: Tuple[int, int] = (0, 0)
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    """Args: x float32 [N, H, W, C_in]. Returns: [N, (H + extra_pad[0]) / s,
-    (W + extra_pad[1]) / s, dim]."""
+    """Args: x float32 [N, H, W, C_in]. Returns: [N, H/s, W/s, dim]."""
     k = 2 * (self.stride - 1) + 1
     p = k // 2
-    eh, ew = self.extra_pad
     x = nn.Conv(self.dim, (k, k), strides=(self.stride, self.stride),
-                padding=((p, p + eh), (p, p + ew)), use_bias=False,
+                padding=((p, p), (p, p)), use_bias=False,
                 kernel_init=init_lib.torch_kernel_init, name="conv")(x)
     return nn.LayerNorm(epsilon=attention.LN_EPS, name="norm")(x)
 
@@ -163,8 +158,6 @@ class RecurrentStage(nn.Module):
     lstm_scan: see make_temporal.
     s5_kwargs: see make_temporal.
     layer_scale_init: initial LayerScale gamma of the attention blocks.
-    extra_pad: zero rows / columns the downsample adds bottom / right
-      (stage 1: up to the padded input size).
   """
   dim: int
   stride: int
@@ -174,7 +167,6 @@ class RecurrentStage(nn.Module):
   lstm_scan: bool = False
   s5_kwargs: Any = None
   layer_scale_init: float = attention.LAYER_SCALE_INIT
-  extra_pad: Tuple[int, int] = (0, 0)
 
   @nn.compact
   def __call__(self, x: jax.Array, state: Any,
@@ -190,8 +182,7 @@ class RecurrentStage(nn.Module):
     """
     l, b = x.shape[:2]
     y = x.reshape((l * b,) + x.shape[2:])
-    y = ConvDownsample(self.dim, self.stride, tuple(self.extra_pad),
-                       name="downsample")(y)
+    y = ConvDownsample(self.dim, self.stride, name="downsample")(y)
     # The downsample ends in a LayerNorm, so the window block skips its own.
     y = attention.PartitionAttentionBlock(
         "window", self.partition_size, self.dim_head, skip_first_norm=True,
@@ -272,9 +263,8 @@ class RecurrentBackbone(nn.Module):
                        f"{len(state)}")
     h, w = x.shape[2:4]
     hp, wp = padded_hw(h, w, self.partition_split)
-    # The zero padding to (hp, wp) is the stage-1 conv's (extra bottom /
-    # right padding): the same numbers without a padded copy of the input,
-    # which XLA:CPU made twice per training step (forward, weight gradient).
+    if (hp, wp) != (h, w):
+      x = jnp.pad(x, ((0, 0), (0, 0), (0, hp - h), (0, wp - w), (0, 0)))
     psize = partition_size(hp, wp, self.partition_split)
     feats, new_state = [], []
     for i, dim in enumerate(self.stage_dims):
@@ -282,7 +272,6 @@ class RecurrentBackbone(nn.Module):
           dim, STRIDES[0] if i == 0 else 2, self.dim_head, psize,
           temporal=self.temporal, lstm_scan=self.lstm_scan,
           s5_kwargs=self.s5_kwargs, layer_scale_init=self.layer_scale_init,
-          extra_pad=(hp - h, wp - w) if i == 0 else (0, 0),
           name=f"stage{i + 1}")(x, state[i], reset)
       feats.append(x)
       new_state.append(s)

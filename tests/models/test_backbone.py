@@ -202,20 +202,3 @@ def test_split_gates_keeps_the_gradients(monkeypatch):
         params, x, state)
   for a, b_ in zip(jax.tree.leaves(out[True]), jax.tree.leaves(out[False])):
     np.testing.assert_allclose(a, b_, rtol=1e-6, atol=1e-6)
-
-
-def test_padding_inside_the_stem_is_padding_the_input():
-  """The zero padding to a multiple of 32, done by the stage-1 conv, gives
-  the features and the new state of the explicitly padded input."""
-  model = _tiny()
-  h, w = 50, 70
-  hp, wp = bb.padded_hw(h, w)
-  x = jax.random.uniform(jax.random.key(4), (2, 1, h, w, 4)) * 3
-  padded = jnp.pad(x, ((0, 0), (0, 0), (0, hp - h), (0, wp - w), (0, 0)))
-  state = model.initial_state(1, h, w)
-  reset = jnp.ones((2, 1), bool)
-  variables = _jit(model.init)(jax.random.key(0), x, state, reset)
-  got = _jit(model.apply)(variables, x, state, reset)
-  want = _jit(model.apply)(variables, padded, state, reset)
-  for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
