@@ -147,8 +147,11 @@ def bench_train(name: str, height: int, width: int, repeats: int,
             "state": jax.lax.stop_gradient(new_state)}, loss
 
   t0 = time.perf_counter()
-  compiled = jax.jit(train_step, donate_argnums=(0,)).lower(
-      train, x, reset).compile()
+  # The trainer's XLA options (evdg.train.jit_train_step).
+  options = runtime.train_compiler_options(jax.default_backend())
+  compiled = jax.jit(train_step, donate_argnums=(0,),
+                     compiler_options=options or None).lower(
+                         train, x, reset).compile()
   compile_s = time.perf_counter() - t0
   carry = {"train": train}
 

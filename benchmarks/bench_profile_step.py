@@ -5,17 +5,22 @@ over L steps, YOLOX/SimOTA loss, gradients, clip, Adam) for one of
 `bench_train`'s rows, runs it under `jax.profiler` and reads the per-thunk
 events of XLA's CPU runtime from the trace. Each executed HLO instruction
 (a fusion, a matmul/conv call, a copy, a loop) is attributed through its
-`op_name` metadata in the compiled HLO to
+metadata in the compiled HLO (the JAX `op_name` and the Python call stack
+of its `stack_frame_id`) to
 
   part      histogram | augment | stage1..4 / downsample, window, grid,
-            temporal | neck (fpn) | head | loss (SimOTA + terms) | optimizer
-            | other
+            temporal | backbone (other: the input padding) | neck (fpn) |
+            head | loss (SimOTA + terms) | optimizer | other (instructions
+            without metadata: mostly layout copies XLA inserted)
   pass      forward or backward (a `transpose(` in the op name is JAX's
             reverse-mode pass)
 
-and the table shows the busy milliseconds per (part, pass), their share of
-all busy time, XLA's FLOP estimate per part, and how many of the cores
-were busy on average (busy time / wall time of the step).
+and the table shows the busy milliseconds per (part, pass) and their share
+of all busy time. The header gives the step's wall time, the process's CPU
+time per step (cores used = CPU / wall, all threads: the measure of thread
+use) and the busy time of the thunks. Busy time undercounts work XLA runs
+asynchronously (its own Eigen convolutions return at once and finish on
+the intra-op pool): a gap in the trace after such a thunk is its time.
 
   ./run.sh bench profile_step                       # the default CPU row
   ./run.sh bench profile_step --row=rvt_t --steps=3
@@ -31,6 +36,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import tempfile
 import time
 
@@ -44,41 +50,92 @@ from evdg import sharding
 
 ROWS = {name.split()[0]: (arg, h, w) for name, arg, h, w in bench_train.ROWS}
 
-_PARTS = (
-    ("histogram", ("event_histograms", "stacked_histogram")),
-    ("augment", ("augment_row", "apply_params", "sample_params")),
-    ("neck", ("/fpn/",)),
-    ("head", ("/head/",)),
-    ("loss", ("yolox_loss", "simota", "losses.py")),
-    ("optimizer", ("adam", "clip", "tree.norm", "optax")),
+# Parts by the source file of the innermost repository frame of an
+# instruction's call stack (op names carry module paths, not functions).
+_FILES = (
+    ("histogram", ("evdg/events/histogram.py", "evdg/model_input.py")),
+    ("augment", ("evdg/augment.py",)),
+    ("loss", ("evdg/losses.py", "evdg/boxes.py")),
+    ("optimizer", ("optax/", "evdg/optim.py")),
 )
 _STAGE = re.compile(r"backbone/(stage\d)/(downsample|window_block|grid_block|"
                     r"temporal)")
-_META = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?"
-                   r"op_name=\"([^\"]*)\"")
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=\s")
+_OP_NAME = re.compile(r'metadata=\{[^}]*?op_name="([^"]*)"')
+_FRAME = re.compile(r"metadata=\{[^}]*?stack_frame_id=(\d+)")
 
 
-def classify(op_name: str) -> tuple[str, str]:
-  """(part, pass) of an HLO op from its JAX `op_name` metadata."""
+def classify(op_name: str, files: tuple[str, ...] = ()) -> tuple[str, str]:
+  """(part, pass) of an HLO op from its JAX `op_name` and the source files
+  of its call stack (innermost first)."""
   pas = "backward" if "transpose(" in op_name else "forward"
   m = _STAGE.search(op_name)
   if m:
     return f"{m.group(1)}/{m.group(2).replace('_block', '')}", pas
-  for part, keys in _PARTS:
-    if any(k in op_name for k in keys):
+  for name, part in (("/fpn/", "neck"), ("/head/", "head")):
+    if name in op_name:
       return part, pas
+  for f in files:
+    for part, keys in _FILES:
+      if any(k in f for k in keys):
+        return part, pas
   if "backbone" in op_name:
     return "backbone (other)", pas
+  if files and files[0].endswith("evdg/train.py"):
+    return "train step (other)", pas
   return "other", pas
 
 
-def hlo_op_names(hlo_text: str) -> dict[str, str]:
-  """Instruction name -> op_name metadata, from compiled HLO text."""
+def _stack_files(hlo_text: str) -> dict[int, tuple[str, ...]]:
+  """stack_frame_id -> source files of the call stack, innermost first,
+  from the FileNames / FileLocations / StackFrames tables that close a
+  compiled module's text."""
+  files, locations, frames, table = {}, {}, {}, None
+  for line in hlo_text.splitlines():
+    s = line.strip()
+    if s in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+      table = s
+      continue
+    m = re.match(r"(\d+) (.*)", s)
+    if table is None or not m:
+      if _INSTR.match(line):
+        table = None
+      continue
+    i, rest = int(m.group(1)), m.group(2)
+    fields = dict(re.findall(r"(\w+)=(\d+)", rest))
+    if table == "FileNames":
+      files[i] = rest.strip('"')
+    elif table == "FileLocations" and "file_name_id" in fields:
+      locations[i] = int(fields["file_name_id"])
+    elif table == "StackFrames" and "file_location_id" in fields:
+      frames[i] = (int(fields["file_location_id"]),
+                   int(fields["parent_frame_id"]))
+  out = {}
+  for start in frames:
+    stack, fid, seen = [], start, set()
+    while fid in frames and fid not in seen:
+      seen.add(fid)
+      loc, parent = frames[fid]
+      stack.append(files.get(locations.get(loc), "?"))
+      fid = parent
+    out[start] = tuple(stack)
+  return out
+
+
+def hlo_metadata(hlo_text: str) -> dict[str, tuple[str, tuple[str, ...]]]:
+  """Instruction name -> (op_name, source files of its call stack), from
+  compiled HLO text."""
+  files_of = _stack_files(hlo_text)
   out = {}
   for line in hlo_text.splitlines():
-    m = _META.match(line)
-    if m:
-      out[m.group(1)] = m.group(2)
+    m = _INSTR.match(line)
+    if not m:
+      continue
+    op = _OP_NAME.search(line)
+    frame = _FRAME.search(line)
+    out[m.group(1)] = (op.group(1) if op else "",
+                       files_of.get(int(frame.group(1)), ()) if frame
+                       else ())
   return out
 
 
@@ -88,8 +145,9 @@ def build(row: str):
   return step, state, batches, mesh
 
 
-def thunk_times(trace_dir: str) -> dict[str, float]:
-  """Busy microseconds per executed HLO instruction in a written trace."""
+def thunk_events(trace_dir: str) -> list[tuple[str, float, float, str]]:
+  """(HLO instruction, start us, duration us, run id) of every executed
+  thunk in a written trace."""
   files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"),
                     recursive=True)
   if not files:
@@ -97,12 +155,32 @@ def thunk_times(trace_dir: str) -> dict[str, float]:
   with gzip.open(files[0]) as f:
     tr = json.load(f)
   events = tr["traceEvents"] if isinstance(tr, dict) else tr
-  busy = collections.Counter()
+  out = []
   for e in events:
     args = e.get("args") or {}
     if e.get("ph") == "X" and "hlo_op" in args:
-      busy[args["hlo_op"]] += float(e.get("dur", 0.0))
-  return dict(busy)
+      out.append((args["hlo_op"], float(e["ts"]), float(e.get("dur", 0.0)),
+                  str(args.get("run_id", ""))))
+  return out
+
+
+def idle_after(events: list[tuple[str, float, float, str]]
+               ) -> dict[str, float]:
+  """Microseconds inside each run (step) with no thunk running, by the
+  thunk that ended last before each gap (an asynchronous one: its work
+  still running, or the runtime between thunks)."""
+  idle = collections.Counter()
+  runs = collections.defaultdict(list)
+  for op, ts, dur, run in events:
+    runs[run].append((ts, dur, op))
+  for run_events in runs.values():
+    end, last = None, None
+    for ts, dur, op in sorted(run_events):
+      if end is not None and ts > end:
+        idle[last] += ts - end
+      if end is None or ts + dur > end:
+        end, last = ts + dur, op
+  return dict(idle)
 
 
 FLAGS = flags.FlagValues()
@@ -120,39 +198,56 @@ def main(argv=None):
   step, state, batches, mesh = build(args.row)
   _, b = next(batches)
   batch = sharding.shard_batch(b, mesh)
+  # The jitted step's own compiler options (runtime.train_compiler_options)
+  # come with it through lower().
   compiled = step.lower(state, batch).compile()
-  names = hlo_op_names(compiled.as_text())
+  meta = hlo_metadata(compiled.as_text())
   cost = compiled.cost_analysis()
   if isinstance(cost, (list, tuple)):
     cost = cost[0] if cost else {}
-  state, m = step(state, batch)  # warm-up (and the compile, if not cached)
+  state, m = compiled(state, batch)  # warm-up
   jax.block_until_ready(m)
   batch_list = []
   for _ in range(args.steps):
     _, b = next(batches)
     batch_list.append(sharding.shard_batch(b, mesh))
+  # Unprofiled first: wall and CPU time (all threads) per step.
+  walls, cpus = [], []
+  for b in batch_list:
+    t0, c0 = time.perf_counter(), time.process_time()
+    state, m = compiled(state, b)
+    jax.block_until_ready(m)
+    walls.append(time.perf_counter() - t0)
+    cpus.append(time.process_time() - c0)
+  wall, cpu = statistics.median(walls), statistics.median(cpus)
   trace_dir = tempfile.mkdtemp(prefix="evdg_profile_")
   try:
-    jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
-    t0 = time.perf_counter()
+    jax.profiler.start_trace(trace_dir)
     for b in batch_list:
-      state, m = step(state, b)
+      state, m = compiled(state, b)
       jax.block_until_ready(m)
-    wall = (time.perf_counter() - t0) / args.steps
     jax.profiler.stop_trace()
-    busy = thunk_times(trace_dir)
+    events = thunk_events(trace_dir)
   finally:
     shutil.rmtree(trace_dir, ignore_errors=True)
+  busy = collections.Counter()
+  for op, _, dur, _ in events:
+    busy[op] += dur / args.steps
+  idle = collections.Counter(
+      {op: us / args.steps for op, us in idle_after(events).items()})
   per = collections.Counter()
   for op, us in busy.items():
-    per[classify(names.get(op, op))] += us / args.steps
+    per[classify(*meta.get(op, ("", ())))] += us
   total = sum(per.values())
   print(f"jax {jax.__version__}, row {args.row} {ROWS[args.row]}, "
-        f"allocator {runtime.active_allocator()}, {os.cpu_count()} cores")
-  print(f"step wall {1e3 * wall:.0f} ms (median-free mean of {args.steps}, "
-        f"profiler on); busy {total / 1e3:.0f} ms -> {total / 1e6 / wall:.2f}"
-        f" cores busy on average; XLA estimate "
-        f"{float(cost.get('flops', 0)) / 1e9:.1f} GFLOP, "
+        f"allocator {runtime.active_allocator()}, {os.cpu_count()} cores, "
+        f"load {os.getloadavg()[0]:.2f}, compiler options "
+        f"{runtime.train_compiler_options(jax.default_backend())}")
+  print(f"step wall {1e3 * wall:.0f} ms, CPU {1e3 * cpu:.0f} ms = "
+        f"{cpu / wall:.2f} cores (medians of {args.steps}, unprofiled); "
+        f"profiled: thunks busy {total / 1e3:.0f} ms, no thunk running "
+        f"{sum(idle.values()) / 1e3:.0f} ms per step; XLA "
+        f"estimate {float(cost.get('flops', 0)) / 1e9:.1f} GFLOP, "
         f"{float(cost.get('bytes accessed', 0)) / 1e9:.2f} GB accessed")
   print(f"{'part':<22} {'forward ms':>10} {'backward ms':>11} {'share':>6}")
   parts = sorted({p for p, _ in per}, key=lambda p: -(
@@ -160,11 +255,13 @@ def main(argv=None):
   for p in parts:
     f, bw = per[(p, "forward")] / 1e3, per[(p, "backward")] / 1e3
     print(f"{p:<22} {f:10.1f} {bw:11.1f} {100 * (f + bw) * 1e3 / total:5.1f}%")
+  print("no thunk running after (asynchronous work), ms per step: "
+        + ", ".join(f"{op} ({classify(*meta.get(op, ('', ())))[0]}) "
+                    f"{us / 1e3:.1f}" for op, us in idle.most_common(4)))
   if args.top:
     print(f"\ntop {args.top} HLO instructions (ms per step):")
-    for op, us in sorted(busy.items(), key=lambda kv: -kv[1])[:args.top]:
-      print(f"{us / 1e3 / args.steps:8.1f}  {op:<28} "
-            f"{names.get(op, '?')[:110]}")
+    for op, us in busy.most_common(args.top):
+      print(f"{us / 1e3:8.1f}  {op:<28} {meta.get(op, ('?',))[0][:110]}")
 
 
 if __name__ == "__main__":

@@ -21,8 +21,9 @@ from evdg.events import histogram
 
 
 def event_histograms(batch, *, height: int, width: int, n_bins: int,
-                     clip: int, binning: str) -> jax.Array:
-  """Padded events [B, L, N] -> float32 model input [B, L, H, W, 2*n_bins].
+                     clip: int, binning: str,
+                     dtype: jnp.dtype | None = jnp.float32) -> jax.Array:
+  """Padded events [B, L, N] -> model input [B, L, H, W, 2*n_bins].
 
   Args:
     batch: a collated batch with `events` ({t, x, y, p, valid}, each
@@ -31,6 +32,10 @@ def event_histograms(batch, *, height: int, width: int, n_bins: int,
       `clip` and `binning` were the preprocessing's business).
     height, width: the input size in pixels.
     n_bins, clip, binning: the histogram settings (`config.data`).
+    dtype: of the result, float32 (what the detector takes), or None for
+      the counts as made (uint8; given histograms keep their dtype): the
+      training step augments those, a quarter of the bytes, and casts
+      after.
 
   Raises:
     ValueError: given histograms whose shape is not [.., 2 n_bins, height,
@@ -44,11 +49,11 @@ def event_histograms(batch, *, height: int, width: int, n_bins: int,
       raise ValueError(f"given histograms are [C, H, W] = "
                        f"{tuple(given.shape[2:])}, the model expects "
                        f"{want} (data.n_bins={n_bins})")
-    return jnp.moveaxis(given, 2, -1).astype(jnp.float32)
+    return jnp.moveaxis(given, 2, -1).astype(dtype or given.dtype)
   hist = histogram.stacked_histogram_batch(
       batch["events"], batch["window_us"], height=height, width=width,
       n_bins=n_bins, clip=clip, binning=binning, channels_last=True)
-  return hist.astype(jnp.float32)
+  return hist if dtype is None else hist.astype(dtype)
 
 
 def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:

@@ -69,9 +69,11 @@ def make_train_step(config, model, tx, schedule, height, width):
 
   def step_fn(state: train_state_lib.TrainState, batch):
     seq_len = batch["window_us"].shape[1]
+    # The counts stay uint8 through the augmentation (a gather and a mask,
+    # exact in any dtype): a quarter of the bytes to move.
     x = model_input.event_histograms(batch, height=height, width=width,
                                      n_bins=dc.n_bins, clip=dc.clip,
-                                     binning=dc.binning)
+                                     binning=dc.binning, dtype=None)
     boxes, box_valid = batch["boxes"], batch["box_valid"]
     if aug_random.enabled:
       # One transform per row, drawn from the row's sequence seed: stream
@@ -88,7 +90,7 @@ def make_train_step(config, model, tx, schedule, height, width):
                                         aug_random.min_box_size)
       x, boxes, box_valid = jax.vmap(augment_row)(
           batch["aug_seed"], batch["stream_row"], x, boxes, box_valid)
-    x = jnp.swapaxes(x, 0, 1)  # [L, B, H, W, C]
+    x = jnp.swapaxes(x, 0, 1).astype(jnp.float32)  # [L, B, H, W, C]
     reset = model_input.reset_mask(batch["reset"], seq_len)
     # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
     gt = boxes_lib.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
