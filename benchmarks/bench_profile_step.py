@@ -139,6 +139,45 @@ def hlo_metadata(hlo_text: str) -> dict[str, tuple[str, tuple[str, ...]]]:
   return out
 
 
+_KINDS = (("convolution", "convolution"), ("dot", "matrix product"),
+          ("scatter", "scatter"), ("gather", "gather"),
+          ("reduce", "reduction"), ("reduce-window", "reduction"))
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_OPCODE = re.compile(r"^\s*(?:ROOT\s+)?%[\w.\-]+\s*=\s*\S+\s+([\w\-]+)\(")
+
+
+def hlo_kinds(hlo_text: str) -> dict[str, str]:
+  """Instruction name -> what it computes: convolution, matrix product,
+  scatter, gather, reduction, transpose / copy (data movement only) or
+  element-wise, from the opcodes inside each fusion's computation."""
+  bodies, current = {}, None
+  for line in hlo_text.splitlines():
+    m = _COMPUTATION.match(line)
+    if m and not line.startswith(" "):
+      current = m.group(1)
+      bodies[current] = set()
+      continue
+    m = _OPCODE.match(line)
+    if m and current is not None:
+      bodies[current].add(m.group(1))
+  moves = {"parameter", "bitcast", "copy", "transpose", "reshape", "slice",
+           "concatenate", "pad", "broadcast", "constant", "tuple",
+           "get-tuple-element", "dynamic-slice", "dynamic-update-slice"}
+  out = {}
+  for line in hlo_text.splitlines():
+    m = _INSTR.match(line)
+    op = _OPCODE.match(line)
+    if not m or not op:
+      continue
+    called = re.search(r"calls=%([\w.\-]+)", line)
+    ops = bodies.get(called.group(1), set()) if called else {op.group(1)}
+    kind = next((k for opcode, k in _KINDS if opcode in ops), None)
+    if kind is None:
+      kind = "transpose / copy" if ops <= moves else "element-wise"
+    out[m.group(1)] = kind
+  return out
+
+
 def build(row: str):
   """(jitted step, state, batch iterator, mesh) of a bench_train row."""
   step, state, batches, mesh, _ = bench_train.build_row(*ROWS[row])
@@ -202,6 +241,7 @@ def main(argv=None):
   # come with it through lower().
   compiled = step.lower(state, batch).compile()
   meta = hlo_metadata(compiled.as_text())
+  kinds = hlo_kinds(compiled.as_text())
   cost = compiled.cost_analysis()
   if isinstance(cost, (list, tuple)):
     cost = cost[0] if cost else {}
@@ -255,6 +295,12 @@ def main(argv=None):
   for p in parts:
     f, bw = per[(p, "forward")] / 1e3, per[(p, "backward")] / 1e3
     print(f"{p:<22} {f:10.1f} {bw:11.1f} {100 * (f + bw) * 1e3 / total:5.1f}%")
+  by_kind = collections.Counter()
+  for op, us in busy.items():
+    by_kind[kinds.get(op, "element-wise")] += us
+  print("by kind, ms per step (share): " + ", ".join(
+      f"{k} {us / 1e3:.0f} ({100 * us / total:.0f} %)"
+      for k, us in by_kind.most_common()))
   print("no thunk running after (asynchronous work), ms per step: "
         + ", ".join(f"{op} ({classify(*meta.get(op, ('', ())))[0]}) "
                     f"{us / 1e3:.1f}" for op, us in idle.most_common(4)))

@@ -39,8 +39,8 @@ class PointwiseConv(nn.Module):
   weight gradient of a convolution is itself a convolution, which XLA:CPU
   runs on transposed activations ([C_in, H, W, N] with an H x W window);
   in the default training step the 1x1 layers' weight gradients took
-  ~10 % of the step, a matrix product over the N * H * W rows a fraction
-  of that (benchmarks/RESULTS.md, 2026-12-17).
+  10-15 % of the step, a matrix product over the N * H * W rows a small
+  fraction of that (benchmarks/RESULTS.md, 2026-12-17).
 
   Attributes:
     features: output channels.

@@ -231,14 +231,14 @@ def test_fast_formulations_keep_the_first_step_numbers(monkeypatch):
   sliced gates and XLA's defaults. The default CPU model (E = 16) on a
   64 x 96 input, L = 2 (RVT runs the head on every training step), the
   YOLOX loss against a few boxes."""
-  from configs import common  # pylint: disable=g-import-not-at-top
+  from configs import joint  # pylint: disable=g-import-not-at-top
   from evdg import losses  # pylint: disable=g-import-not-at-top
   from evdg import runtime  # pylint: disable=g-import-not-at-top
   from evdg.models import lstm  # pylint: disable=g-import-not-at-top
   from evdg.models import pafpn  # pylint: disable=g-import-not-at-top
 
   h, w, b, steps = 64, 96, 2, 2
-  model = det.from_config(common._model("rvt", "cpu", "cpu"))  # pylint: disable=protected-access
+  model = det.from_config(joint.get_config("").model)  # the default run's
   x = jax.random.randint(jax.random.key(5), (steps, b, h, w, 20), 0,
                          11).astype(jnp.float32)
   s0 = model.initial_state(b, h, w)

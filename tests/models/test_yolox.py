@@ -12,6 +12,7 @@ from flax import linen as nn
 from evdg.models import pafpn
 from evdg.models import postprocess as pp
 from evdg.models import yolox_head as yh
+from evdg.models.init import torch_bias_init, torch_kernel_init
 
 
 def _count(tree) -> int:
@@ -219,7 +220,6 @@ def test_nms_is_class_aware_and_thresholds():
 def test_pointwise_conv_is_nn_conv(use_bias):
   """PointwiseConv (a matrix product) has nn.Conv's parameters, initial
   values and outputs, and the same input and kernel gradients."""
-  from evdg.models.init import torch_bias_init, torch_kernel_init  # pylint: disable=g-import-not-at-top
   x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 5, 7, 12)),
                   jnp.float32)
   kw = dict(use_bias=use_bias, kernel_init=torch_kernel_init,
