@@ -29,6 +29,8 @@ def sweep(add, arg=None):
     mix = common.mixture(name)
     add(name=f"mixture_{name}", **{"mixture.names": mix.names,
                                    "mixture.weights": mix.weights})
-  # The H2 regulariser exists for the S5 layers only: SSMS runs.
-  for w in (0.0, 1e-4, 1e-3, 1e-2):
+  # The H2 regulariser exists for the S5 layers only: SSMS runs. At init
+  # the band energy is ~2.7e-4 against a loss of ~10 (docs/models.md): the
+  # weights below make the term 0, 0.03, 0.3 and 3 % of the initial loss.
+  for w in (0.0, 1e1, 1e2, 1e3):
     add(name=f"h2_{w:g}", arg="backbone=ssms", **{"loss.h2_weight": w})

@@ -120,6 +120,27 @@ def test_smoke_ssms_static_with_h2(smoke_data, tmp_path):
   assert cfg.mixture.names == "base" and cfg.loss.h2_weight > 0
   out = train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
   _check_run(tmp_path, out, TRAIN_KEYS | {"train/h2"})
+  # The H2 report of the run: every S5 layer, trained and initial energies
+  # from the same closed form the loss uses, the term's share of the loss.
+  from experiments import h2_report  # pylint: disable=g-import-not-at-top
+  from evdg.models import h2 as h2_lib  # pylint: disable=g-import-not-at-top
+  rec = h2_report.report(tmp_path, "last")
+  assert sorted(rec["per_layer"]) == [f"backbone/stage{i}/temporal/s5"
+                                      for i in range(1, 5)]
+  for v in rec["per_layer"].values():
+    assert 0 < v["band"] < v["full"] and 0 < v["band_init"] < v["full_init"]
+  _, _, variables, _, _ = checkpoint.load_trained(tmp_path, "last")
+  s5c = cfg.model.backbone.s5
+  want = h2_lib.h2_regularizer(variables["params"], tuple(cfg.loss.h2_band),
+                               1.0, s5c.step_scale, s5c.discretization)
+  np.testing.assert_allclose(rec["band"], float(want), rtol=1e-5)
+  assert rec["band"] != rec["band_init"]  # training moved the poles
+  rows = [r for r in metrics_log.read_metrics(tmp_path / "metrics.jsonl")
+          if "train/h2" in r]
+  np.testing.assert_allclose(rec["loss_share_last"], cfg.loss.h2_weight
+                             * rows[-1]["train/h2"]
+                             / rows[-1]["train/total_loss"], rtol=1e-6)
+  assert "| " + cfg.name + " |" in h2_report.table([rec])
 
 
 def test_killed_run_resumes_to_the_same_numbers(smoke_data, joint_run,
