@@ -57,8 +57,8 @@ def test_sweep_dry_run_lists_the_mixture_ablation_and_h2_runs(tmp_path):
   names = [line.split("--workdir=")[1].split()[0] for line in out]
   assert [pathlib.Path(n).name for n in names] == [
       "mixture_joint", "mixture_static", "mixture_joint_no_fov",
-      "mixture_joint_no_threshold", "h2_0", "h2_10", "h2_100",
-      "h2_1000"]
+      "mixture_joint_no_threshold", "h2_0", "h2_1", "h2_10",
+      "h2_100"]
   assert "--config.mixture.names=base " in out[1] + " "
   assert "e7" not in out[2].split("mixture.names=")[1].split()[0]
   assert "e1," not in out[3].split("mixture.names=")[1].split()[0]
