@@ -132,6 +132,23 @@ def matches_path(workdir, split: str, config: str,
           f"{_matches_prefix(split, window_ms)}_{config}.npz")
 
 
+def _same_step_results(path: pathlib.Path, meta: dict) -> dict:
+  """The per-configuration results of an existing results file that was
+  written for the same checkpoint step (and model input) as `meta`: an
+  evaluation of some configurations adds to them instead of dropping the
+  others. {} when there is no such file, or it is of another step."""
+  if not path.exists() or meta.get("step") is None:
+    return {}
+  try:
+    old = json.loads(path.read_text())
+  except (OSError, ValueError):
+    return {}
+  om = old.get("meta", {})
+  same = all(om.get(k) == meta.get(k) for k in ("step", "name", "height",
+                                                 "width", "window_ms"))
+  return dict(old.get("per_config", {})) if same else {}
+
+
 def write_results(workdir, per_config: dict, meta: dict,
                   matches: dict | None = None) -> dict:
   """Writes <stem>.json and <stem>.md into `workdir` (see results_stem;
@@ -142,23 +159,35 @@ def write_results(workdir, per_config: dict, meta: dict,
   or, when None, from `per_config.matches` (a `ConfigResults`). The split's
   older record files are removed first: records on disk always belong to
   the results beside them.
+
+  An existing file of the same checkpoint step (`meta["step"]`, same run
+  name, input size and window) keeps the configurations this evaluation
+  does not cover, with their record files: evaluating one configuration
+  again (e.g. `experiments.frequency` at the trained window) adds to a
+  run's results instead of dropping the rest. A file of another step is
+  replaced whole.
   """
   workdir = pathlib.Path(workdir)
   split, window_ms = meta.get("split", "test"), meta.get("window_ms")
+  stem = results_stem(split, window_ms)
+  path = workdir / f"{stem}.json"
+  kept = _same_step_results(path, meta)
   if matches is None:
     matches = getattr(per_config, "matches", None) or {}
   prefix = _matches_prefix(split, window_ms)
+  kept = {k: v for k, v in kept.items() if k not in per_config}
   for old in (workdir / "matches").glob(f"{prefix}_*.npz"):
-    old.unlink()
+    # Records of the configurations kept from the file stay with them.
+    if old.stem[len(prefix) + 1:] not in kept:
+      old.unlink()
   for name, records in matches.items():
     if records is not None and name in per_config:
       coco_matches.save(matches_path(workdir, split, name, window_ms),
                         records)
-  per_config = dict(per_config)
+  per_config = {**kept, **dict(per_config)}
   res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
          "meta": meta}
-  stem = results_stem(split, window_ms)
-  (workdir / f"{stem}.json").write_text(json.dumps(res, indent=2))
+  path.write_text(json.dumps(res, indent=2))
   (workdir / f"{stem}.md").write_text(results_markdown(
       {meta.get("name", workdir.name): res},
       f"Results: {meta.get('name', workdir.name)}"))

@@ -334,6 +334,9 @@ class _Run:
       return None
     res = results_lib.write_results(self.workdir, per_config, {
         "name": c.name, "checkpoint": c.eval.checkpoint,
+        # The step evaluated: what later evaluations (evdg.evaluate,
+        # experiments.frequency) compare to reuse or extend this file.
+        "step": int(self.eval_step),
         "preset": c.data.preset, "height": self.height, "width": self.width,
         "train_mixture": list(self.names), "steps": c.train.steps,
         "split": split},
@@ -342,12 +345,15 @@ class _Run:
     return res
 
   def _eval_variables(self, state):
-    """Variables of the checkpoint chosen by `eval.checkpoint`."""
+    """Variables of the checkpoint chosen by `eval.checkpoint`; records its
+    step in `self.eval_step`."""
     which = self.config.eval.checkpoint
     if which in ("last", "latest"):
       chosen = state
+      self.eval_step = int(state.step)
     else:
-      chosen, _ = self.ckpt.restore(self.ckpt.resolve(which), state)
+      self.eval_step = self.ckpt.resolve(which)
+      chosen, _ = self.ckpt.restore(self.eval_step, state)
     return {"params": chosen.params, "batch_stats": chosen.batch_stats}
 
 
