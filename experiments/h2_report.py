@@ -28,22 +28,28 @@ import json
 import pathlib
 from typing import Any
 
-from absl import app
 from absl import flags
 from absl import logging
 import jax
 import numpy as np
 
 from evdg import checkpoint as ckpt_lib
+from evdg import cli
 from evdg import metrics_log
 from evdg import optim
 from evdg import train_state as train_state_lib
 from evdg.models import h2 as h2_lib
 
-_WORKDIRS = flags.DEFINE_list("workdirs", None, "SSMS training workdirs.")
-_CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
-_OUT = flags.DEFINE_string("out", None, "Output folder (default: the first "
-                           "workdir).")
+# The module's own flags: it is imported beside other experiments (tests,
+# notebooks) whose global flags share these names.
+FLAGS = flags.FlagValues()
+flags.DEFINE_list("workdirs", None, "SSMS training workdirs.",
+                  flag_values=FLAGS)
+flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
+                    flag_values=FLAGS)
+flags.DEFINE_string("out", None, "Output folder (default: the first "
+                    "workdir).", flag_values=FLAGS)
+_PROG = "python -m experiments.h2_report"
 
 FULL_BAND = (0.0, float(np.pi))
 
@@ -128,17 +134,16 @@ def table(records) -> str:
   return "\n".join(lines)
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+def main(argv=None):
+  cli.parse_flags_only(FLAGS, argv, prog=_PROG, doc=__doc__)
   logging.set_verbosity(logging.WARNING)
-  if not _WORKDIRS.value:
-    raise app.UsageError("--workdirs is required")
+  if not FLAGS.workdirs:
+    cli.usage_error(_PROG, "--workdirs is required")
   try:
-    records = [report(wd, _CHECKPOINT.value) for wd in _WORKDIRS.value]
+    records = [report(wd, FLAGS.checkpoint) for wd in FLAGS.workdirs]
   except ValueError as e:
-    raise app.UsageError(str(e)) from None
-  out = pathlib.Path(_OUT.value or _WORKDIRS.value[0])
+    cli.usage_error(_PROG, str(e))
+  out = pathlib.Path(FLAGS.out or FLAGS.workdirs[0])
   out.mkdir(parents=True, exist_ok=True)
   path = out / "h2_report.json"
   path.write_text(json.dumps({"records": records}, indent=1))
@@ -147,4 +152,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  main()

@@ -27,3 +27,11 @@ def test_an_lstm_run_is_refused(monkeypatch, tmp_path):
   with pytest.raises(ValueError, match="no S5 layers"):
     h2_report.report(tmp_path)
 
+
+
+def test_imports_beside_the_other_experiments_and_needs_workdirs(capsys):
+  # Its flags are its own: no clash with experiments.frequency's globals.
+  from experiments import frequency  # pylint: disable=g-import-not-at-top,unused-import
+  with pytest.raises(SystemExit):
+    h2_report.main([])
+  assert "--workdirs is required" in capsys.readouterr().err
