@@ -222,6 +222,12 @@ def test_layer_scale_init_sets_every_gamma():
       det.from_config(cfg)
 
 
+# 3.5 min on 2 cores from a cold cache (two compiles of the default model's
+# whole training step), the slowest test of the suite; each formulation is
+# also checked alone in the default run (test_yolox: PointwiseConv ==
+# nn.Conv; test_backbone: split_gates; test_histogram: NHWC batches;
+# test_runtime: the compiler options). Run with ./run.sh test-slow.
+@pytest.mark.slow
 def test_fast_formulations_keep_the_first_step_numbers(monkeypatch):
   """The training step's speed formulations change no parameter and move
   the loss and its gradients only by float32 rounding: 1x1 convolutions
