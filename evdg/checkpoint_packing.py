@@ -142,7 +142,8 @@ def unpack(packed: dict, abstract_state: Any, layout: dict) -> Any:
   """
   leaves, treedef = jax.tree.flatten(abstract_state)
   apart = set(layout["apart"])
-  offsets = {name: 0 for name in packed["flat"]}
+  flats = {name: np.asarray(a) for name, a in packed["flat"].items()}
+  offsets = {name: 0 for name in flats}
   out = []
   for i, x in enumerate(leaves):
     if i in apart:
@@ -153,15 +154,15 @@ def unpack(packed: dict, abstract_state: Any, layout: dict) -> Any:
       out.append(_place(np.zeros(x.shape, x.dtype), x))
       continue
     name = np.dtype(x.dtype).name
-    if name not in packed["flat"]:
+    if name not in flats:
       raise ValueError(f"the checkpoint packs no {name} array")
-    flat = np.asarray(packed["flat"][name])
+    flat = flats[name]
     start = offsets[name]
     if start + n > flat.shape[0]:
       raise ValueError(f"packed {name} array too short for the state")
     out.append(_place(flat[start:start + n].reshape(x.shape), x))
     offsets[name] = start + n
   for name, used in offsets.items():
-    if used != np.asarray(packed["flat"][name]).shape[0]:
+    if used != flats[name].shape[0]:
       raise ValueError(f"packed {name} array longer than the state needs")
   return jax.tree.unflatten(treedef, out)
