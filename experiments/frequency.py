@@ -2,25 +2,28 @@
 
   python -m experiments.frequency --workdirs=workdirs/rvt_joint,workdirs/ssms_joint
       [--window_ms=10,25,50,100] [--configs=base] [--checkpoint=best]
-      [--out=DIR]
+      [--split=test|validation] [--out=DIR]
 
 A detector trained on windows of P ms (50 ms, 20 Hz, on the synthetic
-presets) is streamed again over the test split in windows of w ms for each
+presets) is streamed again over the test split (or --split=validation, on
+which a recipe such as the H2 weight is chosen) in windows of w ms for each
 w of --window_ms (`evdg.evaluate.evaluate_workdir(window_ms=w)`, protocol in
 `evdg.eval_windows`): the stream then advances w per model step, i.e. the
 detector runs at 1000 / w Hz. S5 backbones get the step scale w / P; an
 LSTM has no time step and runs as trained. w = P is the default evaluation.
 
-Writes to --out (default: the first workdir):
+Writes to --out (default: the first workdir; `frequency_<split>.*` for a
+split other than test):
   frequency.json  {"records": [...], "meta": {...}}: one record per
                   (workdir, configuration, window): workdir, name (the
                   run's config.name), model (config.model.name), h2_weight,
-                  checkpoint, step, window_ms, rate_hz, trained_window_ms,
-                  config, AP, AP50;
+                  checkpoint, step, split, window_ms, rate_hz,
+                  trained_window_ms, config, AP, AP50;
   frequency.png   AP against the evaluation rate (log axis), one line per
                   (run, configuration), the trained rate marked.
 An evaluation already on disk (a workdir's `results_window<w>ms.json`, or
-`results.json` for w = P) is reused when it is of the same checkpoint step
+`results.json` for w = P; `results_validation*` on the validation split)
+is reused when it is of the same checkpoint step
 and holds the configuration; otherwise it is run (and written beside the
 others, as `python -m evdg.evaluate --window_ms` writes it).
 """
@@ -50,6 +53,9 @@ _WINDOWS = flags.DEFINE_list("window_ms", ["10", "25", "50", "100"],
 _CONFIGS = flags.DEFINE_string("configs", "base",
                                "all, or comma-separated names.")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
+_SPLIT = flags.DEFINE_enum("split", "test", ["test", "validation"],
+                           "Split to evaluate on (choose recipes on "
+                           "validation).")
 _OUT = flags.DEFINE_string("out", None, "Output folder (default: the first "
                            "workdir).")
 
@@ -75,10 +81,11 @@ def parse_windows(values: Sequence[str]) -> list[int]:
 
 
 def _stored(workdir: pathlib.Path, window_ms: int | None, step: int,
-            configs: Sequence[str]) -> dict[str, Any] | None:
-  """A results file of `workdir` at `window_ms` (None: the default
-  windows) for `step` holding every configuration, or None."""
-  path = workdir / f"{results_lib.results_stem('test', window_ms)}.json"
+            configs: Sequence[str],
+            split: str = "test") -> dict[str, Any] | None:
+  """A results file of `workdir` on `split` at `window_ms` (None: the
+  default windows) for `step` holding every configuration, or None."""
+  path = workdir / f"{results_lib.results_stem(split, window_ms)}.json"
   if not path.exists():
     return None
   res = json.loads(path.read_text())
@@ -89,17 +96,18 @@ def _stored(workdir: pathlib.Path, window_ms: int | None, step: int,
   return res
 
 
-def _trained_window_ms(data, configs: Sequence[str]) -> float:
+def _trained_window_ms(data, configs: Sequence[str],
+                      split: str = "test") -> float:
   """The window P (ms) the run was trained on: its dataset's (a source's
   `window_us()`, else the length of its first test record)."""
   if hasattr(data, "window_us"):
     return data.window_us() / 1000
-  src = input_pipeline.open_split(data, "test", list(configs), "")
+  src = input_pipeline.open_split(data, split, list(configs), "")
   return eval_windows.record_window_us(src, configs[0]) / 1000
 
 
 def run_curve(workdir, windows_ms: Sequence[int], configs: Sequence[str],
-              checkpoint: str = "best", *, data=None,
+              checkpoint: str = "best", *, data=None, split: str = "test",
               log: Callable[..., object] = print) -> list[dict[str, Any]]:
   """AP and AP50 of one trained run at each evaluation window.
 
@@ -110,6 +118,7 @@ def run_curve(workdir, windows_ms: Sequence[int], configs: Sequence[str],
       recording sources).
     checkpoint: best | last | STEP.
     data: the dataset to evaluate on (default the run's own source).
+    split: "test" or "validation".
     log: progress lines.
 
   Returns:
@@ -123,15 +132,15 @@ def run_curve(workdir, windows_ms: Sequence[int], configs: Sequence[str],
   finally:
     ck.close()
   trained_ms = _trained_window_ms(data or sources.from_config(config),
-                                  configs)
+                                  configs, split)
   out = []
   for w in windows_ms:
     # The trained window is the default evaluation (exactly: eval_windows).
     key = None if w == trained_ms else w
-    res = _stored(workdir, key, step, configs)
+    res = _stored(workdir, key, step, configs, split)
     if res is None:
       res = evaluate.evaluate_workdir(workdir, checkpoint, ",".join(configs),
-                                      "test", log=log, window_ms=key,
+                                      split, log=log, window_ms=key,
                                       data=data)
     for c in configs:
       m = res["per_config"][c]
@@ -139,7 +148,8 @@ def run_curve(workdir, windows_ms: Sequence[int], configs: Sequence[str],
           "workdir": str(workdir), "name": config.name,
           "model": config.model.name,
           "h2_weight": float(config.loss.get("h2_weight", 0.0)),
-          "checkpoint": checkpoint, "step": int(step), "window_ms": int(w),
+          "checkpoint": checkpoint, "step": int(step), "split": split,
+          "window_ms": int(w),
           "rate_hz": 1000.0 / w, "trained_window_ms": trained_ms,
           "config": c, "AP": m["AP"], "AP50": m["AP50"]})
   return out
@@ -173,7 +183,9 @@ def plot(records: Sequence[dict[str, Any]], out_path) -> str:
   ax.set_xlabel("evaluation rate (Hz) = 1000 / window (ms)")
   ax.set_ylabel("AP (%)")
   ax.set_ylim(bottom=0)  # differences read against the whole AP
-  ax.set_title("Test AP against the evaluation rate (circle: trained)")
+  split = {r.get("split", "test") for r in records}
+  split = split.pop().capitalize() if len(split) == 1 else "AP"
+  ax.set_title(f"{split} AP against the evaluation rate (circle: trained)")
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()
@@ -193,20 +205,23 @@ def main(argv):
     raise app.UsageError(str(e)) from None
   records = []
   for wd in _WORKDIRS.value:
-    records += run_curve(wd, windows, configs, _CHECKPOINT.value)
+    records += run_curve(wd, windows, configs, _CHECKPOINT.value,
+                         split=_SPLIT.value)
   out = pathlib.Path(_OUT.value or _WORKDIRS.value[0])
   out.mkdir(parents=True, exist_ok=True)
-  (out / "frequency.json").write_text(json.dumps(
+  stem = "frequency" if _SPLIT.value == "test" else f"frequency_{_SPLIT.value}"
+  (out / f"{stem}.json").write_text(json.dumps(
       {"records": records, "meta": {"windows_ms": windows,
                                     "configs": list(configs),
+                                    "split": _SPLIT.value,
                                     "checkpoint": _CHECKPOINT.value}},
       indent=1))
-  png = plot(records, out / "frequency.png")
+  png = plot(records, out / f"{stem}.png")
   for r in records:
     ap = "-" if r["AP"] is None else f"{100 * r['AP']:.2f}"
     print(f"{r['name']} {r['config']} {r['window_ms']:>4} ms "
           f"({r['rate_hz']:g} Hz): AP {ap} %")
-  print(f"wrote {out / 'frequency.json'} and {png}")
+  print(f"wrote {out / (stem + '.json')} and {png}")
 
 
 if __name__ == "__main__":

@@ -50,3 +50,24 @@ def test_curve_matches_the_evaluations_and_reuses_them(trained_workdir,
   assert again == recs
   png = frequency.plot(recs, tmp_path / "f.png")
   assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_validation_curve_is_kept_apart_from_the_test_one(trained_workdir,
+                                                          tmp_path):
+  # Recipes (the H2 weight) are chosen on validation: its evaluations go to
+  # results_validation*, the test files are neither read nor written.
+  wd = tmp_path / "wd"
+  shutil.copytree(trained_workdir, wd)
+  before = sorted(p.name for p in wd.glob("results*"))
+  data = in_memory_data.dataset(["base"])
+  recs = frequency.run_curve(wd, [25, 50], ["base"], "last", data=data,
+                             split="validation", log=lambda *a: None)
+  assert {r["split"] for r in recs} == {"validation"}
+  w25 = json.loads((wd / "results_validation_window25ms.json").read_text())
+  default = json.loads((wd / "results_validation.json").read_text())
+  assert w25["meta"]["split"] == default["meta"]["split"] == "validation"
+  assert recs[0]["AP"] == w25["per_config"]["base"]["AP"]
+  assert recs[1]["AP"] == default["per_config"]["base"]["AP"]
+  after = sorted(p.name for p in wd.glob("results*"))
+  assert set(before) <= set(after)
+  assert all("validation" in n for n in set(after) - set(before))
