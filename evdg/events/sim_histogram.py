@@ -1,0 +1,467 @@
+"""DVS simulation straight to stacked histograms, inside jit, any setting.
+
+`evdg.events.simulator` turns frames into an event list on the host side of
+a loop (it compacts the pixels that still have crossings with host-side
+`flatnonzero` and sorts the event codes). A training step that only needs
+the detector's input can instead simulate inside the jitted computation:
+the sensor setting (ON / OFF thresholds, refractory period) is a traced
+per-row input, so the rows of one batch can each have their own setting
+(`jax.vmap` over rows), and a streamed row carries the simulator's state
+from one chunk to the next. The events are never materialised: each kept
+crossing is counted straight into its stacked-histogram cell.
+
+Exactness. The crossings are `simulator.crossings`, the same float64
+arithmetic in the same order as the event simulator, run under a scoped
+`jax.enable_x64` (only inside this computation; the rest of a traced step
+stays 32-bit). The schedule differs (every pixel gets one dense crossing
+per frame pair, then the pixels with crossings left are compacted inside
+jit with `jnp.nonzero(size=...)` and advanced several crossings at a time
+until none is left), but a pixel's crossings and their timestamps do not
+depend on the schedule, so the histogram equals
+`histogram.stacked_histogram` of the events `simulator.DVSSimulator` gives
+on the same frames, binned to the stored grid (`x // scale`, `y // scale`)
+and cut into the dataset's windows `[t_end - window, t_end)` (tested bit
+for bit against the stored dataset and the host simulator). An event at
+exactly a window's end belongs to the next window (the host keeps it
+buffered); the state carries those counts (`spill`) to the next window's
+first bin.
+
+Times are int32 microseconds relative to the sequence's first frame (any
+origin gives the same events: only differences of whole microseconds
+enter), so a sequence may last up to 2^31 µs (35 min). The window binning
+is `histogram`'s 'window' rule, computed on the integer offsets.
+
+No float64 crosses the boundary: outside this module JAX runs 32-bit, where
+a float64 argument would be rounded to float32 on the way into a jitted
+function (0.2 becomes 0.200000003, and every crossing level with it). The
+float64 values -- the thresholds and refractory period of `Setting`, the
+reference levels of `SimState` -- travel as their bit patterns in uint32
+pairs (`f64_bits`), are bitcast back inside the x64 scope, and survive
+checkpoints, host copies and sharding unchanged.
+
+Not covered: threshold noise (the per-pixel maps come from NumPy's
+generator; rows must be noise-free, checked by `row_setting`) and windows
+shorter than the label period.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evdg import sensors
+from evdg.events import histogram
+from evdg.events import simulator
+
+# Crossings per iteration of the loop over the compacted pixels with
+# crossings left (unrolled: one loop test per TAIL_K crossings).
+TAIL_K = 4
+# The compaction gathers pixels with crossings left by blocks of BLOCK
+# consecutive changed pixels (M, the padded change count, is a multiple).
+BLOCK = 32
+
+
+# `SimState.last` of a pixel that never fired.
+NEVER = np.iinfo(np.int32).min
+
+
+def f64_bits(values) -> np.ndarray:
+  """float64 values -> uint32 [..., 2], their bit patterns (little-endian
+  words, as `lax.bitcast_convert_type` reads them)."""
+  a = np.ascontiguousarray(np.asarray(values, np.float64))
+  return a.view(np.uint32).reshape(a.shape + (2,))
+
+
+def bits_f64(bits) -> np.ndarray:
+  """uint32 [..., 2] -> the float64 values (`f64_bits` inverted)."""
+  b = np.ascontiguousarray(np.asarray(bits, np.uint32))
+  return b.view(np.float64).reshape(b.shape[:-1])
+
+
+def _to_f64(bits):
+  return jax.lax.bitcast_convert_type(bits, jnp.float64)
+
+
+def _to_bits(x):
+  return jax.lax.bitcast_convert_type(x.astype(jnp.float64), jnp.uint32)
+
+
+class SimState(NamedTuple):
+  """One row's simulator state between windows (a pytree, 32-bit leaves).
+
+  Attributes:
+    prev: float32 [Hs * Ws] log intensity of the last frame fed (sensor
+      grid, flat).
+    ref: uint32 [Hs * Ws, 2] the float64 reference levels (`f64_bits`).
+    last: int32 [Hs * Ws] time of the last kept event, µs from the
+      sequence's first frame (`NEVER`: never fired).
+    time: int32 scalar, time of the last frame fed (µs, same origin).
+    spill: uint8 [2, H, W] events at exactly the last window's end, per
+      polarity on the stored grid (saturated at the histogram's clip): the
+      next window's first bin.
+  """
+  prev: jax.Array
+  ref: jax.Array
+  last: jax.Array
+  time: jax.Array
+  spill: jax.Array
+
+
+class Setting(NamedTuple):
+  """One row's sensor setting as traced values (a pytree).
+
+  Attributes:
+    pos_threshold, neg_threshold: uint32 [2], the float64 ON / OFF
+      contrast thresholds (`f64_bits`).
+    refractory_us: uint32 [2], the float64 refractory period in µs.
+  A batch stacks them: [B, 2] each (`stack_settings`).
+  """
+  pos_threshold: jax.Array
+  neg_threshold: jax.Array
+  refractory_us: jax.Array
+
+
+def row_setting(sensor) -> Setting:
+  """A noise-free sensor setting (a `SensorConfig`, a paper name or a
+  mapping of its fields) as a `Setting` of NumPy uint32 [2] bit patterns.
+
+  Raises:
+    ValueError: an invalid setting, or one with threshold noise (its
+      per-pixel maps are not reproduced inside jit).
+  """
+  s = sensors.get(sensor)
+  if s.has_noise:
+    raise ValueError(
+        f"in-step simulation takes noise-free settings; {s.name!r} has "
+        f"threshold noise (sigma_pos={s.sigma_pos:g}, "
+        f"sigma_neg={s.sigma_neg:g}): use the host simulator "
+        "(data_pipeline.resimulation) for it")
+  return Setting(f64_bits(s.pos_threshold), f64_bits(s.neg_threshold),
+                 f64_bits(s.refractory_us))
+
+
+def stack_settings(settings) -> Setting:
+  """[B] settings (anything `row_setting` takes, or `Setting`s) -> one
+  `Setting` of uint32 [B, 2] arrays (vmap's input)."""
+  rows = [s if isinstance(s, Setting) else row_setting(s) for s in settings]
+  return Setting(*(np.stack([np.asarray(getattr(r, f), np.uint32)
+                             for r in rows]) for f in Setting._fields))
+
+
+def log_table(log_eps: float = 1e-3) -> np.ndarray:
+  """float32 [256]: `simulator.log_intensity` of each gray level, the
+  table the frames are looked up in (so inside jit they are the same
+  float32 values as on the host)."""
+  return simulator.log_intensity(np.arange(256, dtype=np.uint8), log_eps)
+
+
+def init_state(first_frame: jax.Array, table: jax.Array, *, height: int,
+               width: int) -> SimState:
+  """The state after a sequence's first frame (it sets the reference).
+
+  Args:
+    first_frame: uint8 [Hs, Ws] gray frame (sensor grid) at time 0.
+    table: float32 [256] `log_table`.
+    height, width: the stored grid (Hs = height * scale; static).
+
+  Returns:
+    `SimState`: prev = ref = its log intensity, never fired, time 0, no
+    spill.
+  """
+  with jax.enable_x64(True):
+    prev = table[first_frame.reshape(-1)]
+    return SimState(prev, _to_bits(prev), jnp.full(prev.shape, NEVER,
+                                                   jnp.int32),
+                    jnp.zeros((), jnp.int32),
+                    jnp.zeros((2, height, width), jnp.uint8))
+
+
+def _crossing(carry, pix, t_win, span, *, n_bins, cells, clip):
+  """One more crossing of every pixel of a set, counted into the window.
+
+  The arithmetic is `simulator.crossings`'s, operation for operation (that
+  is what makes the counts equal the event simulator's): advance the level
+  by one threshold, keep it while it stays inside the frame pair's
+  interval, stamp it at `t0 + trunc((c - L0) * rate)`, keep the event if
+  the pixel's refractory period has passed.
+
+  Args:
+    carry: (c, valid, last, ref, counts): float64 [S] levels, bool [S]
+      still crossing, float64 [S] last kept event (µs), float64 [S]
+      reference levels, uint8 [2 * n_bins + 2, cells] window counts,
+      saturated at `clip`.
+    pix: per-pixel constants of the pair (`_pair_constants`), each [S].
+    t_win: int32 window start (µs); span: int32 window length.
+    n_bins: bins per polarity; cells: H * W of the stored grid; clip: the
+      histogram's clip.
+
+  Returns:
+    The carry after the crossing.
+  """
+  c, valid, last, ref, counts = carry
+  l0, l1, up, step, rate, t0, tr, cell, p = pix
+  c = c + step  # repeated addition, exactly as CARLA's loop
+  valid = valid & jnp.where(up, (c > l0) & (c <= l1), (c < l0) & (c >= l1))
+  t = t0 + jnp.trunc((c - l0) * rate)
+  keep = valid & (t - last >= tr)
+  last = jnp.where(keep, t, last)
+  ref = jnp.where(valid, c, ref)
+  # Whole microseconds from the window start (t <= the pair's end).
+  dt = (t - t_win.astype(jnp.float64)).astype(jnp.int32)
+  b = histogram._floor_div_bins(dt, span, n_bins)  # pylint: disable=protected-access
+  # An event at exactly the window end opens the next window: rows
+  # 2 * n_bins (OFF) and 2 * n_bins + 1 (ON).
+  ch = jnp.where(dt < span, p * n_bins + jnp.clip(b, 0, n_bins - 1),
+                 2 * n_bins + p)
+  flat = jnp.where(keep, ch * cells + cell, counts.size)
+  # Saturating uint8 increments: min(count, clip) exactly, never wrapping,
+  # and ~2x cheaper on the CPU than an int32 scatter-add (histogram._count).
+  counts = counts.reshape(-1).at[flat].apply(
+      lambda v: v + (v < clip).astype(jnp.uint8), mode="drop").reshape(
+          counts.shape)
+  return c, valid, last, ref, counts
+
+
+def _pending(c, valid, pix):
+  """bool [S]: the pixel's next crossing is still inside its interval."""
+  l0, l1, up, step = pix[:4]
+  nxt = c + step
+  return valid & jnp.where(up, (nxt > l0) & (nxt <= l1),
+                           (nxt < l0) & (nxt >= l1))
+
+
+def _pair(state, idx, val, t1, setting, table, counts, t_win, span, *,
+          n_bins, clip, scale, grid, width_s, tail_blocks):
+  """One frame pair over the pixels that change: each one's first
+  crossing, then those with crossings left, compacted, until none is.
+
+  Args:
+    state: (prev f32 [N], ref f64 [N], last f64 [N], t0 int32).
+    idx: int32 [M] flat sensor pixels whose gray level changes (N: pad).
+    val: uint8 [M] their new gray levels.
+    t1: int32 frame time; the rest as `simulate_windows`.
+
+  Returns:
+    (prev, ref, last, counts) after the pair.
+  """
+  prev, ref, last, t0 = state
+  n_pix = prev.shape[0]
+  m = idx.shape[0]
+  f64 = jnp.float64
+  h, w = grid
+  cp, cn, tr = (_to_f64(a) for a in setting)
+  valid = idx < n_pix
+  at = jnp.minimum(idx, n_pix - 1)  # padding reads pixel N-1, never writes
+  l0 = prev[at].astype(f64)
+  l1_32 = table[val]
+  l1 = l1_32.astype(f64)
+  d = l1 - l0
+  valid = valid & (jnp.abs(d) > simulator.CARLA_TOLERANCE)
+  # Direction from the frame pair, not from the reference (CARLA).
+  up = l1 >= l0
+  step = jnp.where(up, cp, -cn)
+  # Scalar / array: correctly rounded (see `simulator.crossings`).
+  rate = (t1 - t0).astype(f64) / jnp.where(valid, d, 1.0)
+  cell = (at // width_s // scale) * w + (at % width_s) // scale
+  pix = (l0, l1, up, step, rate, t0.astype(f64), tr, cell,
+         up.astype(jnp.int32))
+  cross = functools.partial(_crossing, t_win=t_win, span=span,
+                            n_bins=n_bins, cells=h * w, clip=clip)
+  r0 = ref[at]
+  c, valid, la, r, counts = cross((r0, valid, last[at], r0, counts), pix)
+  pending = _pending(c, valid, pix)
+
+  def compacted(carry):
+    # The pixels with crossings left (usually a few percent), advanced
+    # TAIL_K crossings per iteration until all are done. They are gathered
+    # by blocks of BLOCK consecutive entries, so the compaction scans M /
+    # BLOCK flags (a prefix sum over all M costs as much as a crossing
+    # pass); more than tail_blocks blocks take another round of this loop.
+    c, valid, la, r, counts, pending = carry
+    blocks = jnp.any(pending.reshape(-1, BLOCK), axis=1)
+    nb = blocks.shape[0]
+    jb = jnp.nonzero(blocks, size=tail_blocks, fill_value=nb)[0]
+    j = (jb[:, None] * BLOCK + jnp.arange(BLOCK)).reshape(-1)
+    ok = j < m
+    jj = jnp.minimum(j, m - 1)
+    sub = tuple(a if jnp.ndim(a) == 0 else a[jj] for a in pix)
+
+    def body(k):
+      k = k[:5]
+      for _ in range(TAIL_K):
+        k = cross(k, sub)
+      return k + (_pending(k[0], k[1], sub),)
+
+    k = (c[jj], valid[jj] & pending[jj] & ok, la[jj], r[jj], counts)
+    k = jax.lax.while_loop(lambda k: jnp.any(k[5]), body,
+                           k + (_pending(k[0], k[1], sub),))
+    sc = lambda a, v: a.at[j].set(v, mode="drop")
+    return (sc(c, k[0]), sc(valid, k[1]), sc(la, k[2]), sc(r, k[3]), k[4],
+            pending.at[j].set(False, mode="drop"))
+
+  _, _, la, r, counts, _ = jax.lax.while_loop(
+      lambda k: jnp.any(k[5]), compacted, (c, valid, la, r, counts, pending))
+  # Padding entries point past the end: dropped.
+  prev = prev.at[idx].set(l1_32, mode="drop")
+  ref = ref.at[idx].set(r, mode="drop")
+  last = last.at[idx].set(la, mode="drop")
+  return prev, ref, last, counts
+
+
+def frame_deltas(gray, size: int | None = None):
+  """Sparse frame-to-frame changes: what `simulate_windows` reads.
+
+  A pixel whose gray level does not change between two frames has
+  |L1 - L0| = 0 and CARLA skips it (no crossing, no state change), so the
+  simulator only needs, per frame, the pixels that change and their new
+  levels. On a standing camera that is ~10 % of the pixels.
+
+  Args:
+    gray: uint8 [T, Hs, Ws] consecutive gray frames (T >= 2; frame 0 the
+      one the state holds).
+    size: pad each frame's list to this length (default: the largest).
+
+  Returns:
+    (idx int32 [T - 1, size] flat pixel indices, padded with Hs * Ws;
+    val uint8 [T - 1, size] the levels at frame k + 1, padded with 0;
+    n int64 [T - 1] the number of changed pixels of each frame).
+
+  Raises:
+    ValueError: not uint8 [T, Hs, Ws], or `size` below the largest count.
+  """
+  g = np.asarray(gray)
+  if g.dtype != np.uint8 or g.ndim != 3 or g.shape[0] < 2:
+    raise ValueError(f"gray must be uint8 [T >= 2, Hs, Ws], got {g.dtype} "
+                     f"{g.shape}")
+  flat = g.reshape(g.shape[0], -1)
+  changed = [np.flatnonzero(flat[k + 1] != flat[k])
+             for k in range(g.shape[0] - 1)]
+  n = np.asarray([c.size for c in changed], np.int64)
+  size = int(n.max()) if size is None else int(size)
+  if size < n.max():
+    raise ValueError(f"size={size} is below the largest change count "
+                     f"{int(n.max())}")
+  idx = np.full((len(changed), size), flat.shape[1], np.int32)
+  val = np.zeros((len(changed), size), np.uint8)
+  for k, c in enumerate(changed):
+    idx[k, :c.size] = c
+    val[k, :c.size] = flat[k + 1, c]
+  return idx, val, n
+
+
+def simulate_windows(state: SimState, idx: jax.Array, val: jax.Array,
+                     times: jax.Array, setting: Setting, table: jax.Array,
+                     *, sensor_width: int, window_us: int, scale: int,
+                     n_bins: int = 10, clip: int = 10,
+                     tail_size: int | None = None):
+  """Stacked histograms of consecutive label windows of one row.
+
+  Window k is `[times[k, -1] - window_us, times[k, -1])`; its P frames
+  (the last one the label frame) follow the state's frame and are given as
+  their changes (`frame_deltas`).
+
+  Args:
+    state: the row's `SimState` (from `init_state` or a previous call).
+    idx: int32 [Wn, P, M] per frame the flat sensor pixels that change
+      (padded with Hs * Ws).
+    val: uint8 [Wn, P, M] their new gray levels.
+    times: int32 [Wn, P] the frames' times, µs from the sequence's first
+      frame, strictly increasing after `state.time`, each window's last
+      frame `window_us` after the previous window's (label period =
+      window).
+    setting: the row's `Setting`.
+    table: float32 [256] `log_table` of the sensor's log_eps.
+    sensor_width: Ws (static); Hs = prev.size / Ws.
+    window_us: window length in µs (static; the label period).
+    scale: the preset's sensor_scale (static): the stored grid is
+      (Hs / scale) x (Ws / scale).
+    n_bins, clip: the stacked histogram's bins per polarity and clip.
+    tail_size: pixels advanced together after every changed pixel's first
+      crossing, rounded up to blocks of BLOCK (static; default M / 16, at
+      least 256). Smaller is cheaper per round, larger overflows into
+      another round less often; the counts do not depend on it.
+
+  Returns:
+    (histograms uint8 [Wn, 2 * n_bins, H, W], channel `p * n_bins + bin`
+    as `histogram.stacked_histogram`; the new `SimState`).
+  """
+  n_pix = state.prev.shape[0]
+  ws = int(sensor_width)
+  if n_pix % ws or (n_pix // ws) % scale or ws % scale:
+    raise ValueError(f"a {n_pix}-pixel state is not Hs x {ws} with both "
+                     f"sides multiples of scale={scale}")
+  h, w = n_pix // ws // scale, ws // scale
+  histogram._check_static(h, w, n_bins, clip, "window")  # pylint: disable=protected-access
+  m = idx.shape[-1]
+  if m % BLOCK or not m:  # whole blocks to compact; padding is dropped
+    extra = BLOCK - m % BLOCK
+    idx = jnp.pad(idx, ((0, 0), (0, 0), (0, extra)), constant_values=n_pix)
+    val = jnp.pad(val, ((0, 0), (0, 0), (0, extra)))
+    m += extra
+  if tail_size is None:
+    tail_size = max(256, m // 16)
+  tail_blocks = int(max(1, min(-(-int(tail_size) // BLOCK), m // BLOCK)))
+  pair = functools.partial(_pair, n_bins=n_bins, clip=clip, scale=scale,
+                           grid=(h, w), width_s=ws, tail_blocks=tail_blocks)
+  with jax.enable_x64(True):
+    span = jnp.int32(window_us)
+
+    def window(st, inputs):
+      ix, vl, ts = inputs
+      t_win = ts[-1] - window_us
+      counts = jnp.zeros((2 * n_bins + 2, h * w), jnp.uint8)
+      # The previous window's events at its end open this one (saturated
+      # counts add up exactly: min(min(a, clip) + b, clip) = min(a + b,
+      # clip)).
+      counts = counts.at[0].set(st.spill[0].reshape(-1))
+      counts = counts.at[n_bins].set(st.spill[1].reshape(-1))
+
+      def one(c, xs):
+        prev, ref, last, t0, counts = c
+        i, v, t1 = xs
+        prev, ref, last, counts = pair((prev, ref, last, t0), i, v, t1,
+                                       setting, table, counts, t_win, span)
+        return (prev, ref, last, t1, counts), None
+
+      last = jnp.where(st.last == NEVER, -jnp.inf,
+                       st.last.astype(jnp.float64))
+      (prev, ref, last, t, counts), _ = jax.lax.scan(
+          one, (st.prev, _to_f64(st.ref), last, st.time, counts),
+          (ix, vl, ts))
+      ref = _to_bits(ref)
+      last = jnp.where(jnp.isinf(last), NEVER, last.astype(jnp.int32))
+      hist = counts[:2 * n_bins]
+      spill = counts[2 * n_bins:].reshape(2, h, w)
+      return SimState(prev, ref, last, t, spill), hist.reshape(
+          2 * n_bins, h, w)
+
+    state, hists = jax.lax.scan(window, state, (idx, val, times))
+  return hists, state
+
+
+def simulate_batch(states: SimState, idx: jax.Array, val: jax.Array,
+                   times: jax.Array, settings: Setting, table: jax.Array,
+                   **static):
+  """`simulate_windows` for B rows, each with its own setting and state.
+
+  Args:
+    states: `SimState` with a leading [B] axis on every leaf.
+    idx, val: [B, Wn, P, M]; times: [B, Wn, P]; settings: uint32 [B, 2]
+      per field (`stack_settings`); table: float32 [256], shared.
+    **static: the keyword arguments of `simulate_windows`.
+
+  Returns:
+    (uint8 [B, Wn, 2 * n_bins, H, W], the new states).
+
+  The rows run one after the other (`lax.map`), not vectorised (`vmap`):
+  each row's loop over its pixels with crossings left then stops when that
+  row is done, where a vectorised loop would run every row as long as the
+  slowest (measured ~1.5x slower on the CPU; `./run.sh bench sim_step`).
+  """
+  one = functools.partial(simulate_windows, **static)
+  return jax.lax.map(lambda a: one(*a, table),
+                     (states, idx, val, times, settings))
