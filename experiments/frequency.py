@@ -219,7 +219,8 @@ def main(argv):
   png = plot(records, out / f"{stem}.png")
   for r in records:
     ap = "-" if r["AP"] is None else f"{100 * r['AP']:.2f}"
-    print(f"{r['name']} {r['config']} {r['window_ms']:>4} ms "
+    h2 = f" H2 {r['h2_weight']:g}" if r["h2_weight"] else ""
+    print(f"{r['name']}{h2} {r['config']} {r['window_ms']:>4} ms "
           f"({r['rate_hz']:g} Hz): AP {ap} %")
   print(f"wrote {out / (stem + '.json')} and {png}")
 
