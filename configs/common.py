@@ -131,8 +131,11 @@ def base_config(arg: str | None, mixture_name: str,
   c.augment = _augment()
   c.loss = ml_collections.ConfigDict()
   # The H2 regulariser of the S5 layers (used when the backbone is SSMS):
-  # weight lambda_H2 and the penalised band [lo, hi] in rad/step.
-  c.loss.h2_weight = 1e-3 if a.backbone == "ssms" else 0.0
+  # weight lambda_H2 and the penalised band [lo, hi] in rad/step. The
+  # weight is the sweep's (configs/joint.py h2_*) best mean validation AP
+  # over 10-100 Hz evaluation rates; at 100 the trained band energy is
+  # ~3e4x lower than without the term (docs/models.md).
+  c.loss.h2_weight = 100.0 if a.backbone == "ssms" else 0.0
   c.loss.h2_band = (math.pi / 2, math.pi)
   c.eval = _eval(m)
   return c
