@@ -183,7 +183,7 @@ RULES: dict[str, Rule] = {
     "eval.max_detections": integer(1),
     "eval.seq_len": integer(1),
     "eval.batch_size": integer(1),
-    "eval.protocol": one_of("gen1", "gen4", "paper"),
+    "eval.protocol": one_of("gen1", "gen4", "paper", "gen1_ds2", "gen4_ds2"),
     "eval.skip_empty_frames": boolean,
     "eval.engine": one_of("pycocotools", "faster"),
     "eval.split": one_of("train", "validation", "test"),

@@ -25,6 +25,11 @@ from evdg import boxes as boxes_lib
 
 TIME_TOL_US = 50_000
 
+# The presets `get_protocol` knows (`eval.protocol`); the `_ds2` ones are
+# the Prophesee presets at half resolution, as RVT evaluates 1 Mpx.
+HALVED = ("gen1_ds2", "gen4_ds2")
+NAMES = ("gen1", "gen4", "paper") + HALVED
+
 
 @dataclasses.dataclass(frozen=True)
 class EvalProtocol:
@@ -72,7 +77,9 @@ def get_protocol(name: str, *, half_resolution: bool = False,
     name: 'gen1' (240x304, skip 0.5 s, diag 30, side 10), 'gen4' (720x1280,
       skip 0.5 s, 60/20) or 'paper' (Saha et al.: 60/20 defined at 720x1280,
       scaled linearly with the resolution; no skip by default, since the
-      paper does not say).
+      paper does not say); 'gen1_ds2' / 'gen4_ds2' name the halved presets
+      (the same as `half_resolution=True`), so a config string can select
+      them (`eval.protocol=gen4_ds2` for RVT's half-resolution 1 Mpx data).
     half_resolution: evaluate at x1/2 (RVT's 1 Mpx setting): resolution and
       size limits halved.
     height, width: override the resolution ('paper' scales its limits by
@@ -82,6 +89,8 @@ def get_protocol(name: str, *, half_resolution: bool = False,
   Returns:
     An `EvalProtocol`.
   """
+  if name in HALVED:
+    name, half_resolution = name[:-len("_ds2")], True
   if name == "gen1":
     p = EvalProtocol("gen1", 500_000, 30.0, 10.0, 240, 304)
   elif name == "gen4":
@@ -91,8 +100,8 @@ def get_protocol(name: str, *, half_resolution: bool = False,
                      boxes_lib.PAPER_MIN_SIDE_PX, boxes_lib.PAPER_HEIGHT,
                      1280)
   else:
-    raise ValueError(f"unknown evaluation protocol {name!r}; known: gen1, "
-                     "gen4, paper")
+    raise ValueError(f"unknown evaluation protocol {name!r}; known: "
+                     f"{', '.join(NAMES)}")
   if half_resolution:
     p = p.replace(name=p.name + "_ds2", min_diag=p.min_diag / 2,
                   min_side=p.min_side / 2, height=p.height // 2,

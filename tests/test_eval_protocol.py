@@ -15,12 +15,18 @@ def test_presets():
   ds2 = ep.get_protocol("gen4", half_resolution=True)
   assert (ds2.min_diag, ds2.min_side, ds2.height, ds2.width) == (
       30, 10, 360, 640)
+  # The halved presets by name (what a config string can select).
+  assert ep.get_protocol("gen4_ds2") == ds2
+  assert ep.get_protocol("gen1_ds2") == ep.get_protocol(
+      "gen1", half_resolution=True)
+  assert (ep.get_protocol("gen1_ds2").min_diag,
+          ep.get_protocol("gen1_ds2").height) == (15, 120)
   p = ep.get_protocol("paper")
   assert (p.skip_us, p.min_diag, p.min_side) == (-1, 60, 20)
   p360 = ep.get_protocol("paper", height=360, width=640)
   assert (p360.min_diag, p360.min_side) == (30, 10)
   assert ep.get_protocol("paper", skip_us=500_000).skip_us == 500_000
-  with pytest.raises(ValueError, match="unknown"):
+  with pytest.raises(ValueError, match="unknown.*gen4_ds2"):
     ep.get_protocol("dsec")
   with pytest.raises(Exception):
     g1.skip_us = 0  # frozen

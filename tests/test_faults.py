@@ -340,6 +340,12 @@ def test_3_validate_reports_every_bad_field():
                "eval.checkpoint='newest' must be best, last or a step number",
                "mixture: unknown sensor configuration 'e99'"):
     assert part in msg, msg
+  c = joint.get_config("smoke")
+  c.eval.protocol = "gen4_ds2"  # RVT's half-resolution 1 Mpx limits
+  config_check.validate(c)
+  c.eval.protocol = "gen4_ds4"
+  with pytest.raises(ValueError, match="eval.protocol='gen4_ds4'"):
+    config_check.validate(c)
   assert config_check.unknown_override(c, ["model.backbone.embed_dm"]) == (
       "unknown config key --config.model.backbone.embed_dm; did you mean "
       "--config.model.backbone.embed_dim?")
