@@ -303,9 +303,11 @@ def test_bad_target_shapes():
 
 def test_materialised_targets_change_nothing(monkeypatch):
   """Computing the targets once (a product with the identity) gives the
-  same losses and gradients, bit for bit, as feeding them straight in --
-  also when the targets are themselves computed inside the jitted
-  function, the case XLA would otherwise fuse per anchor."""
+  same losses, bit for bit, and the same gradients to float32 rounding, as
+  feeding them straight in -- also when the targets are themselves
+  computed inside the jitted function, the case XLA would otherwise fuse
+  per anchor. (The two graphs fuse differently: on an Intel Xeon one
+  gradient element in 1 764 differed by 7e-7 relative; on AMD EPYC none.)"""
   rng = np.random.default_rng(7)
   gt_boxes, gt_labels, gt_valid = _targets(rng)
   raw = rng.normal(0, 1, (3, _A, 5 + _C)).astype(np.float32)
@@ -325,5 +327,5 @@ def test_materialised_targets_change_nothing(monkeypatch):
   (out_a, grad_a), (out_b, grad_b) = results[True], results[False]
   for k in out_a:
     np.testing.assert_array_equal(out_a[k], out_b[k])
-  np.testing.assert_array_equal(grad_a, grad_b)
+  np.testing.assert_allclose(grad_a, grad_b, rtol=4e-6, atol=1e-9)
   assert out_a["num_fg"] > 0
