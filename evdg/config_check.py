@@ -183,6 +183,8 @@ RULES: dict[str, Rule] = {
     "eval.max_detections": integer(1),
     "eval.seq_len": integer(1),
     "eval.batch_size": integer(1),
+    # evdg.eval_protocol.NAMES, spelled out: validation imports no JAX
+    # (a test keeps the two equal).
     "eval.protocol": one_of("gen1", "gen4", "paper", "gen1_ds2", "gen4_ds2"),
     "eval.skip_empty_frames": boolean,
     "eval.engine": one_of("pycocotools", "faster"),

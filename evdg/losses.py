@@ -153,7 +153,9 @@ def _materialize(x: jax.Array) -> jax.Array:
 
   XLA:CPU removes `optimization_barrier` before fusion, but never fuses a
   dot into an element-wise consumer, so the dot's output is a buffer. The
-  product is exact for finite x (each output is x_k * 1 plus zeros).
+  product is exact for finite, normal x (each output is x_k * 1 plus
+  zeros); subnormals become 0, as XLA:CPU flushes them (box coordinates,
+  flags and class ids are never subnormal).
 
   Args:
     x: float32 [..., K].

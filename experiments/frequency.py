@@ -183,9 +183,9 @@ def plot(records: Sequence[dict[str, Any]], out_path) -> str:
   ax.set_xlabel("evaluation rate (Hz) = 1000 / window (ms)")
   ax.set_ylabel("AP (%)")
   ax.set_ylim(bottom=0)  # differences read against the whole AP
-  split = {r.get("split", "test") for r in records}
-  split = split.pop().capitalize() if len(split) == 1 else "AP"
-  ax.set_title(f"{split} AP against the evaluation rate (circle: trained)")
+  splits = {r.get("split", "test") for r in records}
+  which = f"{splits.pop().capitalize()} " if len(splits) == 1 else ""
+  ax.set_title(f"{which}AP against the evaluation rate (circle: trained)")
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()

@@ -68,3 +68,12 @@ def test_match_detections_inclusive_tolerance():
   assert ep.match_detections([], det_t) == []
   (_, g, d), = ep.match_detections([7], [], time_tol_us=0)
   assert g.tolist() == [0] and d.size == 0
+
+
+def test_config_check_accepts_exactly_the_presets():
+  from evdg import config_check  # pylint: disable=g-import-not-at-top
+  rule = config_check.RULES["eval.protocol"]
+  assert all(rule(n) is None for n in ep.NAMES)
+  assert rule("gen4_ds4") is not None
+  assert rule("gen4_ds4").removeprefix("one of ").split(", ") == list(
+      ep.NAMES)

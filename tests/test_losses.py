@@ -301,6 +301,21 @@ def test_bad_target_shapes():
                       jnp.zeros((1, 2), bool))
 
 
+def test_materialise_is_exact():
+  """The product with the identity returns its input bit for bit inside
+  jit (normal values, zeros, the smallest normal and huge magnitudes; the
+  sign of a zero may change); subnormals are flushed to 0 by XLA:CPU."""
+  rng = np.random.default_rng(3)
+  x = rng.normal(0, 100, (3, 7, 6)).astype(np.float32)
+  x[0, 0, :4] = [0.0, -0.0, np.finfo(np.float32).tiny, 3e38]
+  x[1, 0, 0] = 1e-40  # subnormal
+  y = np.asarray(jax.jit(losses._materialize)(x))  # pylint: disable=protected-access
+  assert y[1, 0, 0] == 0
+  x[1, 0, 0] = 0.0
+  np.testing.assert_array_equal(y.view(np.uint32) & 0x7FFFFFFF,
+                                x.view(np.uint32) & 0x7FFFFFFF)
+
+
 def test_materialised_targets_change_nothing(monkeypatch):
   """Computing the targets once (a product with the identity) gives the
   same losses, bit for bit, and the same gradients to float32 rounding, as
