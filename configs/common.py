@@ -59,6 +59,25 @@ def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
   return ml_collections.ConfigDict(out)
 
 
+def split_arg(arg: str | None, **own) -> tuple[ml_collections.ConfigDict,
+                                               str]:
+  """Separates an experiment file's own arguments from the shared ones.
+
+  Args:
+    arg: the config argument string.
+    **own: the file's own keys with their defaults (typed as `parse_arg`).
+  Returns:
+    (the own keys parsed, the remaining items as an argument string for
+    `base_config`).
+  """
+  mine, rest = [], []
+  for item in (arg or "").split(","):
+    if item.strip():
+      key = item.partition("=")[0].strip()
+      (mine if key in own else rest).append(item)
+  return parse_arg(",".join(mine), **own), ",".join(rest)
+
+
 MIXTURES = {
     # The paper's joint training set and the static baseline.
     "joint": sensors.TRAIN_SET,
@@ -67,6 +86,9 @@ MIXTURES = {
     "joint_no_fov": tuple(n for n in sensors.TRAIN_SET if n not in ("e7", "e9")),
     "joint_no_threshold": tuple(n for n in sensors.TRAIN_SET
                                 if n not in ("e1", "e3")),
+    # Continuous randomisation: a setting drawn per training sequence
+    # (configs/randomized.py; the `randomize` block says from where).
+    "randomized": (sensors.RANDOMIZED,),
 }
 
 

@@ -208,13 +208,15 @@ def build_command(preset: str, configs: Sequence[str] | str = "all",
 
 
 def build_commands(preset: str, needs: Mapping[str, Sequence[str]],
-                   data_dir: str | None = None) -> str:
+                   data_dir: str | None = None, *,
+                   keep_frames: bool = False) -> str:
   """The shell command(s) that build `needs` ({config: splits}): one
   `build_command` per distinct set of splits, joined with `&&`."""
   by_splits: dict[tuple[str, ...], list[str]] = {}
   for name, splits in needs.items():
     by_splits.setdefault(presets_lib.parse_splits(splits), []).append(name)
-  return " && ".join(build_command(preset, names, data_dir, splits=splits)
+  return " && ".join(build_command(preset, names, data_dir, splits=splits,
+                                   keep_frames=keep_frames)
                      for splits, names in by_splits.items())
 
 

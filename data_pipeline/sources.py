@@ -56,14 +56,24 @@ class SyntheticDataset:
 
   @classmethod
   def from_config(cls, config) -> "SyntheticDataset":
+    """The dataset of `config.data`; a `randomized_source.RandomizedDataset`
+    when the mixture names "randomized" (configs/randomized.py)."""
+    if _randomized(config):
+      from data_pipeline import randomized_source  # pylint: disable=g-import-not-at-top
+      return randomized_source.RandomizedDataset.from_config(
+          config, cls(config.data.preset, config.data.data_dir or None))
     return cls(config.data.preset, config.data.data_dir or None)
 
   @staticmethod
   def problems(config) -> list[str]:
+    out = []
     if config.data.preset not in presets_lib.PRESETS:
-      return [f"data.preset={config.data.preset!r} must be one of "
-              f"{', '.join(presets_lib.PRESETS)}"]
-    return []
+      out.append(f"data.preset={config.data.preset!r} must be one of "
+                 f"{', '.join(presets_lib.PRESETS)}")
+    if _randomized(config):
+      from data_pipeline import randomized_source  # pylint: disable=g-import-not-at-top
+      out.extend(randomized_source.RandomizedDataset.problems(config))
+    return out
 
   def frame_size(self) -> tuple[int, int]:
     return self.preset.height, self.preset.width
@@ -102,6 +112,13 @@ class SyntheticDataset:
   def build_command(self, names: Needs) -> str:
     """The shell command(s) that build `names` (as in `missing`)."""
     return layout.build_commands(self.preset.name, _needs(names))
+
+
+def _randomized(config) -> bool:
+  """Whether the run's mixture names `sensors.RANDOMIZED`."""
+  from evdg import sensors  # pylint: disable=g-import-not-at-top
+  names = str(config.get("mixture", {}).get("names", ""))
+  return sensors.RANDOMIZED in (n.strip() for n in names.split(","))
 
 
 def _needs(names: Needs) -> dict[str, tuple[str, ...]]:

@@ -159,6 +159,12 @@ TEST_SETS: dict[int, tuple[str, ...]] = {
 
 ALL_CONFIGS: tuple[str, ...] = tuple(PAPER_CONFIGS)
 
+# The mixture name of continuous randomisation: a training sequence under a
+# setting drawn from a distribution (`evdg.sensor_distribution`,
+# configs/randomized.py), not one of the paper's configurations. A mixture
+# may name it beside paper configurations; evaluations never do.
+RANDOMIZED = "randomized"
+
 # Display names as the paper prints them.
 DISPLAY_NAMES: dict[str, str] = {
     n: ("E_base" if n == "base" else "E" + n[1:]) for n in PAPER_CONFIGS}
@@ -283,15 +289,16 @@ def mixture_config_dict(
     validate_names: bool = True) -> ml_collections.ConfigDict:
   """A sensor mixture: configuration names and their sampling weights.
 
-  Uniform weights by default. The weights need not be normalised. With
-  `validate_names=False` any non-empty names are accepted (real datasets,
-  whose "configuration" is the recording source, e.g. "gen1").
+  Uniform weights by default. The weights need not be normalised. Names
+  are paper configurations or `RANDOMIZED`; with `validate_names=False`
+  any non-empty names are accepted (real datasets, whose "configuration"
+  is the recording source, e.g. "gen1").
   """
   names = tuple(names)
   if not names or not all(names):
     raise ValueError(f"a mixture needs non-empty names, got {names}")
   for n in names:
-    if validate_names:
+    if validate_names and n != RANDOMIZED:
       get(n)
   if weights is None:
     weights = [1.0] * len(names)

@@ -291,8 +291,12 @@ class _Run:
 
   def validate(self, state) -> dict[str, float]:
     """val/AP: the mean AP over the mixture's configurations (validation)."""
+    # A dataset may validate a mixture name on others ("randomized" draws
+    # have no validation split: it is validated on S_train).
+    names = tuple(getattr(self.data, "validation_names",
+                          lambda n: n)(self.names))
     if self._val_src is None:
-      self._val_src = self.data.split("validation", self.names)
+      self._val_src = self.data.split("validation", names)
     # Process p validates configurations p, p + P, ... on its own copy of
     # the (replicated) variables; the APs are then gathered, so every
     # process gets the same val/AP as one process would.
@@ -301,14 +305,14 @@ class _Run:
     res = evaluation.evaluate_configs(
         self.model, sharding.host_local({"params": state.params,
                                          "batch_stats": state.batch_stats}),
-        self._val_src, self.names[me::n_proc], eval_cfg=c.eval,
+        self._val_src, names[me::n_proc], eval_cfg=c.eval,
         data_cfg=c.data, height=self.height, width=self.width,
         num_classes=c.model.num_classes, log=lambda *_: 0)
-    ap = [res[n]["AP"] if n in res else None for n in self.names]
+    ap = [res[n]["AP"] if n in res else None for n in names]
     if n_proc > 1:
       mine = np.asarray([np.nan if a is None else a for a in ap])
       got = sharding.process_allgather_f64(mine)
-      ap = [got[i % n_proc, i] for i in range(len(self.names))]
+      ap = [got[i % n_proc, i] for i in range(len(names))]
       ap = [None if np.isnan(a) else float(a) for a in ap]
     aps = [a for a in ap if a is not None]
     return {"val/AP": float(np.mean(aps)) if aps else 0.0}

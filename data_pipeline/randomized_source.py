@@ -1,0 +1,291 @@
+"""Training over a continuous distribution of sensor settings.
+
+  data = RandomizedDataset(sources.SyntheticDataset("small", data_dir), dist)
+  src = data.split("train", ["randomized"])    # an input_pipeline.FrameSource
+  src.sequences("randomized")                  # ["t00r00#0", ..., "t00r00#6", ...]
+  src.frame("randomized", "t00r00#3", 0)       # a schema example
+
+The mixture name `sensors.RANDOMIZED` ("randomized") stands for "a setting
+drawn from `evdg.sensor_distribution.SettingDistribution`". Each training
+sequence "tTTrRR" appears as `draws_per_sequence` sequences "tTTrRR#k",
+each with its own setting (`sensor_distribution.draw`: fixed by the run's
+seed, the town, the route and k), whose events are simulated from the
+dataset's kept frames (`generate --keep_frames`) by
+`resimulated_source.ResimulatedSplit`, once per draw, on first use, and kept
+while the split lives. Boxes, labels and window times are the dataset's for
+the draw's FoV, so a stream row streams one draw exactly as the offline
+simulator would.
+
+Other names of the mixture (paper configurations) are read from the
+dataset as usual, so "randomized" can be mixed with fixed settings. The
+validation split has no random draws: val/AP is the mean over
+`validate_on` (S_train by default), the configurations the joint run
+validates on, so `best` checkpoints are chosen the same way.
+
+Cost (the `small` preset, 2-core CPU): about 0.7 s per (sequence, draw)
+to simulate, ~3 MB of events each in memory; the default 52 x 7 draws
+cost ~4-8 min of a run and ~1.1 GB.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Mapping, Sequence, Union
+
+from data_pipeline import layout
+from data_pipeline import presets as presets_lib
+from data_pipeline import resimulated_source
+from data_pipeline import resimulation
+from data_pipeline import reader
+from evdg import sensor_distribution as dist_lib
+from evdg import sensors
+
+RANDOMIZED = sensors.RANDOMIZED
+
+# As `sources.Needs` (this module sits below `sources`, which picks it).
+Needs = Union[Sequence[str], Mapping[str, Sequence[str]]]
+
+
+def reference_configs(fovs: Sequence[float]) -> dict[float, str]:
+  """{FoV: the paper configuration whose records give that FoV's boxes and
+  whose build stores its frames}: the first of that FoV in Table 1
+  (45 -> e7, 90 -> base, 160 -> e9)."""
+  out = {}
+  for fov in fovs:
+    names = [n for n, s in sensors.PAPER_CONFIGS.items()
+             if s.fov_deg == float(fov)]
+    if not names:
+      raise ValueError(f"FoV {float(fov):g} deg is rendered by no paper "
+                       "configuration")
+    out[float(fov)] = names[0]
+  # Table 1's order, as everywhere else the configurations are listed.
+  return dict(sorted(out.items(),
+                     key=lambda kv: sensors.ALL_CONFIGS.index(kv[1])))
+
+
+class RandomizedDataset:
+  """The generated dataset with the mixture name "randomized" drawing a
+  sensor setting per (training sequence, draw) (an `input_pipeline.Dataset`).
+
+  Attributes:
+    preset: the `presets.Preset`.
+    data_dir: the dataset root (absolute).
+    dist: the `SettingDistribution` drawn from.
+    draws_per_sequence: settings drawn per training sequence.
+    seed: the seed of the draws (the run's `config.seed`).
+    validate_on: the configurations "randomized" is validated on.
+  """
+
+  names_are_sensors = True
+
+  def __init__(self, synthetic,
+               dist: dist_lib.SettingDistribution | None = None, *,
+               draws_per_sequence: int = 7, seed: int = 0,
+               validate_on: Sequence[str] = sensors.TRAIN_SET,
+               simulator=None):
+    """Args:
+      synthetic: the generated dataset (`sources.SyntheticDataset`) whose
+        paper configurations are read as stored.
+      dist: the distribution (default `SettingDistribution()`).
+      draws_per_sequence: >= 1 settings per training sequence.
+      seed: seed of the draws.
+      validate_on: paper configuration names for val/AP.
+      simulator: the simulator module (default `evdg.events.simulator`).
+    """
+    if (isinstance(draws_per_sequence, bool)
+        or not isinstance(draws_per_sequence, int) or draws_per_sequence < 1):
+      raise ValueError(f"draws_per_sequence must be an int >= 1, got "
+                       f"{draws_per_sequence!r}")
+    self.synthetic = synthetic
+    self.preset = synthetic.preset
+    self.data_dir = os.path.abspath(synthetic.data_dir)
+    self.dist = dist or dist_lib.SettingDistribution()
+    self.draws_per_sequence, self.seed = draws_per_sequence, int(seed)
+    self.validate_on = tuple(sensors.parse_names(list(validate_on)))
+    self.resimulated = resimulated_source.ResimulatedDataset(
+        self.preset, self.data_dir, simulator=simulator)
+
+  @classmethod
+  def from_config(cls, config, synthetic) -> "RandomizedDataset":
+    """The dataset of a run whose mixture names "randomized": over
+    `synthetic` (its preset and data_dir), with the run's `randomize`
+    block (defaults when absent) and seed."""
+    r = config.get("randomize")
+    r = r if r is not None else dist_lib.config_dict()
+    return cls(synthetic, dist_lib.SettingDistribution.from_config(r),
+               draws_per_sequence=int(r.get("draws_per_sequence", 7)),
+               seed=int(config.seed),
+               validate_on=sensors.parse_names(
+                   r.get("validate_on", ",".join(sensors.TRAIN_SET))))
+
+  @staticmethod
+  def problems(config) -> list[str]:
+    """What is wrong with a run's `randomize` block, one sentence each."""
+    r = config.get("randomize")
+    if r is None:
+      return []
+    out = []
+    try:
+      dist_lib.SettingDistribution.from_config(r)
+    except (ValueError, TypeError) as e:
+      out.append(f"randomize: {e}")
+    k = r.get("draws_per_sequence", 7)
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+      out.append(f"randomize.draws_per_sequence={k!r} must be an int >= 1")
+    try:
+      sensors.parse_names(r.get("validate_on", ",".join(sensors.TRAIN_SET)))
+    except ValueError as e:
+      out.append(f"randomize.validate_on: {e}")
+    return out
+
+  def frame_size(self) -> tuple[int, int]:
+    """(height, width) of the stored grid, pixels."""
+    return self.preset.height, self.preset.width
+
+  def window_us(self) -> int:
+    """The preset's event window (microseconds)."""
+    return self.preset.window_us
+
+  def validation_names(self, names: Sequence[str]) -> list[str]:
+    """`names` with "randomized" replaced by `validate_on` (each name once,
+    in order): what val/AP averages over."""
+    out: list[str] = []
+    for n in names:
+      for m in (self.validate_on if n == RANDOMIZED else (n,)):
+        if m not in out:
+          out.append(m)
+    return out
+
+  def draws(self, split: str = "train"
+            ) -> list[tuple[str, str, sensors.SensorConfig]]:
+    """Every draw of `split`: (sequence "tTTrRR#k", its dataset sequence
+    "tTTrRR", the setting), in storage order then k."""
+    out = []
+    for town, route in self.preset.sequences(split):
+      sid = f"t{town:02d}r{route:02d}"
+      for k in range(self.draws_per_sequence):
+        out.append((f"{sid}#{k}", sid, dist_lib.draw(
+            self.dist, self.seed, town, route, k)))
+    return out
+
+  def split(self, split: str, names: Sequence[str]):
+    """The frames of `split` of `names` (paper names and/or "randomized";
+    a `RandomizedSplit` when "randomized" is among them, the dataset's
+    reader otherwise)."""
+    if RANDOMIZED not in names:
+      return self.synthetic.split(split, names)
+    return RandomizedSplit(self, split, names)
+
+  # What has to be built, in the terms of `sources.ensure`.
+
+  def _expand(self, names: Needs
+              ) -> tuple[dict[str, tuple[str, ...]], tuple[str, ...]]:
+    """(plain {paper config: splits}, splits whose frames are needed) of a
+    needs mapping that may name "randomized"."""
+    if not isinstance(names, Mapping):
+      names = {n: presets_lib.SPLITS for n in names}
+    plain, frames = {}, set()
+    for name, splits in names.items():
+      splits = presets_lib.parse_splits(splits)
+      if name != RANDOMIZED:
+        plain = layout.merge_needs(plain, {name: splits})
+        continue
+      for s in splits:
+        if s == "validation":
+          plain = layout.merge_needs(
+              plain, {n: ("validation",) for n in self.validate_on})
+        elif s == "train":
+          frames.add(s)
+          plain = layout.merge_needs(plain, {
+              n: (s,) for n in reference_configs(self.dist.fovs_drawn())
+              .values()})
+        else:
+          raise ValueError(
+              f"the {RANDOMIZED!r} mixture draws settings for training only; "
+              f"its {s} split is not defined (evaluate on paper "
+              "configurations, or on a setting with evdg.sensitivity)")
+    return plain, tuple(s for s in presets_lib.SPLITS if s in frames)
+
+  def _frames_missing(self, splits: Sequence[str]) -> bool:
+    for s in splits:
+      try:
+        self.resimulated.check(s, self.dist.fovs_drawn())
+      except (resimulation.FramesNotStoredError, reader.DatasetNotBuiltError):
+        return True
+    return False
+
+  def missing(self, names: Needs) -> dict[str, tuple[str, ...]]:
+    """As `SyntheticDataset.missing`; "randomized" is missing (with the
+    splits asked for) while the frames of a FoV it draws are not kept."""
+    plain, frames = self._expand(names)
+    out = self.synthetic.missing(plain)
+    if frames and self._frames_missing(frames):
+      out[RANDOMIZED] = frames
+    return out
+
+  def build(self, names: Needs, *, progress: bool = True,
+            workers: int = 1) -> None:
+    """Builds what `missing` returned: one build that also keeps the
+    frames when "randomized" is among them (each sequence and FoV is
+    rendered once)."""
+    from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+    plain, frames = self._expand(names)
+    generate.run(self.preset.name, plain, self.data_dir, progress=progress,
+                 workers=workers, keep_frames=bool(frames))
+
+  def build_command(self, names: Needs) -> str:
+    """The shell command(s) that build `names` (as in `missing`), with
+    --keep_frames when "randomized" is among them (as `build`)."""
+    plain, frames = self._expand(names)
+    return layout.build_commands(self.preset.name, plain, self.data_dir,
+                                 keep_frames=bool(frames))
+
+
+class RandomizedSplit:
+  """One split of a `RandomizedDataset` (an `input_pipeline.FrameSource`):
+  "randomized" draws resimulated, paper names read from the dataset."""
+
+  def __init__(self, data: RandomizedDataset, split: str,
+               names: Sequence[str]):
+    if split != "train":
+      raise ValueError(
+          f"the {RANDOMIZED!r} mixture draws settings for training only; "
+          f"it has no {split} split (validation uses "
+          f"{', '.join(data.validate_on)})")
+    others = [n for n in names if n != RANDOMIZED]
+    self._plain = data.synthetic.split(split, others) if others else None
+    self._draws = {sid: (base, sensor)
+                   for sid, base, sensor in data.draws(split)}
+    specs = list(dict.fromkeys(s.name for _, s in self._draws.values()))
+    self._resim = data.resimulated.split(split, specs)
+
+  def setting(self, sequence_id: str) -> sensors.SensorConfig:
+    """The drawn setting of "tTTrRR#k"."""
+    if sequence_id not in self._draws:
+      raise KeyError(f"no draw {sequence_id!r}; draws are named "
+                     "tTTrRR#k")
+    return self._draws[sequence_id][1]
+
+  def sequences(self, config: str) -> list[str]:
+    """Sequence names: "tTTrRR#k" of "randomized", "tTTrRR" otherwise."""
+    if config == RANDOMIZED:
+      return list(self._draws)
+    return list(self._plain.sequences(config))
+
+  def num_frames(self, config: str, sequence_id: str) -> int:
+    """Label frames of a sequence."""
+    if config == RANDOMIZED:
+      base, sensor = self._draws[sequence_id]
+      return self._resim.num_frames(sensor.name, base)
+    return self._plain.num_frames(config, sequence_id)
+
+  def frame(self, config: str, sequence_id: str, index: int) -> dict[str, Any]:
+    """Label frame `index`: a schema example; for a draw its events are
+    the resimulated ones, `config` = "randomized", `sequence_id` =
+    "tTTrRR#k", plus `setting` (the draw's `parse_setting` spec)."""
+    if config != RANDOMIZED:
+      return self._plain.frame(config, sequence_id, index)
+    base, sensor = self._draws[sequence_id]
+    ex = self._resim.frame(sensor.name, base, index)
+    ex.update(config=RANDOMIZED, sequence_id=sequence_id, setting=sensor.name)
+    return ex
