@@ -54,13 +54,18 @@ from experiments import study_stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
-# (name, config file, config argument) of the paper's four models.
+# (name, config file, config argument) of the paper's four models, then
+# the continuous randomisation (configs/randomized.py), which the study
+# trains when --models names it (or --models=all).
 MODELS: tuple[tuple[str, str, str], ...] = (
     ("rvt_static", "configs/static.py", "backbone=rvt"),
     ("rvt_joint", "configs/joint.py", "backbone=rvt"),
     ("ssms_static", "configs/static.py", "backbone=ssms"),
     ("ssms_joint", "configs/joint.py", "backbone=ssms"),
+    ("rvt_randomized", "configs/randomized.py", "backbone=rvt"),
+    ("ssms_randomized", "configs/randomized.py", "backbone=ssms"),
 )
+DEFAULT_MODELS: tuple[str, ...] = study_stats.MODELS
 
 # Steps per model of the cpu preset: the configs' own default, so the
 # study's rvt_joint is the default main job and its numbers are the README's.
@@ -122,7 +127,8 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
 
   Args:
     preset: "cpu", "smoke" or "paper".
-    models: names from MODELS to keep (None = all four, in MODELS' order).
+    models: names from MODELS to keep, in MODELS' order (None = the
+      paper's four, DEFAULT_MODELS; ["all"] = all six).
     steps: train.steps for every run (0 = the preset's).
     overrides: extra dotted config fields for every run (e.g.
       {"data.data_dir": "/data"}).
@@ -140,7 +146,8 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
     raise ValueError(f"unknown preset {preset!r}; known: "
                      f"{', '.join(PRESETS)}")
   known = [m[0] for m in MODELS]
-  models = known if models is None else list(models)
+  models = (list(DEFAULT_MODELS) if models is None else
+            known if list(models) == ["all"] else list(models))
   unknown = [m for m in models if m not in known]
   if unknown or not models:
     raise ValueError(f"unknown or no models {unknown or models}; known: "
@@ -299,6 +306,8 @@ def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
   boot = study_stats.bootstrap_ap(ap, records, n_boot, boot_seed, log=log)
   diffs = study_stats.differences(ap, boot)
   rows = study_stats.findings(ap, boot, tolerance)
+  versus = {f"{a}_vs_{b}": study_stats.versus(ap, boot, a, b)
+            for a, b in (("randomized", "joint"), ("randomized", "static"))}
   log(f"[study] bootstrap ({boot.resampled}, B = {n_boot}): "
       f"{time.perf_counter() - t0:.1f} s")
   md = (f"\n## Error bars\n\n{study_stats.describe(boot, tolerance)}\n\n"
@@ -314,13 +323,20 @@ def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
             for v in study_stats.VERDICTS}
   md += ("\nVerdicts: " + ", ".join(f"{n} {v}" for v, n in counts.items())
          + ".\n")
+  for key, vrows in versus.items():
+    if vrows:
+      a, b = key.split("_vs_")
+      md += (f"\n### {a.capitalize()} − {b}, set-average AP (points; mean "
+             "± sample std over seeds)\n\n"
+             + study_stats.versus_table(vrows, a, b) + "\n")
   part = {"units": "AP points (COCO AP x 100)",
           "bootstrap": {"n_boot": n_boot, "seed": boot_seed,
                         "level": study_stats.LEVEL,
                         "resampled": boot.resampled, "note": boot.note},
           "flat_tolerance": tolerance,
           "summary": study_stats.seed_summary(ap),
-          "differences": diffs, "findings": rows}
+          "differences": diffs, "findings": rows,
+          **{k: v for k, v in versus.items() if v}}
   return md, part
 
 
@@ -437,7 +453,9 @@ def _define_flags():
   flags.DEFINE_string("base", "", "Parent of the four run workdirs "
                       "(default workdirs/study_<preset>).")
   flags.DEFINE_string("models", "", "Comma-separated subset of "
-                      + ", ".join(m[0] for m in MODELS) + " (default all).")
+                      + ", ".join(m[0] for m in MODELS) + ", or all "
+                      "(default: the paper's four, "
+                      + ", ".join(DEFAULT_MODELS) + ").")
   flags.DEFINE_integer("steps", 0, "train.steps per model (0 = preset's).")
   flags.DEFINE_string("data_dir", "", "Dataset root passed to every run.")
   flags.DEFINE_multi_string("override", [], "Extra field=value config "

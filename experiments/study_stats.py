@@ -38,6 +38,9 @@ from evdg import sensors
 
 # The paper's four models, under the study's run names.
 MODELS = ("rvt_static", "rvt_joint", "ssms_static", "ssms_joint")
+# Continuous randomisation (configs/randomized.py): not in the paper, so its
+# findings have no paper figure.
+RANDOMIZED_MODELS = ("rvt_randomized", "ssms_randomized")
 
 # Table 2 of the paper, AP (%): RVT-B / SSMS-B trained on E_base (static) or
 # S_train (joint).
@@ -432,6 +435,7 @@ def findings(ap, boot: Bootstrap | None, tolerance: float = FLAT_TOLERANCE,
   rows = []
 
   def add(finding, label, stat, paper, paper_text, verdict_fn, configs):
+    # paper: the paper's difference, None for models the paper lacks.
     e = estimate(stat, ap, boot, level)
     rows.append(dict(finding=finding, label=label, paper=paper,
                      paper_text=paper_text, configs=list(configs),
@@ -462,6 +466,11 @@ def findings(ap, boot: Bootstrap | None, tolerance: float = FLAT_TOLERANCE,
             f"{bb.upper()} joint > static") for bb in ("rvt", "ssms")]
   pairs += [("ssms", f"ssms_{tr}", f"rvt_{tr}", f"SSMS ≥ RVT ({tr})")
             for tr in ("static", "joint")]
+  # The randomisation question: does a continuous range of settings beat
+  # the paper's seven (and static training)?
+  pairs += [("randomized", f"{bb}_randomized", f"{bb}_{tr}",
+             f"{bb.upper()} randomized > {tr}")
+            for bb in ("rvt", "ssms") for tr in ("joint", "static")]
   for finding, a, b, what in pairs:
     if a not in ap or b not in ap:
       continue
@@ -469,13 +478,45 @@ def findings(ap, boot: Bootstrap | None, tolerance: float = FLAT_TOLERANCE,
       cfgs = set_configs(ap, (a, b), k)
       if not cfgs:
         continue
-      pa, pb = _paper_set_average(a, k), _paper_set_average(b, k)
       part = ("" if len(cfgs) == len(sensors.TEST_SETS[k]) else
               f", ours over {', '.join(_name(c) for c in cfgs)}")
+      if a in PAPER_AP and b in PAPER_AP:
+        pa, pb = _paper_set_average(a, k), _paper_set_average(b, k)
+        paper, text = pa - pb, f"{pb:.1f} → {pa:.1f} ({pa - pb:+.1f})"
+      else:
+        paper, text = None, "not in the paper"
       add(finding, f"{what}: S_test^{k} average{part}",
-          set_average(a, cfgs) - set_average(b, cfgs), pa - pb,
-          f"{pb:.1f} → {pa:.1f} ({pa - pb:+.1f})",
+          set_average(a, cfgs) - set_average(b, cfgs), paper, text,
           lambda lo, hi: sign_verdict(lo, hi, 1), cfgs)
+  return rows
+
+
+def versus(ap, boot: Bootstrap | None, a: str, b: str,
+           level: float = LEVEL) -> list[dict[str, Any]]:
+  """Training set `a` minus training set `b` (e.g. "randomized", "joint")
+  of the set-average AP, per (backbone, test set) with both models.
+
+  Returns:
+    Rows: backbone, test_set, configs (those averaged), a / b (the model
+    names), a_ap / b_ap (seed mean and std, AP points), difference
+    (value, lo, hi, n_undefined).
+  """
+  rows = []
+  for bb in ("rvt", "ssms"):
+    ma, mb = f"{bb}_{a}", f"{bb}_{b}"
+    if ma not in ap or mb not in ap:
+      continue
+    for k in sensors.TEST_SETS:
+      cfgs = set_configs(ap, (ma, mb), k)
+      if not cfgs:
+        continue
+      d = estimate(set_average(ma, cfgs) - set_average(mb, cfgs), ap, boot,
+                   level)
+      seeds = {m: _mean_std([float(np.mean([100 * s[c] for c in cfgs]))
+                             for s in ap[m].values()]) for m in (ma, mb)}
+      rows.append({"backbone": bb, "test_set": str(k), "configs": cfgs,
+                   "a": ma, "b": mb, "a_ap": seeds[ma], "b_ap": seeds[mb],
+                   "difference": d})
   return rows
 
 
@@ -532,6 +573,17 @@ def differences_table(rows: list[dict[str, Any]]) -> str:
     lines.append(f"| {r['backbone'].upper()} | S_test^{r['test_set']} | "
                  f"{_pm(r['static'])} | {_pm(r['joint'])} | "
                  f"{_ci(r['difference'])} | {_f(r['paper'], True)} |")
+  return "\n".join(lines)
+
+
+def versus_table(rows: list[dict[str, Any]], a: str, b: str) -> str:
+  """Markdown of `versus` rows (training sets `a`, `b`)."""
+  lines = [f"| backbone | test set | {b} | {a} | {a} − {b} [95 % CI] |",
+           "|---|---|---|---|---|"]
+  for r in rows:
+    lines.append(f"| {r['backbone'].upper()} | S_test^{r['test_set']} | "
+                 f"{_pm(r['b_ap'])} | {_pm(r['a_ap'])} | "
+                 f"{_ci(r['difference'])} |")
   return "\n".join(lines)
 
 

@@ -102,6 +102,12 @@ def test_study_runs_and_bad_input():
     paper_study.study_runs("cpu", ["rvt_b"])
   with pytest.raises(ValueError, match="steps"):
     paper_study.study_runs("cpu", steps=-1)
+  # The randomized models only when asked for (or all six).
+  names = [r["name"] for r in paper_study.study_runs("cpu", ["all"])]
+  assert names[4:] == ["rvt_randomized", "ssms_randomized"]
+  r = paper_study.study_runs("smoke", ["ssms_randomized"])[0]
+  assert (r["config"], r["arg"]) == ("configs/randomized.py",
+                                     "backbone=ssms,smoke")
 
 
 def test_study_runs_with_seeds_and_run_names(tmp_path):
@@ -244,12 +250,12 @@ def test_study_report_and_finished_runs_skipped(tmp_path):
     _png_ok(p)
 
 
-def _synthetic_seeded(tmp_path, seeds=2):
+def _synthetic_seeded(tmp_path, seeds=2, models=None):
   """Four models x `seeds` evaluated runs with match records: a detector
   that finds the one box of each frame in some sequences (more for joint
   models, fewer for configurations far from E_base), none in others."""
   wds = []
-  for i, name in enumerate(paper_study_models()):
+  for i, name in enumerate(models or paper_study_models()):
     for k in range(seeds):
       per_config, matches = {}, {}
       for j, c in enumerate(("base", "e3", "e9", "e12")):
@@ -274,7 +280,7 @@ def _synthetic_seeded(tmp_path, seeds=2):
 
 
 def paper_study_models():
-  return [m[0] for m in paper_study.MODELS]
+  return list(paper_study.DEFAULT_MODELS)
 
 
 def test_study_with_seeds_reports_error_bars(tmp_path):
@@ -418,3 +424,17 @@ def test_smoke_study_end_to_end(tmp_path):
       "ap_bars.png", "ap_vs_parameter.png", "predictions.png"]
   for p in meta["figures"]:
     _png_ok(p)
+
+
+def test_study_with_randomized_models_compares_them(tmp_path):
+  wds = _synthetic_seeded(tmp_path, models=paper_study_models()
+                          + ["rvt_randomized"])
+  md = paper_study.write_study(wds, tmp_path, "smoke", figures=False,
+                               n_boot=100, log=lambda *_: None)
+  assert "### Randomized − joint, set-average AP" in md
+  assert "### Randomized − static, set-average AP" in md
+  assert "| RVT randomized > joint: S_test^1 average, ours over" in md
+  assert "| not in the paper |" in md
+  meta = json.loads((tmp_path / "study.json").read_text())
+  assert [r["a"] for r in meta["randomized_vs_joint"]] == ["rvt_randomized"] * 2
+  assert "rvt_randomized" in meta["runs"]

@@ -323,3 +323,30 @@ def test_differences_table():
   tables = st.seed_tables(st.seed_summary(ap))
   assert "| S_test^1 | E_base | 40.00 ± 0.00 |" in tables
   assert "| E6 | 41.00 ± 2.83 |" in tables
+
+
+def test_randomized_models_are_compared_with_joint_and_static():
+  """A randomized RVT model 2 points above joint on every configuration,
+  with seeds that shift it by +-1: randomized − joint is 2 ± 1 on every
+  set; the rows carry no paper figure (the paper has no such model)."""
+  ap = _four_models()
+  ap["rvt_randomized"] = {
+      k: {c: v + 0.02 + (0.01 if k else -0.01)
+          for c, v in ap["rvt_joint"][0].items()} for k in (0, 1)}
+  boot = st.bootstrap_ap(ap, None, n_boot=2000, seed=0)
+  rows = st.versus(ap, boot, "randomized", "joint")
+  assert [(r["backbone"], r["test_set"]) for r in rows] == [
+      ("rvt", "1"), ("rvt", "2")]  # no ssms_randomized
+  for r in rows:
+    assert r["a"] == "rvt_randomized" and r["b"] == "rvt_joint"
+    assert r["difference"]["value"] == pytest.approx(2.0)
+    assert r["difference"]["lo"] == pytest.approx(1.0)
+    assert r["difference"]["hi"] == pytest.approx(3.0)
+  table = st.versus_table(rows, "randomized", "joint")
+  assert "| RVT | S_test^2 |" in table and "+2.00 [+1.00, +3.00]" in table
+  found = [r for r in st.findings(ap, boot) if r["finding"] == "randomized"]
+  labels = {r["label"].split(":")[0] for r in found}
+  assert labels == {"RVT randomized > joint", "RVT randomized > static"}
+  for r in found:
+    assert r["paper"] is None and r["paper_text"] == "not in the paper"
+    assert r["verdict"] == "agrees"
