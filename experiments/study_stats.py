@@ -394,27 +394,12 @@ def differences(ap, boot: Bootstrap | None, level: float = LEVEL
     configs (those averaged), static / joint (seed mean and std), the
     difference (value, lo, hi, n_undefined) and the paper's difference.
   """
-  rows = []
-  for bb in ("rvt", "ssms"):
-    st, jo = f"{bb}_static", f"{bb}_joint"
-    if st not in ap or jo not in ap:
-      continue
-    for k in sensors.TEST_SETS:
-      cfgs = set_configs(ap, (st, jo), k)
-      if not cfgs:
-        continue
-      d = estimate(set_average(jo, cfgs) - set_average(st, cfgs), ap, boot,
-                   level)
-      seeds = {}
-      for m in (st, jo):
-        per_seed = [float(np.mean([100 * s[c] for c in cfgs]))
-                    for s in ap[m].values()]
-        seeds[m] = _mean_std(per_seed)
-      rows.append({
-          "backbone": bb, "test_set": str(k), "configs": cfgs,
-          "static": seeds[st], "joint": seeds[jo], "difference": d,
-          "paper": _paper_set_average(jo, k) - _paper_set_average(st, k)})
-  return rows
+  return [{"backbone": r["backbone"], "test_set": r["test_set"],
+           "configs": r["configs"], "static": r["b_ap"], "joint": r["a_ap"],
+           "difference": r["difference"],
+           "paper": (_paper_set_average(r["a"], r["test_set"])
+                     - _paper_set_average(r["b"], r["test_set"]))}
+          for r in versus(ap, boot, "joint", "static", level)]
 
 
 def findings(ap, boot: Bootstrap | None, tolerance: float = FLAT_TOLERANCE,
