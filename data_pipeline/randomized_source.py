@@ -29,6 +29,7 @@ cost ~4-8 min of a run and ~1.1 GB.
 
 from __future__ import annotations
 
+import json
 import os
 from typing import Any, Mapping, Sequence, Union
 
@@ -167,6 +168,17 @@ class RandomizedDataset:
         out.append((f"{sid}#{k}", sid, dist_lib.draw(
             self.dist, self.seed, town, route, k)))
     return out
+
+  def write_draws(self, path, split: str = "train") -> None:
+    """Writes the draws of `split` as JSON: a list of {sequence
+    ("tTTrRR#k"), setting (its spec), th_p, th_n, refractory_us, fov_deg},
+    so a run's workdir says what it trained on."""
+    rows = [{"sequence": sid, "setting": s.name, "th_p": s.pos_threshold,
+             "th_n": s.neg_threshold, "refractory_us": s.refractory_us,
+             "fov_deg": s.fov_deg} for sid, _, s in self.draws(split)]
+    with open(path, "w") as f:
+      json.dump({"seed": self.seed, "draws_per_sequence":
+                 self.draws_per_sequence, "draws": rows}, f, indent=1)
 
   def split(self, split: str, names: Sequence[str]):
     """The frames of `split` of `names` (paper names and/or "randomized";

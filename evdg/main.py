@@ -143,7 +143,12 @@ def main(argv):
   workdir = FLAGS.workdir or os.path.join("workdirs", config.name)
   logging.info("workdir: %s", workdir)
   try:
-    train.train_and_evaluate(config, workdir, prepare_data(config))
+    data = prepare_data(config)
+    if hasattr(data, "write_draws") and jax.process_index() == 0:
+      # A randomized run: the settings it trains on, beside its config.
+      os.makedirs(workdir, exist_ok=True)
+      data.write_draws(os.path.join(workdir, "draws.json"))
+    train.train_and_evaluate(config, workdir, data)
   except (errors.EvdgError, train.NonFiniteLossError) as e:
     # The message is the whole story (file, step, fix); the traceback of a
     # damaged file adds nothing.

@@ -2,6 +2,7 @@
 randomized source (the discrete case equals the dataset), configs and a
 smoke training run over drawn settings."""
 
+import json
 import math
 
 import numpy as np
@@ -241,6 +242,12 @@ def test_training_over_drawn_settings(kept, tmp_path):
     jax.config.update("jax_disable_most_optimizations", False)
   assert out["final_step"] == 3
   assert np.isfinite(out["train"]["train/loss"])
+  data.write_draws(tmp_path / "draws.json")
+  got = json.loads((tmp_path / "draws.json").read_text())
+  assert [d["sequence"] for d in got["draws"]] == [
+      "t02r00#0", "t02r00#1", "t02r00#2"]
+  first = got["draws"][0]
+  assert sensors.parse_setting(first["setting"]).pos_threshold == first["th_p"]
   assert set(out["results"]["per_config"]) == {"base"}
 
 
