@@ -9,9 +9,9 @@ Same code and recipe as configs/joint.py; the mixture is "randomized": each
 training sequence appears under `randomize.draws_per_sequence` settings,
 each drawn once per run (fixed by `seed`, the sequence and the draw index):
 th_p and th_n independently log-uniform in [0.25, 1.0] (asymmetric pairs
-included), T_r log-uniform in [10 us, 50 ms] (whole us), the FoV uniform
-over S_train's rendered 45 / 90 / 160 deg (the test sets' unseen 65 / 130 /
-135 deg are refused). Events are simulated from the dataset's kept frames
+included), T_r log-uniform in [10 us, 50 ms] (whole us), the FoV from S_train's
+rendered 45 / 90 / 160 deg with S_train's shares 1 : 5 : 1 (the test sets'
+unseen 65 / 130 / 135 deg are refused). Events are simulated from the dataset's kept frames
 (built with --keep_frames when missing). Validation (val/AP, the `best`
 checkpoint) is on S_train's validation scenes, as the joint run.
 

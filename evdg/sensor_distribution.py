@@ -9,7 +9,8 @@ draws a setting instead: the ON and OFF contrast thresholds independently
 and log-uniform in their ranges (so asymmetric pairs such as E11's 1.0 / 0.5
 are drawn as often as symmetric ones), the refractory period log-uniform in
 its range (rounded to whole microseconds), and the field of view from a
-list of rendered FoVs with weights. With `settings` given, it draws one of
+list of rendered FoVs with weights (by default S_train's FoVs with
+S_train's shares). With `settings` given, it draws one of
 those settings instead (the discrete mixture, e.g. S_train, as a special
 case of the same machinery).
 
@@ -39,6 +40,14 @@ from evdg import sensors
 TRAIN_FOVS: tuple[float, ...] = sensors.distinct_fovs(sensors.TRAIN_SET)
 UNSEEN_FOVS: tuple[float, ...] = tuple(
     f for f in sensors.distinct_fovs() if f not in TRAIN_FOVS)
+# The default FoV weights: S_train's own shares of its FoVs (45 : 90 : 160
+# deg = 1 : 5 : 1), so a randomized run differs from the joint one in its
+# thresholds and refractory periods only. Uniform FoVs (1 : 1 : 1) train
+# the 90 deg settings on a third of the draws and lost 2.9 validation AP
+# points against these shares (benchmarks/RESULTS.md, 2026-12-22).
+TRAIN_FOV_SHARES: dict[float, float] = {
+    f: float(sum(sensors.get(n).fov_deg == f for n in sensors.TRAIN_SET))
+    for f in TRAIN_FOVS}
 
 # Significant digits of the drawn thresholds in a spec: enough to spread
 # the draws (1e-4 relative), few enough to read.
@@ -69,7 +78,8 @@ class SettingDistribution:
       (0 < low <= high), rounded to a whole microsecond.
     fovs: the FoVs (degrees) to draw from; each must be rendered by the
       dataset (a paper configuration's FoV).
-    fov_weights: their sampling weights (need not be normalised).
+    fov_weights: their sampling weights (need not be normalised); () =
+      S_train's shares of those FoVs (1 : 5 : 1 for 45, 90, 160 deg).
     settings: instead of the ranges, draw one of these paper configuration
       names (uniform); () = the ranges.
   """
@@ -158,8 +168,8 @@ class SettingDistribution:
     t_r = log_uniform(lo, hi)
     if math.ceil(lo) <= math.floor(hi):  # whole us, kept inside the range
       t_r = float(min(max(round(t_r), math.ceil(lo)), math.floor(hi)))
-    w = (np.asarray(self.fov_weights, np.float64) if self.fov_weights
-         else np.ones(len(self.fovs)))
+    w = np.asarray(self.fov_weights or [TRAIN_FOV_SHARES[f]
+                                        for f in self.fovs], np.float64)
     fov = float(self.fovs[int(rng.choice(len(self.fovs), p=w / w.sum()))])
     sensor = sensors.SensorConfig(name="drawn", pos_threshold=th_p,
                                   neg_threshold=th_n, refractory_us=t_r,
@@ -216,7 +226,9 @@ def config_dict(settings: Sequence[str] = (), **overrides
   cd = ml_collections.ConfigDict(dict(
       th_p_min=0.25, th_p_max=1.0, th_n_min=0.25, th_n_max=1.0,
       refractory_us_min=10.0, refractory_us_max=50_000.0,
-      fovs=",".join(f"{f:g}" for f in TRAIN_FOVS), fov_weights="",
+      fovs=",".join(f"{f:g}" for f in TRAIN_FOVS),
+      # "" = S_train's shares of the FoVs (1,5,1); "1,1,1" = uniform.
+      fov_weights="",
       settings=",".join(settings),
       # Settings drawn per training sequence: 7 = as many distinct
       # (sequence, setting) pairs as the 7-configuration joint mixture.

@@ -39,8 +39,11 @@ def test_draws_cover_the_ranges_log_uniformly():
   # Independent thresholds: asymmetric pairs both ways, uncorrelated.
   assert np.mean(th_p > 1.5 * th_n) > 0.1 and np.mean(th_n > 1.5 * th_p) > 0.1
   assert abs(np.corrcoef(np.log(th_p), np.log(th_n))[0, 1]) < 0.1
-  fovs = {x.fov_deg for x in s}
-  assert fovs == {45.0, 90.0, 160.0}
+  # The FoV with S_train's shares: 5 of 7 draws at 90 deg.
+  fovs = np.array([x.fov_deg for x in s])
+  assert set(fovs) == {45.0, 90.0, 160.0}
+  assert abs(np.mean(fovs == 90.0) - 5 / 7) < 0.03
+  assert abs(np.mean(fovs == 45.0) - 1 / 7) < 0.03
 
 
 def test_a_drawn_setting_is_its_spec_exactly():
@@ -78,7 +81,7 @@ def test_the_discrete_case_draws_the_named_settings():
     (dict(refractory_us=(-1.0, 10.0)), "refractory_us range"),
     (dict(fovs=(45.0, 65.0)), "unseen FoV"),
     (dict(fovs=(130.0,)), "unseen FoV"),
-    (dict(fovs=(50.0,)), "rendered by no paper configuration"),
+    (dict(fovs=(50.0,)), "rendered by no"),
     (dict(fovs=()), "at least one"),
     (dict(fov_weights=(1.0, 2.0)), "fov_weights"),
     (dict(settings=("base", "e99")), "e99"),
