@@ -22,9 +22,10 @@ validation split has no random draws: val/AP is the mean over
 `validate_on` (S_train by default), the configurations the joint run
 validates on, so `best` checkpoints are chosen the same way.
 
-Cost (the `small` preset, 2-core CPU): about 0.7 s per (sequence, draw)
-to simulate, ~3 MB of events each in memory; the default 52 x 7 draws
-cost ~4-8 min of a run and ~1.1 GB.
+Cost (the `small` preset, 2-core CPU, measured): ~0.85 s per (sequence,
+draw) to simulate, ~3 MB of events each in memory; the default 52 x 7
+draws cost ~5 min of a run (about as much as its 1 500 training steps)
+and ~1.1 GB.
 """
 
 from __future__ import annotations
