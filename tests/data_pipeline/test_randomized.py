@@ -224,8 +224,9 @@ def test_what_is_missing_names_the_kept_frames(kept, tmp_path):
 
 
 def test_training_over_drawn_settings(kept, tmp_path):
-  """Three steps of the smoke config over drawn settings, validated on a
-  fixed one; the drawn settings reach the batches (from_config)."""
+  """Two steps of the smoke config over drawn settings, validated on a
+  fixed one, then evaluated; the drawn settings reach the batches
+  (from_config)."""
   from evdg import train  # pylint: disable=g-import-not-at-top
   import jax  # pylint: disable=g-import-not-at-top
   c = randomized_config.get_config("smoke")
@@ -235,6 +236,7 @@ def test_training_over_drawn_settings(kept, tmp_path):
   c.randomize.validate_on = "base"
   c.randomize.draws_per_sequence = 3
   c.eval.configs = "base"
+  c.train.steps = c.train.eval_every = c.train.checkpoint_every = 2
   data = sources.from_config(c)
   assert isinstance(data, randomized_source.RandomizedDataset)
   assert data.missing(sources.run_needs(c, [RANDOMIZED], ["base"])) == {}
@@ -243,8 +245,11 @@ def test_training_over_drawn_settings(kept, tmp_path):
     out = train.train_and_evaluate(c, str(tmp_path / "wd"), data)
   finally:
     jax.config.update("jax_disable_most_optimizations", False)
-  assert out["final_step"] == 3
+  assert out["final_step"] == 2
   assert np.isfinite(out["train"]["train/loss"])
+  logged = [json.loads(line) for line in
+            (tmp_path / "wd" / "metrics.jsonl").read_text().splitlines()]
+  assert [m["step"] for m in logged if "val/AP" in m] == [2]
   data.write_draws(tmp_path / "draws.json")
   got = json.loads((tmp_path / "draws.json").read_text())
   assert [d["sequence"] for d in got["draws"]] == [
