@@ -2,8 +2,8 @@
 
   data = RandomizedDataset(sources.SyntheticDataset("small", data_dir), dist)
   src = data.split("train", ["randomized"])    # an input_pipeline.FrameSource
-  src.sequences("randomized")                  # ["t00r00#0", ..., "t00r00#6", ...]
-  src.frame("randomized", "t00r00#3", 0)       # a schema example
+  src.sequences("randomized")                  # ["t00r02#0", ..., "t00r02#6", ...]
+  src.frame("randomized", "t00r02#3", 0)       # a schema example
 
 The mixture name `sensors.RANDOMIZED` ("randomized") stands for "a setting
 drawn from `evdg.sensor_distribution.SettingDistribution`". Each training
