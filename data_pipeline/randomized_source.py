@@ -11,8 +11,9 @@ sequence "tTTrRR" appears as `draws_per_sequence` sequences "tTTrRR#k",
 each with its own setting (`sensor_distribution.draw`: fixed by the run's
 seed, the town, the route and k), whose events are simulated from the
 dataset's kept frames (`generate --keep_frames`) by
-`resimulated_source.ResimulatedSplit`, once per draw, on first use, and kept
-while the split lives. Boxes, labels and window times are the dataset's for
+`resimulated_source.ResimulatedSplit`, once per draw -- all of them when
+the training split opens, in `prefetch_workers` processes, or each on
+first use -- and kept while the split lives. Boxes, labels and window times are the dataset's for
 the draw's FoV, so a stream row streams one draw exactly as the offline
 simulator would.
 
@@ -84,7 +85,7 @@ class RandomizedDataset:
                dist: dist_lib.SettingDistribution | None = None, *,
                draws_per_sequence: int = 7, seed: int = 0,
                validate_on: Sequence[str] = sensors.TRAIN_SET,
-               simulator=None):
+               prefetch_workers: int = 1, simulator=None):
     """Args:
       synthetic: the generated dataset (`sources.SyntheticDataset`) whose
         paper configurations are read as stored.
@@ -92,6 +93,9 @@ class RandomizedDataset:
       draws_per_sequence: >= 1 settings per training sequence.
       seed: seed of the draws.
       validate_on: paper configuration names for val/AP.
+      prefetch_workers: > 1: a training split simulates all its draws
+        when it opens, in this many processes (`ResimulatedSplit.prefetch`);
+        1: each draw on first use.
       simulator: the simulator module (default `evdg.events.simulator`).
     """
     if (isinstance(draws_per_sequence, bool)
@@ -104,6 +108,7 @@ class RandomizedDataset:
     self.dist = dist or dist_lib.SettingDistribution()
     self.draws_per_sequence, self.seed = draws_per_sequence, int(seed)
     self.validate_on = tuple(sensors.parse_names(list(validate_on)))
+    self.prefetch_workers = int(prefetch_workers)
     self.resimulated = resimulated_source.ResimulatedDataset(
         self.preset, self.data_dir, simulator=simulator)
 
@@ -118,7 +123,8 @@ class RandomizedDataset:
                draws_per_sequence=int(r.get("draws_per_sequence", 7)),
                seed=int(config.seed),
                validate_on=sensors.parse_names(
-                   r.get("validate_on", ",".join(sensors.TRAIN_SET))))
+                   r.get("validate_on", ",".join(sensors.TRAIN_SET))),
+               prefetch_workers=int(r.get("prefetch_workers", 1)))
 
   @staticmethod
   def problems(config) -> list[str]:
@@ -134,6 +140,9 @@ class RandomizedDataset:
     k = r.get("draws_per_sequence", 7)
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
       out.append(f"randomize.draws_per_sequence={k!r} must be an int >= 1")
+    w = r.get("prefetch_workers", 1)
+    if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+      out.append(f"randomize.prefetch_workers={w!r} must be an int >= 1")
     try:
       sensors.parse_names(r.get("validate_on", ",".join(sensors.TRAIN_SET)))
     except ValueError as e:
@@ -271,6 +280,9 @@ class RandomizedSplit:
                    for sid, base, sensor in data.draws(split)}
     specs = list(dict.fromkeys(s.name for _, s in self._draws.values()))
     self._resim = data.resimulated.split(split, specs)
+    if data.prefetch_workers > 1:
+      self._resim.prefetch([(s.name, base) for base, s
+                            in self._draws.values()], data.prefetch_workers)
 
   def setting(self, sequence_id: str) -> sensors.SensorConfig:
     """The drawn setting of "tTTrRR#k"."""

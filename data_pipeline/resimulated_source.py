@@ -25,6 +25,8 @@ once per `ResimulatedDataset`.
 
 from __future__ import annotations
 
+import concurrent.futures
+import multiprocessing
 import os
 from typing import Any, Sequence
 
@@ -263,6 +265,38 @@ class ResimulatedSplit:
                          [self._sensor(config).fov_deg], d.data_dir)
       self._windows[key] = w
     return self._windows[key]
+
+  def prefetch(self, pairs: Sequence[tuple[str, str]], workers: int) -> None:
+    """Simulates the (setting, sequence) pairs not kept yet, in `workers`
+    spawned processes, and keeps them as `windows` would (checked against
+    the dataset's window times). The events are the same as `windows`
+    makes in this process (tested); with workers <= 1 or a custom
+    simulator it simulates them here, one after the other.
+
+    Args:
+      pairs: (setting name opened in this split, sequence "tTTrRR").
+      workers: processes (2 on a 2-core machine: the simulator is one
+        core's work, and two processes simulate ~1.8x as fast as one).
+    """
+    todo = [p for p in dict.fromkeys(pairs) if p not in self._windows]
+    if workers <= 1 or len(todo) < 2 or self._data.simulator is not None:
+      for config, sid in todo:
+        self.windows(config, sid)
+      return
+    d = self._data
+    # spawn, not fork: the parent may hold JAX's threads.
+    with concurrent.futures.ProcessPoolExecutor(
+        min(workers, len(todo)),
+        mp_context=multiprocessing.get_context("spawn")) as pool:
+      futures = [pool.submit(resimulation.resimulate_windows, d.preset.name,
+                             self._split, sid, self._sensor(config),
+                             d.data_dir) for config, sid in todo]
+      for (config, sid), f in zip(todo, futures):
+        w = f.result()
+        _check_window_ends(self._labels(config)[sid], w, d.preset.name,
+                           self._split, sid, [self._sensor(config).fov_deg],
+                           d.data_dir)
+        self._windows[(config, sid)] = w
 
   def frame(self, config: str, sequence_id: str, index: int) -> dict[str, Any]:
     """Label frame `index` of a sequence: a schema example (the dataset's

@@ -235,7 +235,10 @@ def config_dict(settings: Sequence[str] = (), **overrides
       draws_per_sequence=7,
       # The configurations validated on (val/AP, the `best` checkpoint):
       # S_train's validation scenes, as the joint run.
-      validate_on=",".join(sensors.TRAIN_SET)))
+      validate_on=",".join(sensors.TRAIN_SET),
+      # Processes that simulate every draw when training starts (2 = the
+      # CPU machine's cores; 1 = each draw on first use, in the trainer).
+      prefetch_workers=2))
   for k, v in overrides.items():
     if k not in cd:
       raise KeyError(f"unknown randomize field {k!r}; known: "

@@ -123,11 +123,12 @@ def test_bad_randomize_fields_fail_validation_in_one_message():
   c.randomize.th_p_min = 2.0
   c.randomize.fovs = "65"
   c.randomize.draws_per_sequence = 0
+  c.randomize.prefetch_workers = 0
   with pytest.raises(errors.ConfigError) as e:
     sources.validate(c)
   msg = str(e.value)
   assert "th_p range" in msg and "unseen FoV" in msg
-  assert "draws_per_sequence=0" in msg
+  assert "draws_per_sequence=0" in msg and "prefetch_workers=0" in msg
 
 
 def test_mixture_may_name_randomized_beside_paper_configs():
@@ -193,6 +194,17 @@ def test_continuous_draws_and_mixed_names(kept):
   sid = src.sequences(RANDOMIZED)[2]
   np.testing.assert_array_equal(again.frame(RANDOMIZED, sid, 5)["events"],
                                 src.frame(RANDOMIZED, sid, 5)["events"])
+
+
+def test_draws_simulated_ahead_in_processes_equal_those_on_first_use(kept):
+  lazy = _data(kept, draws_per_sequence=3).split("train", [RANDOMIZED])
+  ahead = _data(kept, draws_per_sequence=3, prefetch_workers=2).split(
+      "train", [RANDOMIZED])
+  assert len(ahead._resim._windows) == 3  # pylint: disable=protected-access
+  for sid in lazy.sequences(RANDOMIZED):
+    for i in (0, 9):
+      np.testing.assert_array_equal(ahead.frame(RANDOMIZED, sid, i)["events"],
+                                    lazy.frame(RANDOMIZED, sid, i)["events"])
 
 
 def test_validation_runs_on_the_fixed_settings(kept):
