@@ -117,34 +117,28 @@ class RandomizedDataset:
     """The dataset of a run whose mixture names "randomized": over
     `synthetic` (its preset and data_dir), with the run's `randomize`
     block (defaults when absent) and seed."""
-    r = config.get("randomize")
-    r = r if r is not None else dist_lib.config_dict()
+    r = dist_lib.complete_block(config.get("randomize"))
     return cls(synthetic, dist_lib.SettingDistribution.from_config(r),
-               draws_per_sequence=int(r.get("draws_per_sequence", 7)),
+               draws_per_sequence=int(r["draws_per_sequence"]),
                seed=int(config.seed),
-               validate_on=sensors.parse_names(
-                   r.get("validate_on", ",".join(sensors.TRAIN_SET))),
-               prefetch_workers=int(r.get("prefetch_workers", 1)))
+               validate_on=sensors.parse_names(r["validate_on"]),
+               prefetch_workers=int(r["prefetch_workers"]))
 
   @staticmethod
   def problems(config) -> list[str]:
     """What is wrong with a run's `randomize` block, one sentence each."""
-    r = config.get("randomize")
-    if r is None:
-      return []
+    r = dist_lib.complete_block(config.get("randomize"))
     out = []
     try:
       dist_lib.SettingDistribution.from_config(r)
     except (ValueError, TypeError) as e:
       out.append(f"randomize: {e}")
-    k = r.get("draws_per_sequence", 7)
-    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-      out.append(f"randomize.draws_per_sequence={k!r} must be an int >= 1")
-    w = r.get("prefetch_workers", 1)
-    if isinstance(w, bool) or not isinstance(w, int) or w < 1:
-      out.append(f"randomize.prefetch_workers={w!r} must be an int >= 1")
+    for field in ("draws_per_sequence", "prefetch_workers"):
+      v = r[field]
+      if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        out.append(f"randomize.{field}={v!r} must be an int >= 1")
     try:
-      sensors.parse_names(r.get("validate_on", ",".join(sensors.TRAIN_SET)))
+      sensors.parse_names(r["validate_on"])
     except ValueError as e:
       out.append(f"randomize.validate_on: {e}")
     return out

@@ -257,14 +257,20 @@ class ResimulatedSplit:
     key = (config, sequence_id)
     if key not in self._windows:
       d = self._data
-      w = resimulation.resimulate_windows(
+      self._keep(config, sequence_id, resimulation.resimulate_windows(
           d.preset, self._split, sequence_id, self._sensor(config),
-          d.data_dir, simulator=d.simulator)
-      _check_window_ends(self._labels(config)[sequence_id], w,
-                         d.preset.name, self._split, sequence_id,
-                         [self._sensor(config).fov_deg], d.data_dir)
-      self._windows[key] = w
+          d.data_dir, simulator=d.simulator))
     return self._windows[key]
+
+  def _keep(self, config: str, sequence_id: str,
+            w: resimulation.Windows) -> None:
+    """Keeps simulated windows after checking them against the dataset's
+    window times (`_check_window_ends`)."""
+    d = self._data
+    _check_window_ends(self._labels(config)[sequence_id], w, d.preset.name,
+                       self._split, sequence_id,
+                       [self._sensor(config).fov_deg], d.data_dir)
+    self._windows[(config, sequence_id)] = w
 
   def prefetch(self, pairs: Sequence[tuple[str, str]], workers: int) -> None:
     """Simulates the (setting, sequence) pairs not kept yet, in `workers`
@@ -292,11 +298,7 @@ class ResimulatedSplit:
                              self._split, sid, self._sensor(config),
                              d.data_dir) for config, sid in todo]
       for (config, sid), f in zip(todo, futures):
-        w = f.result()
-        _check_window_ends(self._labels(config)[sid], w, d.preset.name,
-                           self._split, sid, [self._sensor(config).fov_deg],
-                           d.data_dir)
-        self._windows[(config, sid)] = w
+        self._keep(config, sid, f.result())
 
   def frame(self, config: str, sequence_id: str, index: int) -> dict[str, Any]:
     """Label frame `index` of a sequence: a schema example (the dataset's

@@ -134,24 +134,22 @@ class SettingDistribution:
   @classmethod
   def from_config(cls, cd: ml_collections.ConfigDict | Mapping | None
                   ) -> "SettingDistribution":
-    """The distribution of a config's `randomize` block (None = defaults).
+    """The distribution of a config's `randomize` block (None or a
+    missing field = `config_dict`'s default).
 
     Raises:
       ValueError: a malformed or out-of-range field (every problem).
     """
-    if cd is None:
-      return cls()
-    get = cd.get
-    values = dict(
-        th_p=(float(get("th_p_min", 0.25)), float(get("th_p_max", 1.0))),
-        th_n=(float(get("th_n_min", 0.25)), float(get("th_n_max", 1.0))),
-        refractory_us=(float(get("refractory_us_min", 10.0)),
-                       float(get("refractory_us_max", 50_000.0))),
-        fovs=_floats(get("fovs", "45,90,160"), "randomize.fovs"),
-        fov_weights=_floats(get("fov_weights", ""), "randomize.fov_weights"),
-        settings=tuple(sensors.parse_names(get("settings")))
-        if str(get("settings", "")).strip() else ())
-    return cls(**values)
+    r = complete_block(cd)
+    return cls(
+        th_p=(float(r["th_p_min"]), float(r["th_p_max"])),
+        th_n=(float(r["th_n_min"]), float(r["th_n_max"])),
+        refractory_us=(float(r["refractory_us_min"]),
+                       float(r["refractory_us_max"])),
+        fovs=_floats(r["fovs"], "randomize.fovs"),
+        fov_weights=_floats(r["fov_weights"], "randomize.fov_weights"),
+        settings=(tuple(sensors.parse_names(r["settings"]))
+                  if str(r["settings"]).strip() else ()))
 
   def sample(self, rng: np.random.Generator) -> sensors.SensorConfig:
     """One setting (a `SensorConfig` named by its spec, values rounded as
@@ -245,3 +243,11 @@ def config_dict(settings: Sequence[str] = (), **overrides
                      f"{', '.join(cd.keys())}")
     cd[k] = v
   return cd
+
+
+def complete_block(cd: ml_collections.ConfigDict | Mapping | None) -> dict:
+  """A `randomize` block with every field `config_dict` has: its own
+  values over the defaults (None = all defaults)."""
+  out = config_dict().to_dict()
+  out.update(dict(cd.items()) if cd is not None else {})
+  return out
