@@ -28,8 +28,34 @@ from evdg.models import backbone as backbone_lib
 from evdg.models import pafpn
 from evdg.models import yolox_head
 
-FPN_STAGES = (2, 3, 4)  # strides 8, 16, 32
+FPN_STAGES = (2, 3, 4)  # strides 8, 16, 32 (RVT, SSMS)
 HEAD_STRIDES = (8, 16, 32)
+# Backbone stage s (1..4) has stride 2 ** (s + 1).
+_STAGE_STRIDE = {1: 4, 2: 8, 3: 16, 4: 32}
+
+
+def check_fpn_stages(stages: Sequence[int]) -> Tuple[int, int, int]:
+  """Validates the backbone stages fed to the neck and head.
+
+  Args:
+    stages: three increasing consecutive stage numbers in 1..4, e.g.
+      (2, 3, 4) (strides 8 / 16 / 32, the paper's) or (1, 2, 3) (strides
+      4 / 8 / 16, for inputs whose objects are mostly under ~12 pixels).
+  Returns:
+    The stages as a tuple of ints.
+  Raises:
+    ValueError: for anything else (the PAFPN fuses exactly three levels,
+      each twice the stride of the one before).
+  """
+  try:
+    st = tuple(int(s) for s in stages)
+  except (TypeError, ValueError):
+    raise ValueError(f"fpn.stages must be 3 stage numbers, got {stages!r}")
+  if (len(st) != 3 or any(isinstance(s, bool) for s in stages)
+      or st[0] not in (1, 2) or st != (st[0], st[0] + 1, st[0] + 2)):
+    raise ValueError("fpn.stages must be (1, 2, 3) or (2, 3, 4): three "
+                     f"consecutive backbone stages, got {stages!r}")
+  return st
 
 
 class RecurrentDetector(nn.Module):
@@ -48,6 +74,8 @@ class RecurrentDetector(nn.Module):
       discretization, step_scale); None for its defaults.
     layer_scale_init: initial LayerScale gamma of the backbone's attention
       blocks (RVT and SSMS: 1e-5).
+    fpn_stages: the backbone stages the neck fuses, see check_fpn_stages
+      ((2, 3, 4) = strides 8 / 16 / 32, RVT and SSMS).
   """
   num_classes: int
   embed_dim: int
@@ -59,6 +87,12 @@ class RecurrentDetector(nn.Module):
   lstm_scan: bool = False
   s5_kwargs: Any = None
   layer_scale_init: float = attention_lib.LAYER_SCALE_INIT
+  fpn_stages: Tuple[int, ...] = FPN_STAGES
+
+  @property
+  def head_strides(self) -> Tuple[int, ...]:
+    """The head levels' strides in input pixels, e.g. (8, 16, 32)."""
+    return tuple(_STAGE_STRIDE[s] for s in check_fpn_stages(self.fpn_stages))
 
   def _backbone(self, name: Optional[str] = None):
     return backbone_lib.RecurrentBackbone(
@@ -98,7 +132,8 @@ class RecurrentDetector(nn.Module):
     """
     hp, wp = backbone_lib.padded_hw(height, width, self.partition_split)
     return yolox_head.make_grids(
-        yolox_head.feature_hw_for_input(hp, wp, HEAD_STRIDES), HEAD_STRIDES)
+        yolox_head.feature_hw_for_input(hp, wp, self.head_strides),
+        self.head_strides)
 
   @nn.compact
   def __call__(self, x: jax.Array, state: Any, reset: jax.Array,
@@ -132,17 +167,18 @@ class RecurrentDetector(nn.Module):
         raise ValueError(f"head_steps {head_steps} must be non-empty "
                          f"indices into L = {l}")
     feats, new_state = self._backbone(name="backbone")(x, state, reset)
-    feats = [feats[s - 1] for s in FPN_STAGES]
+    stages = check_fpn_stages(self.fpn_stages)
+    feats = [feats[s - 1] for s in stages]
     if head_steps is not None:
       feats = [f[np.asarray(steps)] for f in feats]
       l = len(steps)
-    chans = tuple(self.stage_dims[s - 1] for s in FPN_STAGES)
+    chans = tuple(self.stage_dims[s - 1] for s in stages)
     flat = [f.reshape((l * b,) + f.shape[2:]) for f in feats]
     p = pafpn.YOLOPAFPN(in_channels=chans, depth=self.fpn_depth,
                         name="fpn")(flat, train)
     raw = yolox_head.YOLOXHead(
         num_classes=self.num_classes, width=chans[-1] / 1024,
-        in_channels=chans, strides=HEAD_STRIDES, name="head")(p, train)
+        in_channels=chans, strides=self.head_strides, name="head")(p, train)
     return raw.reshape((l, b) + raw.shape[1:]), new_state
 
 
@@ -152,7 +188,7 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
   Args:
     config: ConfigDict with `num_classes`, `backbone` (embed_dim, dim_head,
       partition_split, in_channels, temporal, lstm_scan, s5) and `fpn`
-      (depth).
+      (depth; stages, default (2, 3, 4)).
   Returns:
     An unbound RecurrentDetector.
   """
@@ -174,7 +210,8 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
       partition_split=int(bb.partition_split),
       in_channels=int(bb.in_channels), temporal=bb.temporal,
       lstm_scan=bool(bb.lstm_scan), s5_kwargs=s5_kwargs,
-      layer_scale_init=float(ls_init))
+      layer_scale_init=float(ls_init),
+      fpn_stages=check_fpn_stages(config.fpn.get("stages", FPN_STAGES)))
 
 
 def param_count(variables: Any) -> int:

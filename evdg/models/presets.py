@@ -85,6 +85,9 @@ def get(name: str, num_classes: int = 2,
 
   c.fpn = ml_collections.ConfigDict()
   c.fpn.depth = depth
+  # Backbone stages the neck fuses: (2, 3, 4) = strides 8 / 16 / 32 (RVT,
+  # SSMS); (1, 2, 3) = strides 4 / 8 / 16 for very small objects.
+  c.fpn.stages = (2, 3, 4)
   return c
 
 

@@ -222,6 +222,35 @@ def test_layer_scale_init_sets_every_gamma():
       det.from_config(cfg)
 
 
+
+def test_fpn_stages_move_the_head_to_strides_4_8_16():
+  """fpn.stages = (1, 2, 3) feeds backbone stages 1-3 to the neck: the head
+  runs at strides 4 / 8 / 16, the anchors are those levels' cells (the
+  grids `anchor_grids` gives, in the head's order) and the raw output has
+  one row per anchor; the default is RVT's (2, 3, 4); anything but three
+  consecutive stages is refused when building."""
+  cfg = presets.get("rvt_tiny", num_classes=2)
+  assert tuple(cfg.fpn.stages) == (2, 3, 4)
+  assert det.from_config(cfg).head_strides == (8, 16, 32)
+  cfg.fpn.stages = (1, 2, 3)
+  model = det.from_config(cfg)
+  assert model.head_strides == (4, 8, 16)
+  grids, strides = model.anchor_grids(H, W)
+  # Padded to 64 x 64: 16 x 16 + 8 x 8 + 4 x 4 cells.
+  assert grids.shape == (16 * 16 + 8 * 8 + 4 * 4, 2)
+  np.testing.assert_array_equal(np.unique(strides), [4, 8, 16])
+  assert np.sum(strides == 4) == 256
+  x = _inputs(jax.random.key(3), 1)
+  s0 = model.initial_state(B, H, W)
+  raw, _ = jax.eval_shape(
+      lambda: model.init_with_output(jax.random.key(0), x, s0,
+                                     jnp.ones((1, B), bool))[0])
+  assert raw.shape == (1, B, grids.shape[0], 5 + 2)
+  for bad in ((1, 2), (2, 3, 5), (0, 1, 2), (1, 3, 4), (2, 4, 3)):
+    cfg.fpn.stages = bad
+    with pytest.raises(ValueError, match="fpn.stages"):
+      det.from_config(cfg)
+
 # 3.5 min on 2 cores from a cold cache (two compiles of the default model's
 # whole training step), the slowest test of the suite; each formulation is
 # also checked alone in the default run (test_yolox: PointwiseConv ==
