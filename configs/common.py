@@ -110,7 +110,7 @@ BY_MODE = {
         eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2),
     "cpu": dict(
         preset="small", build_workers=2, max_boxes=16, min_events=65536,
-        size="cpu", batch_size=4, seq_len=5, steps=1500, log_every=50,
+        size="cpu", batch_size=4, seq_len=5, steps=3500, log_every=50,
         eval_every=500, checkpoint_every=250, lr=2e-3, warmup_steps=100,
         eval_configs="all", eval_seq_len=10, eval_batch_size=4),
     "paper": dict(
@@ -222,10 +222,13 @@ def _model(backbone: str, size: str, mode: str) -> ml_collections.ConfigDict:
 
 def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   t = ml_collections.ConfigDict()
-  # The CPU run: ~0.45 s per step of B 4 x L 5 at 90x160 on 2 cores
-  # (E = 16; 2.3 s at 180x320), so 1500 steps (~11 min) fit the default
-  # run's budget beside the dataset build and the evaluation. At most 12
-  # boxes per training frame in `small` 1.6.0 (E7), hence max_boxes 16.
+  # The CPU run: ~0.23 s per step of B 4 x L 5 at 90x160 inside a run on
+  # 2 AMD EPYC cores (E = 16; ~0.45 s on the Intel Xeon machine), so 3500
+  # steps (~14 min) fit the default run's 30-minute budget beside the
+  # dataset build and the evaluation. The detector is still
+  # optimisation-bound there: validation AP 13.9 % after 1500 steps, 21.2 %
+  # at step 3500 of a 4000-step run (docs/benchmark.md). At most 12 boxes
+  # per training frame in `small` 1.6.0 (E7), hence max_boxes 16.
   t.batch_size = m["batch_size"]
   t.seq_len = m["seq_len"]
   t.sampling = "mixed"
