@@ -70,8 +70,10 @@ DEFAULT_MODELS: tuple[str, ...] = study_stats.MODELS
 
 # Steps per model of the cpu preset. The configs' own default (the main
 # job) is 3500 steps, which fits one run in 30 minutes; twelve runs (4
-# models x 3 seeds) of it would take ~5 h, so the study trains 1500 each:
-# its rvt_joint is the main job's recipe on a shorter schedule.
+# models x 3 seeds) of it would take ~4 h on the AMD machine and ~8 h on
+# the Intel one (estimated from RVT's 0.23-0.26 s per step inside a run
+# there and SSMS at ~1.4x; not run), so the study trains 1500 each: its
+# rvt_joint is the main job's recipe on a shorter schedule.
 CPU_STEPS = 1500
 
 CPU_BUDGET_NOTE = """\
