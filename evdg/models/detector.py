@@ -29,9 +29,6 @@ from evdg.models import pafpn
 from evdg.models import yolox_head
 
 FPN_STAGES = (2, 3, 4)  # strides 8, 16, 32 (RVT, SSMS)
-HEAD_STRIDES = (8, 16, 32)
-# Backbone stage s (1..4) has stride 2 ** (s + 1).
-_STAGE_STRIDE = {1: 4, 2: 8, 3: 16, 4: 32}
 
 
 def check_fpn_stages(stages: Sequence[int]) -> Tuple[int, int, int]:
@@ -92,7 +89,8 @@ class RecurrentDetector(nn.Module):
   @property
   def head_strides(self) -> Tuple[int, ...]:
     """The head levels' strides in input pixels, e.g. (8, 16, 32)."""
-    return tuple(_STAGE_STRIDE[s] for s in check_fpn_stages(self.fpn_stages))
+    return tuple(backbone_lib.STRIDES[s - 1]
+                 for s in check_fpn_stages(self.fpn_stages))
 
   def _backbone(self, name: Optional[str] = None):
     return backbone_lib.RecurrentBackbone(

@@ -222,7 +222,6 @@ def test_layer_scale_init_sets_every_gamma():
       det.from_config(cfg)
 
 
-
 def test_fpn_stages_move_the_head_to_strides_4_8_16():
   """fpn.stages = (1, 2, 3) feeds backbone stages 1-3 to the neck: the head
   runs at strides 4 / 8 / 16, the anchors are those levels' cells (the
@@ -250,6 +249,7 @@ def test_fpn_stages_move_the_head_to_strides_4_8_16():
     cfg.fpn.stages = bad
     with pytest.raises(ValueError, match="fpn.stages"):
       det.from_config(cfg)
+
 
 # 3.5 min on 2 cores from a cold cache (two compiles of the default model's
 # whole training step), the slowest test of the suite; each formulation is
