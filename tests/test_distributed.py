@@ -6,11 +6,7 @@ exactly as a 2-host GPU job would. The reference is one process with two
 (virtual) CPU devices: the same mesh shape, the same global batch.
 """
 
-import contextlib
 import json
-import os
-import pathlib
-import socket
 import subprocess
 import sys
 
@@ -20,46 +16,11 @@ import pytest
 from data_pipeline import generate
 from evdg import metrics_log
 from evdg import sharding
+from tests import processes
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = processes.REPO
 # base and e3 share the 90 deg render: one rendering pass builds both.
 MIXTURE = "base,e3"
-
-
-def _free_port() -> int:
-  with contextlib.closing(socket.socket()) as s:
-    s.bind(("127.0.0.1", 0))
-    return s.getsockname()[1]
-
-
-def _env(devices: int, port: int | None = None) -> dict[str, str]:
-  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO),
-             XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-             # A few steps of a tiny model: compile time dominates.
-             JAX_DISABLE_MOST_OPTIMIZATIONS="1")
-  for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_COORDINATOR_BIND_ADDRESS",
-            sharding.ENV_COORDINATOR, sharding.ENV_NUM_PROCESSES,
-            sharding.ENV_PROCESS_ID):
-    env.pop(k, None)
-  if port is not None:
-    # The coordinator listens on loopback only (JAX's default is [::]).
-    env["JAX_COORDINATOR_BIND_ADDRESS"] = f"127.0.0.1:{port}"
-  return env
-
-
-def _wait(procs, timeout=600):
-  outs = []
-  try:
-    for p in procs:
-      out, err = p.communicate(timeout=timeout)
-      outs.append((p.returncode, out, err))
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
-  for rc, _, err in outs:
-    assert rc == 0, err[-3000:]
-  return [out for _, out, _ in outs]
 
 
 # ---------------------------------------------------------------------------
@@ -109,13 +70,14 @@ def test_distributed_args_bad_env_value():
 
 
 def test_two_processes_share_batch_values_and_checkpoints(tmp_path):
-  port = _free_port()
+  port = processes.free_port()
   procs = [subprocess.Popen(
       [sys.executable, str(REPO / "tests" / "multiprocess_worker.py"),
        f"127.0.0.1:{port}", "2", str(i), str(tmp_path)], cwd=REPO,
-      env=_env(1, port), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-      text=True) for i in range(2)]
-  outs = [json.loads(o.strip().splitlines()[-1]) for o in _wait(procs, 300)]
+      env=processes.env(1, port), stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE, text=True) for i in range(2)]
+  outs = [json.loads(o.strip().splitlines()[-1])
+          for o in processes.wait(procs, 300)]
   for i, o in enumerate(outs):
     assert (o["process"], o["count"], o["devices"]) == (i, 2, 2)
     # Process i holds rows [2i, 2i + 2) of the global batch of 4.
@@ -160,23 +122,26 @@ def _main_cmd(data_dir, workdir):
           "--config.train.checkpoint_every=2"]
 
 
-# Three training processes compiling at once: 2.5-3.5 min on 2 cores, the
-# slowest test of the suite. The sharded step itself is checked in the
-# default run (tests/test_train.py: 1 vs 2 fake devices) and the
-# multi-process helpers above; run this with ./run.sh test-slow.
+# The whole command line end to end (evdg.main's launch flags, the dataset
+# read per process, validation split over the processes, one checkpoint
+# writer): three processes compiling train and validation steps at once,
+# ~1.5 min alone on 2 cores, so run with ./run.sh test-slow. The default
+# run trains 2 processes against 1 and 2 devices on in-memory data
+# (tests/test_train.py::test_two_devices_and_two_processes_give_the_same_loss).
 @pytest.mark.slow
 def test_two_processes_train_like_one_process(mixture_data, tmp_path):
-  port = _free_port()
+  port = processes.free_port()
   pipe = dict(cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
               text=True)
   # All three at once: the reference compiles while the pair does.
   procs = [subprocess.Popen(_main_cmd(mixture_data, tmp_path / "one"),
-                            env=_env(2), **pipe)]
+                            env=processes.env(2), **pipe)]
   procs += [subprocess.Popen(
       _main_cmd(mixture_data, tmp_path / "two") + [
           f"--coordinator_address=127.0.0.1:{port}", "--num_processes=2",
-          f"--process_id={i}"], env=_env(1, port), **pipe) for i in range(2)]
-  _wait(procs)
+          f"--process_id={i}"], env=processes.env(1, port), **pipe)
+      for i in range(2)]
+  processes.wait(procs)
 
   def rows(name):
     out = metrics_log.read_metrics(tmp_path / name / "metrics.jsonl")

@@ -23,6 +23,7 @@ from evdg import checkpoint
 from evdg import metrics_log
 from evdg import train
 from tests import in_memory_data
+from tests import processes
 
 SMOKE_CONFIGS = ("base", "e1", "e3", "e4", "e6", "e7", "e9")
 TRAIN_KEYS = {
@@ -204,7 +205,10 @@ def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
   assert ck == ["2"]
 
 
-_TWO_DEVICES = r"""
+# One training run of the joint smoke config on in-memory data, in a process
+# of its own: argv = WORKDIR [ADDRESS NUM_PROCESSES PROCESS_ID] (the last
+# three join a multi-process job). Prints process 0's training losses.
+_TRAIN_PROCESS = r"""
 import os, sys, json
 sys.path.insert(0, os.getcwd())
 import jax
@@ -212,9 +216,13 @@ jax.config.update("jax_platforms", "cpu")
 jax.config.update("jax_disable_most_optimizations", True)
 from configs import joint
 from evdg import metrics_log
+from evdg import sharding
 from evdg import train
 from tests import in_memory_data
 from tests.test_train import SMOKE_CONFIGS
+if len(sys.argv) > 2:
+  assert sharding.initialize_distributed("", sys.argv[2], int(sys.argv[3]),
+                                         int(sys.argv[4]))
 assert len(jax.devices()) == 2, jax.devices()
 data = in_memory_data.dataset(SMOKE_CONFIGS)
 c = joint.get_config("smoke")
@@ -224,23 +232,41 @@ c.num_devices = 2
 c.train.eval_every = 0  # training only: the losses are compared
 c.eval.at_end = False
 train.train_and_evaluate(c, sys.argv[1], data)
-rows = metrics_log.read_metrics(os.path.join(sys.argv[1], "metrics.jsonl"))
-print(json.dumps([r["train/total_loss"] for r in rows
-                  if "train/total_loss" in r]))
+if jax.process_index() == 0:
+  rows = metrics_log.read_metrics(os.path.join(sys.argv[1], "metrics.jsonl"))
+  print(json.dumps([r["train/total_loss"] for r in rows
+                    if "train/total_loss" in r]))
+else:
+  print("null")
 """
 
 
-def test_two_fake_devices_give_the_same_loss(joint_run, tmp_path):
-  """The joint smoke run on a 2-device mesh (batch split over 2 virtual CPU
-  devices, in a process of its own) has the 1-device run's losses."""
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-             JAX_PLATFORMS="cpu")
-  repo = pathlib.Path(__file__).resolve().parents[1]
-  p = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(tmp_path)],
-                     cwd=repo, env=env, capture_output=True, text=True,
-                     timeout=900)
-  assert p.returncode == 0, p.stderr[-3000:]
-  two = json.loads(p.stdout.strip().splitlines()[-1])
+# ~85 s on 2 cores (three processes compiling at once; the persistent
+# compilation cache does not carry over: the pair's keys differ).
+def test_two_devices_and_two_processes_give_the_same_loss(joint_run,
+                                                          tmp_path):
+  """The joint smoke run on a 2-device mesh has the 1-device run's losses,
+  whether the 2 devices are virtual CPUs of one process or 2 processes of
+  one device each (gloo over loopback, each process feeding its half of
+  the batch: a 2-host job in miniature)."""
+  port = processes.free_port()
+  pipe = dict(cwd=processes.REPO, stdout=subprocess.PIPE,
+              stderr=subprocess.PIPE, text=True)
+  # All three at once: the 2-device process compiles while the pair does.
+  procs = [subprocess.Popen([sys.executable, "-c", _TRAIN_PROCESS,
+                             str(tmp_path / "one")],
+                            env=processes.env(2), **pipe)]
+  procs += [subprocess.Popen(
+      [sys.executable, "-c", _TRAIN_PROCESS, str(tmp_path / "two"),
+       f"127.0.0.1:{port}", "2", str(i)], env=processes.env(1, port), **pipe)
+      for i in range(2)]
+  two_devices, pair0, pair1 = [json.loads(o.strip().splitlines()[-1])
+                               for o in processes.wait(procs, 900)]
   one = _train_losses(joint_run[0])
-  assert len(one) == len(two) == 3
-  assert two == pytest.approx(one, rel=1e-4)
+  assert len(one) == len(two_devices) == 3
+  assert two_devices == pytest.approx(one, rel=1e-4)
+  # The same mesh shape and global batch: the same numbers exactly.
+  assert pair0 == two_devices
+  # Metrics come from process 0 only: one writer, no doubled rows.
+  assert pair1 is None
+  assert _train_losses(tmp_path / "two") == pair0
