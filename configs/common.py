@@ -237,6 +237,10 @@ def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   t.eval_every = m["eval_every"]
   t.checkpoint_every = m["checkpoint_every"]
   t.keep_checkpoints = 2
+  # "bfloat16": mixed precision for accelerators (float32 parameters,
+  # optimizer and recurrent state; the detector computes in bfloat16; see
+  # evdg/precision.py). Emulated, so slower, on CPUs.
+  t.compute_dtype = "float32"
   return t
 
 

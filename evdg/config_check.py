@@ -163,6 +163,7 @@ RULES: dict[str, Rule] = {
     "train.eval_every": integer(0),
     "train.checkpoint_every": integer(1),
     "train.keep_checkpoints": integer(1),
+    "train.compute_dtype": one_of("float32", "bfloat16"),
     "optim.lr": real(0.0, lo_open=True),
     "optim.warmup_steps": integer(0),
     "optim.div_factor": real(0.0, lo_open=True),

@@ -48,6 +48,7 @@ from evdg import losses
 from evdg import metrics_log
 from evdg import model_input
 from evdg import optim
+from evdg import precision
 from evdg import results as results_lib
 from evdg import runtime
 from evdg import sensors
@@ -66,6 +67,10 @@ def make_train_step(config, model, tx, schedule, height, width):
   aug_stream = augment_lib.AugmentConfig.from_dict(
       config.augment.stream.to_dict())
   use_h2 = lc.h2_weight > 0 and train_state_lib.uses_s5(config.model)
+  # Mixed precision (evdg.precision): float32 masters, the detector run on
+  # a copy of the parameters and input in the compute dtype.
+  compute = precision.compute_dtype(config.train.get("compute_dtype",
+                                                     "float32"))
 
   def step_fn(state: train_state_lib.TrainState, batch):
     seq_len = batch["window_us"].shape[1]
@@ -90,7 +95,7 @@ def make_train_step(config, model, tx, schedule, height, width):
                                         aug_random.min_box_size)
       x, boxes, box_valid = jax.vmap(augment_row)(
           batch["aug_seed"], batch["stream_row"], x, boxes, box_valid)
-    x = jnp.swapaxes(x, 0, 1).astype(jnp.float32)  # [L, B, H, W, C]
+    x = jnp.swapaxes(x, 0, 1).astype(compute)  # [L, B, H, W, C]
     reset = model_input.reset_mask(batch["reset"], seq_len)
     # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
     gt = boxes_lib.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
@@ -101,9 +106,10 @@ def make_train_step(config, model, tx, schedule, height, width):
 
     def loss_fn(params):
       (out, new_rnn), mutated = model.apply(
-          {"params": params, "batch_stats": state.batch_stats}, x, state.rnn,
+          {"params": precision.cast_params(params, compute),
+           "batch_stats": state.batch_stats}, x, state.rnn,
           reset, train=True, mutable=["batch_stats"])
-      raw = out.reshape((-1,) + out.shape[2:])
+      raw = out.reshape((-1,) + out.shape[2:]).astype(jnp.float32)
       terms = losses.yolox_loss(raw, grids, strides, gt, gt_labels, gt_valid)
       total = terms["loss"]
       if use_h2:
@@ -126,8 +132,10 @@ def make_train_step(config, model, tx, schedule, height, width):
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=new_bs,
         opt_state=opt_state,
-        # Truncated backprop: the carried state enters the next step as data.
-        rnn=jax.lax.stop_gradient(new_rnn))
+        # Truncated backprop: the carried state enters the next step as data
+        # (in the dtype it is kept in, whatever the compute dtype).
+        rnn=jax.tree.map(lambda n, o: jax.lax.stop_gradient(n).astype(o.dtype),
+                         new_rnn, state.rnn))
     return new_state, metrics
 
   return step_fn

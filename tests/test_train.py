@@ -270,3 +270,25 @@ def test_two_devices_and_two_processes_give_the_same_loss(joint_run,
   # Metrics come from process 0 only: one writer, no doubled rows.
   assert pair1 is None
   assert _train_losses(tmp_path / "two") == pair0
+
+
+def test_bfloat16_compute_trains_with_float32_masters(smoke_data, joint_run,
+                                                      tmp_path):
+  """train.compute_dtype=bfloat16 (evdg.precision): the step trains, its
+  losses are the float32 run's to bfloat16 rounding, and what it saves
+  (parameters, optimizer state, batch statistics) stays float32."""
+  c = _config(joint, "smoke", smoke_data, **{
+      "train.compute_dtype": "bfloat16", "train.eval_every": 0,
+      "eval.at_end": False})
+  train.train_and_evaluate(c, str(tmp_path / "bf16"), smoke_data)
+  low, ref = _train_losses(tmp_path / "bf16"), _train_losses(joint_run[0])
+  assert len(low) == len(ref) == 3 and all(np.isfinite(low))
+  # Step 1 starts from the same parameters: the difference is rounding
+  # only (later steps follow their own parameters).
+  assert low[0] == pytest.approx(ref[0], rel=0.05)
+  assert low[0] != ref[0]
+  _, _, variables, step, _ = checkpoint.load_trained(tmp_path / "bf16",
+                                                     "last")
+  assert step == 3
+  assert {a.dtype for a in jax.tree.leaves(variables)} == {
+      np.dtype("float32")}

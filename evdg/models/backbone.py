@@ -174,11 +174,12 @@ class RecurrentStage(nn.Module):
     """Runs the stage over a chunk.
 
     Args:
-      x: float32 [L, B, H, W, C_in].
+      x: float32 (or the compute dtype of evdg.precision) [L, B, H, W,
+        C_in].
       state: this stage's temporal state (leaves [B, H/s, W/s, ...]).
       reset: bool [L, B].
     Returns:
-      (y float32 [L, B, H/s, W/s, dim], new_state).
+      (y [L, B, H/s, W/s, dim] in x's dtype, new_state).
     """
     l, b = x.shape[:2]
     y = x.reshape((l * b,) + x.shape[2:])
@@ -193,7 +194,10 @@ class RecurrentStage(nn.Module):
     y = y.reshape((l, b) + y.shape[1:])
     layer = make_temporal(self.temporal, self.dim, lstm_scan=self.lstm_scan,
                           s5_kwargs=self.s5_kwargs, name="temporal")
-    return layer(y, state, reset)
+    out, new_state = layer(y, state, reset)
+    # Under mixed precision (evdg.precision) the temporal layer computes in
+    # float32 (its state is float32); the next stage goes on in y's dtype.
+    return out.astype(y.dtype), new_state
 
 
 class RecurrentBackbone(nn.Module):
