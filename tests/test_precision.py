@@ -12,14 +12,6 @@ from evdg import precision
 from evdg.models import presets
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _fast_compiles():
-  # Compile time dominates these small programs (as in test_train.py).
-  jax.config.update("jax_disable_most_optimizations", True)
-  yield
-  jax.config.update("jax_disable_most_optimizations", False)
-
-
 def test_cast_params_keeps_s5_and_non_float32_leaves():
   params = {"stage1": {"window_block": {"qkv": {"kernel": jnp.ones((2, 6))}},
                        "temporal": {"s5": {"Lambda": jnp.ones((4, 2)),
@@ -59,16 +51,17 @@ def _products_by_dtype(closed_jaxpr) -> collections.Counter:
   return counts
 
 
-def _setup(name, concrete):
+def _setup(name):
   model = presets.build(name, num_classes=1)
   steps, b, h, w = 2, 1, 64, 96
   x = jax.random.randint(jax.random.key(1), (steps, b, h, w, 20), 0,
                          4).astype(jnp.float32)
   state = model.initial_state(b, h, w)
   reset = jnp.ones((steps, b), bool)
-  init = lambda k: model.init(k, x, state, reset)
-  variables = (jax.jit(init)(jax.random.key(0)) if concrete else
-               jax.eval_shape(init, jax.random.key(0)))
+  # Shapes only: the checks below trace, nothing is compiled (the numbers
+  # of a bfloat16 step: tests/test_train.py's bfloat16 training).
+  variables = jax.eval_shape(lambda k: model.init(k, x, state, reset),
+                             jax.random.key(0))
 
   def forward(params, batch_stats, dtype):
     (out, new_state), _ = model.apply(
@@ -86,7 +79,7 @@ def test_bfloat16_runs_the_detector_in_bfloat16(name):
   (traced, not compiled): the convolutions and nearly all matrix products
   take bfloat16 operands (the temporal layers' own stay float32), the
   carried state keeps its dtype and the gradients arrive in float32."""
-  variables, state, forward = _setup(name, concrete=False)
+  variables, state, forward = _setup(name)
   params, stats = variables["params"], variables["batch_stats"]
   loss = lambda p, s: jnp.mean(forward(p, s, jnp.bfloat16)[0] ** 2)
   counts = _products_by_dtype(jax.make_jaxpr(jax.grad(loss))(params, stats))
@@ -100,16 +93,3 @@ def test_bfloat16_runs_the_detector_in_bfloat16(name):
   assert dtypes(new_state) == dtypes(state)
   grads = jax.eval_shape(jax.grad(loss), params, stats)
   assert {a.dtype for a in jax.tree.leaves(grads)} == {np.dtype("float32")}
-
-
-def test_bfloat16_outputs_are_float32_to_rounding():
-  variables, _, forward = _setup("rvt_tiny", concrete=True)
-  # One program for both forwards: one compile.
-  out16, out32 = jax.jit(lambda p, s: (forward(p, s, jnp.bfloat16)[0],
-                                       forward(p, s, jnp.float32)[0]))(
-                                           variables["params"],
-                                           variables["batch_stats"])
-  # bfloat16 keeps 8 bits of mantissa: ~0.4 % per rounding, a few percent
-  # through the network; a wrong cast (e.g. a lost layer) gives O(1).
-  err = float(jnp.max(jnp.abs(out16 - out32)) / jnp.max(jnp.abs(out32)))
-  assert 0 < err < 0.1, err
