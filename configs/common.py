@@ -254,6 +254,9 @@ def _optim(m: dict) -> ml_collections.ConfigDict:
   o.b1 = 0.9
   o.b2 = 0.999
   o.eps = 1e-8
+  # Exponential moving average of the parameters (0 = off): validation,
+  # the final evaluation and restored models then use the average.
+  o.ema_decay = 0.0
   return o
 
 

@@ -379,6 +379,6 @@ def load_trained(workdir, which: str | int = "best",
     state, _ = ckpt.restore(step, abstract)
   finally:
     ckpt.close()
-  return (config, model, {"params": state.params,
+  return (config, model, {"params": train_state_lib.eval_params(state),
                           "batch_stats": state.batch_stats}, step,
           (height, width))

@@ -71,6 +71,7 @@ def make_train_step(config, model, tx, schedule, height, width):
   # a copy of the parameters and input in the compute dtype.
   compute = precision.compute_dtype(config.train.get("compute_dtype",
                                                      "float32"))
+  decay = train_state_lib.ema_decay(config)
 
   def step_fn(state: train_state_lib.TrainState, batch):
     seq_len = batch["window_us"].shape[1]
@@ -125,13 +126,21 @@ def make_train_step(config, model, tx, schedule, height, width):
         state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = jax.tree.map(lambda p, u: p + u, state.params, updates)
+    ema = state.ema
+    if ema is not None:
+      # Warm-up as TF's ExponentialMovingAverage with num_updates: the
+      # average forgets its initial value within the first ~10 / (1 - d)
+      # steps instead of carrying it for 1 / (1 - d) steps.
+      t = state.step.astype(jnp.float32)
+      d = jnp.minimum(decay, (1.0 + t) / (10.0 + t))
+      ema = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
     metrics = {f"train/{k}": v for k, v in terms.items()}
     metrics["train/lr"] = schedule(state.step)
     metrics["train/l2_grads"] = optax.tree.norm(grads)
     metrics["train/l2_params"] = optax.tree.norm(params)
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=new_bs,
-        opt_state=opt_state,
+        opt_state=opt_state, ema=ema,
         # Truncated backprop: the carried state enters the next step as data
         # (in the dtype it is kept in, whatever the compute dtype).
         rnn=jax.tree.map(lambda n, o: jax.lax.stop_gradient(n).astype(o.dtype),
@@ -311,8 +320,9 @@ class _Run:
     n_proc, me = jax.process_count(), jax.process_index()
     c = self.config
     res = evaluation.evaluate_configs(
-        self.model, sharding.host_local({"params": state.params,
-                                         "batch_stats": state.batch_stats}),
+        self.model, sharding.host_local({
+            "params": train_state_lib.eval_params(state),
+            "batch_stats": state.batch_stats}),
         self._val_src, names[me::n_proc], eval_cfg=c.eval,
         data_cfg=c.data, height=self.height, width=self.width,
         num_classes=c.model.num_classes, log=lambda *_: 0)
@@ -366,7 +376,8 @@ class _Run:
     else:
       self.eval_step = self.ckpt.resolve(which)
       chosen, _ = self.ckpt.restore(self.eval_step, state)
-    return {"params": chosen.params, "batch_stats": chosen.batch_stats}
+    return {"params": train_state_lib.eval_params(chosen),
+            "batch_stats": chosen.batch_stats}
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,

@@ -28,6 +28,9 @@ class TrainState:
     opt_state: optax state.
     rng: PRNG key (raw uint32 [2]) of the run; per-step keys fold in `step`.
     rnn: recurrent state per batch row (stream rows carry it across steps).
+    ema: the exponential moving average of `params` (`optim.ema_decay` >
+      0), which validation, the final evaluation and restored models use;
+      None when off.
   """
   step: jax.Array
   params: Any
@@ -35,6 +38,19 @@ class TrainState:
   opt_state: Any
   rng: jax.Array
   rnn: Any
+  ema: Any = None
+
+
+def eval_params(state: TrainState):
+  """The parameters to evaluate: the moving average when kept, else the
+  trained ones."""
+  return state.params if state.ema is None else state.ema
+
+
+def ema_decay(config) -> float:
+  """`optim.ema_decay` of a run config (0 = no average; older configs
+  have no such field)."""
+  return float(config.optim.get("ema_decay", 0.0))
 
 
 def build_model(model_config: ml_collections.ConfigDict):
@@ -70,6 +86,8 @@ def create_train_state(config, model, tx, rng, height, width) -> TrainState:
       step=jnp.int32(0), params=params,
       batch_stats=variables.get("batch_stats", {}),
       opt_state=tx.init(params), rng=run_rng,
+      ema=(jax.tree.map(lambda a: jnp.array(a, copy=True), params)
+           if ema_decay(config) > 0 else None),
       # Distinct buffers per leaf: the state is donated to the step, and an
       # initial state may share one zeros array between leaves (LSTM h, c).
       rnn=jax.tree.map(lambda a: jnp.array(a, copy=True),

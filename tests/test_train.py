@@ -13,6 +13,7 @@ import pathlib
 import subprocess
 import sys
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -272,23 +273,48 @@ def test_two_devices_and_two_processes_give_the_same_loss(joint_run,
   assert _train_losses(tmp_path / "two") == pair0
 
 
-def test_bfloat16_compute_trains_with_float32_masters(smoke_data, joint_run,
-                                                      tmp_path):
-  """train.compute_dtype=bfloat16 (evdg.precision): the step trains, its
-  losses are the float32 run's to bfloat16 rounding, and what it saves
-  (parameters, optimizer state, batch statistics) stays float32."""
+def test_bfloat16_and_ema_options_train(smoke_data, joint_run, tmp_path):
+  """Two options in one run (one compile). train.compute_dtype=bfloat16
+  (evdg.precision): the step trains, its first loss is the float32 run's
+  to bfloat16 rounding, and what it saves (parameters, optimizer state,
+  batch statistics, the average) stays float32. optim.ema_decay: the
+  saved average follows ema <- d ema + (1 - d) params with the warm-up
+  d = min(decay, (1 + t) / (10 + t)), and restored models get it."""
+  decay = 0.9
   c = _config(joint, "smoke", smoke_data, **{
       "train.compute_dtype": "bfloat16", "train.eval_every": 0,
-      "eval.at_end": False})
-  train.train_and_evaluate(c, str(tmp_path / "bf16"), smoke_data)
-  low, ref = _train_losses(tmp_path / "bf16"), _train_losses(joint_run[0])
+      "train.checkpoint_every": 1, "train.keep_checkpoints": 3,
+      "eval.at_end": False, "optim.ema_decay": decay})
+  wd = tmp_path / "options"
+  train.train_and_evaluate(c, str(wd), smoke_data)
+  low, ref = _train_losses(wd), _train_losses(joint_run[0])
   assert len(low) == len(ref) == 3 and all(np.isfinite(low))
   # Step 1 starts from the same parameters: the difference is rounding
   # only (later steps follow their own parameters).
   assert low[0] == pytest.approx(ref[0], rel=0.05)
   assert low[0] != ref[0]
-  _, _, variables, step, _ = checkpoint.load_trained(tmp_path / "bf16",
-                                                     "last")
+
+  ck = checkpoint.Checkpointer(wd, keep=3)
+  try:
+    model = train.train_state_lib.build_model(c.model)
+    tx, _ = train.optim.make_optimizer(c.optim, c.train.steps)
+    abstract = jax.eval_shape(lambda: train.train_state_lib.create_train_state(
+        c, model, tx, jax.random.key_data(jax.random.key(0)),
+        in_memory_data.HEIGHT, in_memory_data.WIDTH))
+    states = {k: ck.restore(k, abstract)[0] for k in (1, 2, 3)}
+  finally:
+    ck.close()
+  for k, st in states.items():
+    assert {a.dtype for a in jax.tree.leaves(
+        (st.params, st.opt_state, st.batch_stats, st.ema))
+            if jnp.issubdtype(a.dtype, jnp.floating)} == {np.dtype("float32")}
+  for k in (2, 3):
+    d = min(decay, k / (9.0 + k))  # t = k - 1 steps taken before step k
+    want = jax.tree.map(lambda e, p, d=d: d * e + (1 - d) * p,
+                        states[k - 1].ema, states[k].params)
+    chex.assert_trees_all_close(states[k].ema, want, rtol=1e-5, atol=1e-7)
+  assert not np.allclose(jax.tree.leaves(states[3].ema)[0],
+                         jax.tree.leaves(states[3].params)[0])
+  _, _, variables, step, _ = checkpoint.load_trained(wd, "last")
   assert step == 3
-  assert {a.dtype for a in jax.tree.leaves(variables)} == {
-      np.dtype("float32")}
+  chex.assert_trees_all_equal(variables["params"], states[3].ema)
