@@ -107,18 +107,23 @@ BY_MODE = {
         preset="smoke", build_workers=1, max_boxes=8, min_events=16384,
         size="tiny", batch_size=2, seq_len=2, steps=3, log_every=1,
         eval_every=3, checkpoint_every=2, lr=1e-3, warmup_steps=1,
-        eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2),
+        eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2,
+        zoom=True),
     "cpu": dict(
         preset="small", build_workers=2, max_boxes=16, min_events=65536,
         size="cpu", batch_size=4, seq_len=5, steps=3500, log_every=50,
         eval_every=500, checkpoint_every=250, lr=2e-3, warmup_steps=100,
-        eval_configs="all", eval_seq_len=10, eval_batch_size=4),
+        eval_configs="all", eval_seq_len=10, eval_batch_size=4,
+        # Flips only: RVT's zoom augmentation held the 3 500-step run back
+        # (validation AP 22.6 % without it against 19.6 / 18.5 % with it,
+        # docs/benchmark.md).
+        zoom=False),
     "paper": dict(
         preset="paper", build_workers=2, max_boxes=32, min_events=1 << 20,
         size="b", batch_size=8, seq_len=5, steps=400_000, log_every=100,
         eval_every=10_000, checkpoint_every=5_000, lr=2e-4,
         warmup_steps=1999, eval_configs="all", eval_seq_len=10,
-        eval_batch_size=4),
+        eval_batch_size=4, zoom=True),
 }
 
 
@@ -150,7 +155,7 @@ def base_config(arg: str | None, mixture_name: str,
   c.model = _model(a.backbone, a.size or m["size"], mode)
   c.train = _train(m, a.steps)
   c.optim = _optim(m)
-  c.augment = _augment()
+  c.augment = _augment(m["zoom"])
   c.loss = ml_collections.ConfigDict()
   # The H2 regulariser of the S5 layers (used when the backbone is SSMS):
   # weight lambda_H2 and the penalised band [lo, hi] in rad/step. The
@@ -260,8 +265,12 @@ def _optim(m: dict) -> ml_collections.ConfigDict:
   return o
 
 
-def _augment() -> ml_collections.ConfigDict:
-  """RVT's two recipes: random-access rows and stream rows (zoom-out only)."""
+def _augment(zoom: bool = True) -> ml_collections.ConfigDict:
+  """RVT's two recipes: random-access rows and stream rows (zoom-out only).
+
+  Args:
+    zoom: False sets both zoom probabilities to 0 (horizontal flips only).
+  """
   g = ml_collections.ConfigDict()
   g.random = ml_collections.ConfigDict(dict(
       enabled=True, prob_hflip=0.5, prob_zoom=0.8, zoom_in_weight=8.0,
@@ -271,6 +280,8 @@ def _augment() -> ml_collections.ConfigDict:
       enabled=True, prob_hflip=0.5, prob_zoom=0.5, zoom_in_weight=0.0,
       zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
       zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+  if not zoom:
+    g.random.prob_zoom = g.stream.prob_zoom = 0.0
   return g
 
 
