@@ -128,9 +128,9 @@ def make_train_step(config, model, tx, schedule, height, width):
     params = jax.tree.map(lambda p, u: p + u, state.params, updates)
     ema = state.ema
     if ema is not None:
-      # Warm-up as TF's ExponentialMovingAverage with num_updates: the
-      # average forgets its initial value within the first ~10 / (1 - d)
-      # steps instead of carrying it for 1 / (1 - d) steps.
+      # Warm-up as TF's ExponentialMovingAverage(num_updates): the early
+      # steps weigh the new parameters more, so the average does not stay
+      # near the initial ones for the first 1 / (1 - decay) steps.
       t = state.step.astype(jnp.float32)
       d = jnp.minimum(decay, (1.0 + t) / (10.0 + t))
       ema = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)

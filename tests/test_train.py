@@ -304,7 +304,7 @@ def test_bfloat16_and_ema_options_train(smoke_data, joint_run, tmp_path):
     states = {k: ck.restore(k, abstract)[0] for k in (1, 2, 3)}
   finally:
     ck.close()
-  for k, st in states.items():
+  for st in states.values():
     assert {a.dtype for a in jax.tree.leaves(
         (st.params, st.opt_state, st.batch_stats, st.ema))
             if jnp.issubdtype(a.dtype, jnp.floating)} == {np.dtype("float32")}
