@@ -164,6 +164,8 @@ def base_config(arg: str | None, mixture_name: str,
   # ~3e4x lower than without the term (docs/models.md).
   c.loss.h2_weight = 100.0 if a.backbone == "ssms" else 0.0
   c.loss.h2_band = (math.pi / 2, math.pi)
+  # YOLOX's L1 term on the raw box outputs (0 = off, as RVT trains).
+  c.loss.l1_weight = 0.0
   c.eval = _eval(m)
   return c
 
@@ -196,6 +198,11 @@ def _data(m: dict, preset: str) -> ml_collections.ConfigDict:
   # Smallest padded event count per window; the bucket grows (powers of
   # two) when a window holds more, each growth costs one recompile.
   d.min_events = m["min_events"]
+  # Memory for decoded frames per opened split (MiB; 0 = off): a training
+  # run reads every frame of the `small` preset many times, and decoding
+  # was most of the host's work per step. The `small` training split of
+  # the seven S_train configurations takes ~0.4 GiB.
+  d.cache_mb = 1024.0
   return d
 
 
@@ -232,8 +239,8 @@ def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   # steps (~14 min) fit the default run's 30-minute budget beside the
   # dataset build and the evaluation. The detector is still
   # optimisation-bound there: validation AP 13.9 % after 1500 steps, 21.2 %
-  # at step 3500 of a 4000-step run (docs/benchmark.md). At most 12 boxes
-  # per training frame in `small` 1.6.0 (E7), hence max_boxes 16.
+  # at step 3500 of a 4000-step run (docs/benchmark.md). At most 13 boxes
+  # per training frame in `small` 1.7.0 (E7), hence max_boxes 16.
   t.batch_size = m["batch_size"]
   t.seq_len = m["seq_len"]
   t.sampling = "mixed"

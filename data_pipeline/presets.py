@@ -12,9 +12,9 @@ Presets:
   smoke: seconds, for tests. 90x160, one 0.5 s sequence per split (10 label
     frames each).
   small: the built-in default of the main training job: a standing camera
-    watching traffic, 90x160 on a 360x640 sensor, 76 scenes of 0.5 s, sized
-    so that ALL 14 configurations build in about 10 minutes on 2 CPU cores
-    (see `SMALL_NOTE`).
+    watching traffic, 90x160 on a 360x640 sensor, 132 scenes of 0.5 s (108
+    for training); the default run builds what it reads in about 10
+    minutes on 2 CPU cores (see `SMALL_NOTE`).
   small_driving: the default of dataset 1.5.0, a camera driving through
     town at 180x320 (`SMALL_DRIVING_NOTE`); harder, for experiments.
   small_many: small_driving with ~3x the scenes, each 0.5 s
@@ -43,7 +43,7 @@ SPLITS: tuple[str, ...] = ("train", "validation", "test")
 PAPER_HEIGHT, PAPER_WIDTH = 720, 1280
 
 SMALL_NOTE = """\
-small (dataset 1.6.0) = a standing camera watching traffic, 90x160 stored
+small (dataset 1.7.0) = a standing camera watching traffic, 90x160 stored
 grid (the paper's 720x1280 scaled by 1/8; the focal length scales with the
 width, so every FoV keeps its geometry) on a 360x640 sensor (sensor_scale =
 4: each stored pixel collects the events of 4x4 sensor pixels; the
@@ -64,15 +64,19 @@ so none are parked. Why 1/8 and not 1/4: with the standing ego a static
 model learnt at least as fast per step at 90x160 as at 180x320 (validation
 AP 3.8 % vs 1.8 % at step 200, same 12 scenes) at about a third of the step
 time, so more steps fit the run's budget.
-Size: small_many's scenes (per town the first <= 6 of its routes whose
-weather is neither fog nor night, SMALL_MANY_ROUTES), each 0.5 s (10 label
-frames) at 100 Hz rendering: train 52 sequences, validation 12, test 12 (76
-x 0.5 s = 38 s of sensor time per configuration, about 1.5.0's 36 s); 12
-test scenes give tighter intervals than 1.5.0's 4. Validation and test towns
-are never looked at when choosing the recipe.
-Cost: 6 distinct FoVs x 38 s x 100 Hz = 22 800 rendered frames of 360x640
-plus 14 simulator runs over 3 800 frames each; `benchmarks/bench_dataset.py`
-measures it."""
+Size (1.7.0): per training town the first 12 route seeds whose weather is
+neither fog nor night (SMALL_ROUTES; the paper's 0..11 are not enough: town 1
+has 4 such routes among them), per validation and test town the first <= 6
+of 0..11 (small_many's scenes); each 0.5 s (10 label frames) at 100 Hz
+rendering: train 108 sequences, validation 12, test 12. 1.6.0 trained on
+small_many's 52 scenes: its model scored 53 % AP on its own training scenes
+(E_base) against 23 % on the test towns, and the 108 scenes lifted
+validation AP from 22.6 / 22.1 % (two seeds) to 24.3 % at 3 500 steps
+(docs/benchmark.md). Validation and test scenes are the same as 1.6.0's
+and never looked at when choosing the recipe.
+Cost: the training split's 3 FoVs x 54 s and the test split's 6 FoVs x 6 s
+at 100 Hz, ~24 000 rendered frames of 360x640, plus the simulator runs of
+each configuration (`benchmarks/bench_dataset.py` measures them)."""
 
 SMALL_DRIVING_NOTE = """\
 small_driving = the default benchmark of dataset 1.5.0, kept for
@@ -117,7 +121,8 @@ routes). Train 52 sequences (26 s; small_driving: 27 s), validation and test
 street layouts, traffic mixes and lightings per training step, and
 validation / test AP averaged over 12 scenes instead of 2 or 4. Measured
 2026-12-16 (static RVT, 300 steps): training on it did not beat training on
-small_driving (docs/benchmark.md). small (1.6.0) uses the same scenes."""
+small_driving (docs/benchmark.md). small (1.6.0) used the same scenes;
+1.7.0 keeps them for validation and test and trains on more."""
 
 SMOKE_NOTE = """\
 smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split
@@ -155,7 +160,8 @@ class Preset:
     width: sensor width in pixels.
     towns: split name -> town indices of that split (disjoint across splits).
     routes: town -> the route indices used in that town (every town of
-      `towns` must appear; routes are 0..11 as in the paper).
+      `towns` must appear). A route is a seed >= 0: the paper's towns have
+      routes 0..11; `small` draws more for its training towns.
     duration_s: sequence length in seconds (label frames = duration * label).
     render_hz: rendering rate feeding the event simulator (frames per second);
       must be a multiple of label_hz.
@@ -211,9 +217,9 @@ class Preset:
                        f"towns {sorted(seen)}, got {sorted(self.routes)}")
     for town, routes in self.routes.items():
       if (not routes or len(set(routes)) != len(routes)
-          or any(not 0 <= r < 12 for r in routes)):
+          or any(r < 0 for r in routes)):
         raise ValueError(f"preset {self.name!r}: routes of town {town} must "
-                         f"be distinct indices in 0..11, got {routes}")
+                         f"be distinct seeds >= 0, got {routes}")
     if (isinstance(self.sensor_scale, bool)
         or not isinstance(self.sensor_scale, int) or self.sensor_scale < 1):
       raise ValueError(f"preset {self.name!r}: sensor_scale must be an int "
@@ -310,6 +316,22 @@ SMALL_MANY_ROUTES = {
     9: (0, 1, 2, 3, 4, 8), 10: (1, 2, 5, 6, 7, 8), 11: (0, 1, 3, 4, 5, 6),
     12: (0, 2, 4, 6, 7, 8)}
 
+# small's routes (1.7.0): per training town (0-8) the first 12 route seeds
+# whose weather is neither fog nor night; validation and test towns keep
+# small_many's (tests/data_pipeline/test_generate.py checks both against the
+# world).
+SMALL_ROUTES = dict(SMALL_MANY_ROUTES)
+SMALL_ROUTES.update({
+    0: (2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14),
+    1: (1, 2, 4, 10, 12, 16, 17, 18, 20, 23, 25, 27),
+    2: (1, 2, 3, 4, 5, 8, 9, 11, 12, 14, 16, 17),
+    3: (0, 2, 3, 4, 5, 6, 7, 9, 10, 12, 13, 15),
+    4: (0, 1, 2, 3, 4, 7, 8, 9, 11, 12, 15, 17),
+    5: (0, 1, 2, 4, 5, 7, 8, 9, 10, 12, 13, 14),
+    6: (0, 1, 2, 3, 7, 8, 10, 11, 12, 14, 16, 18),
+    7: (0, 1, 3, 5, 6, 7, 8, 9, 10, 12, 13, 14),
+    8: (0, 1, 2, 4, 5, 7, 8, 9, 10, 11, 12, 13)})
+
 PRESETS: dict[str, Preset] = {
     p.name: p for p in [
         Preset(name="smoke", height=90, width=160,
@@ -319,7 +341,7 @@ PRESETS: dict[str, Preset] = {
         Preset(name="small", height=90, width=160,
                towns={"train": tuple(range(9)), "validation": (9, 10),
                       "test": (11, 12)},
-               routes=SMALL_MANY_ROUTES, duration_s=0.5, render_hz=100,
+               routes=SMALL_ROUTES, duration_s=0.5, render_hz=100,
                sensor_scale=4, ego_speed=(0.0, 0.0), parking=False,
                note=SMALL_NOTE),
         Preset(name="small_driving", height=180, width=320,

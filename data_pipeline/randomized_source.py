@@ -24,9 +24,9 @@ validation split has no random draws: val/AP is the mean over
 validates on, so `best` checkpoints are chosen the same way.
 
 Cost (the `small` preset, 2-core CPU, measured): ~0.85 s per (sequence,
-draw) to simulate, ~3 MB of events each in memory; the default 52 x 7
-draws cost ~5 min of a run (about as much as its 1 500 training steps)
-and ~1.1 GB.
+draw) to simulate, ~3 MB of events each in memory; 1.6.0's 52 x 7 draws
+cost ~5 min of a run (about as much as its 1 500 training steps) and
+~1.1 GB; 1.7.0's 108 training scenes about twice that.
 """
 
 from __future__ import annotations

@@ -256,21 +256,33 @@ class FrameSource:
 
   Implements `configs()`, `sequences(config)`, `num_frames(config, sid)` and
   `frame(config, sid, index)`.
+
+  With `cache_mb > 0` decoded frames are kept in memory until that budget is
+  spent (first come, first kept; later frames are read through). Training
+  reads each frame of the `small` preset ~20 times, and decoding a record
+  (~0.9 ms) was most of the host's share of a step. Cached arrays are made
+  read-only, so a consumer that writes into a frame fails loudly instead of
+  corrupting later reads.
   """
 
   def __init__(self, preset: str, split: str, configs: Sequence[str],
-               data_dir: str | None = None):
+               data_dir: str | None = None, cache_mb: float = 0.0):
     """Args:
       preset: size preset name.
       split: split name.
       configs: sensor configuration names (each must be built with
         `split`).
       data_dir: dataset root.
+      cache_mb: memory budget for decoded frames, MiB (0 = no cache).
     """
+    if cache_mb < 0:
+      raise ValueError(f"cache_mb must be >= 0, got {cache_mb}")
     self._splits = {}
     for c in configs:
       s = EventSplit(preset, c, split, data_dir)
       self._splits[s.config] = s
+    self._cache: dict[tuple[str, str, int], dict] = {}
+    self._cache_left = int(cache_mb * (1 << 20))
 
   def configs(self) -> list[str]:
     return list(self._splits)
@@ -288,4 +300,22 @@ class FrameSource:
     return self.split(config).num_frames(sequence_id)
 
   def frame(self, config: str, sequence_id: str, index: int) -> dict:
-    return self.split(config).frame(sequence_id, index)
+    """Frame `index` of a sequence (a schema example; do not modify it)."""
+    key = (config, sequence_id, int(index))
+    hit = self._cache.get(key)
+    if hit is not None:
+      return hit
+    ex = self.split(config).frame(sequence_id, index)
+    size = sum(v.nbytes for v in ex.values() if isinstance(v, np.ndarray))
+    if 0 < self._cache_left and size <= self._cache_left:
+      for v in ex.values():
+        if isinstance(v, np.ndarray):
+          v.flags.writeable = False
+      self._cache[key] = ex
+      self._cache_left -= size
+    return ex
+
+  @property
+  def cached_frames(self) -> int:
+    """How many decoded frames the cache holds."""
+    return len(self._cache)

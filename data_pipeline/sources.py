@@ -50,9 +50,17 @@ class SyntheticDataset:
 
   names_are_sensors = True
 
-  def __init__(self, preset: str, data_dir: str | None = None):
+  def __init__(self, preset: str, data_dir: str | None = None,
+               cache_mb: float = 0.0):
+    """Args:
+      preset: size preset name.
+      data_dir: dataset root (default `layout.default_data_dir()`).
+      cache_mb: per opened split, the memory budget for decoded frames
+        (MiB; `reader.FrameSource`).
+    """
     self.preset = presets_lib.get(preset)
     self.data_dir = data_dir or layout.default_data_dir()
+    self.cache_mb = cache_mb
 
   @classmethod
   def from_config(cls, config) -> "SyntheticDataset":
@@ -62,7 +70,8 @@ class SyntheticDataset:
       from data_pipeline import randomized_source  # pylint: disable=g-import-not-at-top
       return randomized_source.RandomizedDataset.from_config(
           config, cls(config.data.preset, config.data.data_dir or None))
-    return cls(config.data.preset, config.data.data_dir or None)
+    return cls(config.data.preset, config.data.data_dir or None,
+               cache_mb=config.data.get("cache_mb", 0.0))
 
   @staticmethod
   def problems(config) -> list[str]:
@@ -84,7 +93,8 @@ class SyntheticDataset:
 
   def split(self, split: str, names: Sequence[str]):
     from data_pipeline import reader  # pylint: disable=g-import-not-at-top
-    return reader.FrameSource(self.preset.name, split, names, self.data_dir)
+    return reader.FrameSource(self.preset.name, split, names, self.data_dir,
+                              cache_mb=self.cache_mb)
 
   def missing(self, names: Needs) -> dict[str, tuple[str, ...]]:
     """What of `names` is not built yet.

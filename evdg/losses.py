@@ -170,7 +170,8 @@ def _materialize(x: jax.Array) -> jax.Array:
 def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
                gt_boxes: jax.Array, gt_labels: jax.Array,
                gt_valid: jax.Array,
-               iou_weight: float = IOU_LOSS_WEIGHT) -> dict[str, jax.Array]:
+               iou_weight: float = IOU_LOSS_WEIGHT,
+               l1_weight: float = 0.0) -> dict[str, jax.Array]:
   """YOLOX training loss of a batch of frames.
 
   Args:
@@ -182,14 +183,19 @@ def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
     gt_labels: int32 [N, M] class indices in [0, C).
     gt_valid: bool [N, M], False for padding.
     iou_weight: weight of the IoU term (5.0 in YOLOX).
+    l1_weight: weight of YOLOX's L1 term on the raw box outputs (0 = off,
+      as in RVT; YOLOX switches it on at weight 1 for its last epochs).
   Returns:
     dict of float32 scalars:
-      loss: iou_loss + conf_loss + cls_loss.
+      loss: iou_loss + conf_loss + cls_loss (+ l1_loss).
       iou_loss: iou_weight * sum_fg (1 - IoU^2) / N_fg.
       conf_loss: sum_all anchors BCE(obj, fg) / N_fg.
       cls_loss: sum_fg sum_c BCE(cls_c, onehot_c * IoU) / N_fg.
       num_fg: total foreground anchors of the batch (not clamped; RVT
         logs num_fg / num_gts under this name instead).
+      l1_loss (only with l1_weight > 0): l1_weight * sum_fg |t - t*|_1 /
+        N_fg, t* the target box in the head's own coordinates (offset from
+        the cell in strides, log size in strides).
     with N_fg = max(num_fg, 1).
   Raises:
     ValueError: on inconsistent shapes.
@@ -247,5 +253,17 @@ def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
   cls_bce = _bce_with_logits(cls, assign["cls_target"])
   cls_loss = jnp.sum(jnp.where(fg[..., None], cls_bce, 0.0)) / denom
   iou_loss = iou_weight * iou_loss
-  return {"loss": iou_loss + conf_loss + cls_loss, "iou_loss": iou_loss,
-          "conf_loss": conf_loss, "cls_loss": cls_loss, "num_fg": num_fg}
+  out = {"loss": iou_loss + conf_loss + cls_loss, "iou_loss": iou_loss,
+         "conf_loss": conf_loss, "cls_loss": cls_loss, "num_fg": num_fg}
+  if l1_weight:
+    # The IoU term's gradient flattens as the IoU nears 1, and a pixel of
+    # error at a 10-pixel box is most of the gap between IoU 0.5 and 0.75;
+    # the L1 term keeps pulling on the raw outputs there.
+    s = strides[:, None]
+    t_xy = target[..., 0:2] / s - grids
+    t_wh = jnp.log(jnp.maximum(target[..., 2:4], 1e-8) / s)
+    l1 = jnp.abs(raw[..., 0:4] - jnp.concatenate([t_xy, t_wh], -1))
+    l1_loss = l1_weight * jnp.sum(jnp.where(fg[..., None], l1, 0.0)) / denom
+    out["l1_loss"] = l1_loss
+    out["loss"] = out["loss"] + l1_loss
+  return out

@@ -111,7 +111,8 @@ def make_train_step(config, model, tx, schedule, height, width):
            "batch_stats": state.batch_stats}, x, state.rnn,
           reset, train=True, mutable=["batch_stats"])
       raw = out.reshape((-1,) + out.shape[2:]).astype(jnp.float32)
-      terms = losses.yolox_loss(raw, grids, strides, gt, gt_labels, gt_valid)
+      terms = losses.yolox_loss(raw, grids, strides, gt, gt_labels, gt_valid,
+                                l1_weight=lc.get("l1_weight", 0.0))
       total = terms["loss"]
       if use_h2:
         s5c = config.model.backbone.s5

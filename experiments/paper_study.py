@@ -79,7 +79,7 @@ CPU_STEPS = 1500
 CPU_BUDGET_NOTE = """\
 cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
 CPU_STEPS = 1500 steps of batch 4 x L 5 at 90x160 (the configs' cpu model,
-E = 16, the `small` dataset 1.6.0), validation every 500 steps, the final
+E = 16, the `small` dataset, 1.6.0 then), validation every 500 steps, the final
 streaming evaluation of all 14 configurations per model (14 x 120 test
 frames), plus building `small` once. Measured 2026-12-17 on 2 cores: the
 RVT joint run took 15.7 min (0.45 s per step, quiet); the build took 22

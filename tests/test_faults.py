@@ -331,6 +331,7 @@ def test_3_validate_reports_every_bad_field():
   c.train.steps, c.optim.lr, c.data.clip = 0, -1.0, 300
   c.eval.checkpoint, c.mixture.names = "newest", "base,e99"
   c.train.compute_dtype, c.optim.ema_decay = "float16", 1.0
+  c.data.cache_mb, c.loss.l1_weight = -1.0, -0.5
   with pytest.raises(ValueError) as e:
     config_check.validate(c)
   _user_error(e.value, "ConfigError")
@@ -342,7 +343,9 @@ def test_3_validate_reports_every_bad_field():
                "mixture: unknown sensor configuration 'e99'",
                "train.compute_dtype='float16' must be one of float32, "
                "bfloat16",
-               "optim.ema_decay=1.0 must be a number in [0.0, 1.0)"):
+               "optim.ema_decay=1.0 must be a number in [0.0, 1.0)",
+               "data.cache_mb=-1.0 must be a number >= 0.0",
+               "loss.l1_weight=-0.5 must be a number >= 0.0"):
     assert part in msg, msg
   c = joint.get_config("smoke")
   c.eval.protocol = "gen4_ds2"  # RVT's half-resolution 1 Mpx limits

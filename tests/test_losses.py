@@ -1,5 +1,6 @@
 """Tests of SimOTA assignment and the YOLOX loss (evdg.losses)."""
 
+import functools
 import chex
 import jax
 import jax.numpy as jnp
@@ -260,6 +261,34 @@ def test_loss_terms_and_gradients():
   assert np.all(grad[~fg][:, :4] == 0) and np.all(grad[~fg][:, 5:] == 0)
   assert np.all(np.abs(grad[fg][:, :4]).sum(-1) > 0)
   assert np.all(grad[..., 4] != 0)
+
+
+def test_l1_term_by_hand_and_zero_at_the_ground_truth():
+  rng = np.random.default_rng(5)
+  gt_boxes, gt_labels, gt_valid = _targets(rng)
+  raw = rng.normal(0, 1, (3, _A, 5 + _C)).astype(np.float32)
+  off = _loss(raw, _GRIDS, _ASTRIDES, gt_boxes, gt_labels, gt_valid)
+  on = jax.jit(functools.partial(losses.yolox_loss, l1_weight=2.0))(
+      raw, _GRIDS, _ASTRIDES, gt_boxes, gt_labels, gt_valid)
+  assert "l1_loss" not in off
+  # The other terms do not change; the total gains the L1 term.
+  for k in ("iou_loss", "conf_loss", "cls_loss", "num_fg"):
+    np.testing.assert_allclose(on[k], off[k], rtol=1e-6)
+  np.testing.assert_allclose(on["loss"], off["loss"] + on["l1_loss"],
+                             rtol=1e-6)
+  assign = jax.device_get(jax.vmap(_assign)(raw, gt_boxes, gt_labels,
+                                            gt_valid))
+  fg, tgt = assign["fg"], assign["box_target"]
+  s = np.broadcast_to(_ASTRIDES[None, :, None], tgt[..., :2].shape)
+  t = np.concatenate([tgt[..., :2] / s - _GRIDS, np.log(tgt[..., 2:] / s)],
+                     -1)
+  want = 2.0 * np.abs(raw[..., :4] - t)[fg].sum() / fg.sum()
+  np.testing.assert_allclose(on["l1_loss"], want, rtol=1e-4)
+  # Raw outputs that decode to the ground truth have no L1 loss.
+  good = _good_raw(gt_boxes, gt_labels, gt_valid)
+  at_gt = jax.jit(functools.partial(losses.yolox_loss, l1_weight=1.0))(
+      good, _GRIDS, _ASTRIDES, gt_boxes, gt_labels, gt_valid)
+  assert float(at_gt["l1_loss"]) < 1e-4
 
 
 def test_loss_decreases_towards_the_ground_truth():

@@ -151,6 +151,9 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
                "stands and no cars are parked, 90x160 on a 360x640 sensor "
                "(events binned by 4), 76 scenes of 0.5 s (52 / 12 / 12); "
                "the 1.5.0 preset is kept as small_driving.",
+      "1.7.0": "small preset: 108 training scenes (the first 12 clear "
+               "route seeds of each training town, from 52); validation "
+               "and test scenes unchanged.",
   }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,

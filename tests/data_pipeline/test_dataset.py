@@ -78,6 +78,30 @@ def test_frame_source_for_the_input_pipeline(smoke_dir):
     src.sequences("e1")
 
 
+def test_frame_cache_returns_the_stored_frames_read_only(smoke_dir):
+  plain = reader.FrameSource("smoke", "train", ["base"], smoke_dir)
+  cached = reader.FrameSource("smoke", "train", ["base"], smoke_dir,
+                              cache_mb=64)
+  sid = plain.sequences("base")[0]
+  first = cached.frame("base", sid, 2)
+  assert cached.frame("base", sid, 2) is first  # the second read is a hit
+  want = plain.frame("base", sid, 2)
+  for k in ("events", "boxes", "labels", "track_ids", "fine_labels"):
+    np.testing.assert_array_equal(first[k], want[k])
+  assert first["frame_index"] == want["frame_index"] == 2
+  with pytest.raises(ValueError, match="read-only"):
+    first["events"]["x"][0] = 1
+  assert plain.frame("base", sid, 2)["events"].flags.writeable
+  # A budget smaller than one frame keeps nothing and still reads.
+  tiny = reader.FrameSource("smoke", "train", ["base"], smoke_dir,
+                            cache_mb=1e-6)
+  np.testing.assert_array_equal(tiny.frame("base", sid, 2)["events"],
+                                want["events"])
+  assert (tiny.cached_frames, cached.cached_frames) == (0, 1)
+  with pytest.raises(ValueError, match="cache_mb"):
+    reader.FrameSource("smoke", "train", ["base"], smoke_dir, cache_mb=-1)
+
+
 def test_same_seed_same_numbers(smoke_dir):
   """Generating a sequence again gives exactly the stored examples."""
   town, route = SMOKE.sequences("test")[0]
