@@ -198,11 +198,12 @@ def _data(m: dict, preset: str) -> ml_collections.ConfigDict:
   # Smallest padded event count per window; the bucket grows (powers of
   # two) when a window holds more, each growth costs one recompile.
   d.min_events = m["min_events"]
-  # Memory for decoded frames per opened split (MiB; 0 = off): a training
-  # run reads every frame of the `small` preset many times, and decoding
-  # was most of the host's work per step. The `small` training split of
-  # the seven S_train configurations takes ~0.4 GiB.
-  d.cache_mb = 1024.0
+  # Memory for decoded frames per opened split (MiB; 0 = off). The default
+  # run reads every frame of `small` ~20 times; the cache cut the run's time
+  # in `next(batches)` from 10.5 % to 6.2 % of its wall but not the wall
+  # itself (92.4 against 92.6 frames/s): the host already prepares the next
+  # batch while the previous step computes. Off by default; for slow disks.
+  d.cache_mb = 0.0
   return d
 
 

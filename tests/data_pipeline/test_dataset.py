@@ -100,6 +100,14 @@ def test_frame_cache_returns_the_stored_frames_read_only(smoke_dir):
   assert (tiny.cached_frames, cached.cached_frames) == (0, 1)
   with pytest.raises(ValueError, match="cache_mb"):
     reader.FrameSource("smoke", "train", ["base"], smoke_dir, cache_mb=-1)
+  # `data.cache_mb` reaches the splits a run opens.
+  from configs import joint  # pylint: disable=g-import-not-at-top
+  from data_pipeline import sources  # pylint: disable=g-import-not-at-top
+  c = joint.get_config("smoke")
+  c.data.data_dir, c.data.cache_mb = smoke_dir, 8.0
+  src = sources.from_config(c).split("train", ["base"])
+  src.frame("base", sid, 0)
+  assert src.cached_frames == 1
 
 
 def test_same_seed_same_numbers(smoke_dir):
