@@ -76,8 +76,11 @@ def test_small_and_small_many_take_the_first_clear_routes_of_each_town():
   many, small = presets.get("small_many"), presets.get("small")
   driving = presets.get("small_driving")
   for town in range(13):
+    # Weather of the seeds up to the last one small uses (each Scene costs
+    # ~50 ms to draw).
+    last = max(12, max(small.routes[town]) + 1)
     kinds = [world.Scene.create(town, r, duration_s=0.5).weather.kind
-             for r in range(28)]
+             for r in range(last)]
     ok = [r for r, k in enumerate(kinds) if k not in ("fog", "night")]
     assert many.routes[town] == tuple(r for r in ok if r < 12)[:6], town
     want = tuple(ok[:12]) if town in small.towns["train"] else many.routes[
