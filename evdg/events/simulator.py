@@ -16,7 +16,12 @@ of elementwise float64 ops on flat [H*W] arrays. A round runs S sub-steps of
 K crossings (the per-step cap K; its outputs are [S * K, pixels]) and then
 checks which pixels still have a crossing pending, so the cap never drops an
 event; it only starts another round:
-  1. a dense round of `DENSE_K` crossings over every pixel;
+  1. a dense round of `DENSE_K` crossings over every pixel -- or, when at
+     most 1/`SPARSE_PAIR` of the pixels changed between the two frames (a
+     standing camera: only the vehicles move), the same round compacted
+     over the changed pixels, found on the host with the core's own skip
+     test, so every other pixel is left exactly as the dense round leaves
+     it (no crossing, state untouched);
   2. while any pixel is pending: a compacted round over just those pixels
      (host-side `flatnonzero`, padded to a power of two), with S sub-steps
      chosen on the host from the bound on the remaining crossings
@@ -90,6 +95,10 @@ DENSE_K = 1
 # dense crossing pass.
 MAX_SUBSTEPS = 2
 ROUND_BUDGET = 8
+# A frame pair in which at most 1/SPARSE_PAIR of the pixels changed (a
+# standing camera: only the vehicles move) starts with a compacted round over
+# the changed pixels instead of the dense round over all of them.
+SPARSE_PAIR = 8
 # CARLA clamps noisy thresholds at this minimum contrast.
 MIN_THRESHOLD = 0.01
 # Event time offsets within a frame pair take 30 bits of the event code.
@@ -473,6 +482,7 @@ class DVSSimulator:
                             jnp.asarray(c.reshape(-1)) for c in (cp, cn))
     self._refractory = float(self.sensor.refractory_us)
     self._prev = None
+    self._prev_host = None
     self._ref = None
     self._last = None
     self._t_prev = None
@@ -481,6 +491,8 @@ class DVSSimulator:
     # bound: caught, never an event lost).
     self.tail_rounds = 0
     self.overflow_rounds = 0
+    # Frame pairs whose first round was compacted (few pixels changed).
+    self.sparse_pairs = 0
     # Set to a dict to accumulate seconds per phase of `step` (input,
     # device, collect, sort, pack); it then blocks on every device call.
     self.profile = None
@@ -556,6 +568,7 @@ class DVSSimulator:
     if not np.all(np.isfinite(frame)):
       raise ValueError("log_frame contains NaN or inf")
     t = _check_times(np.asarray([t_us]), 1)
+    self._prev_host = np.array(frame)  # a copy: the caller's may change
     with jax.enable_x64(True):
       self._prev = jnp.asarray(frame)
       self._ref = self._prev.astype(jnp.float64).reshape(-1)
@@ -586,6 +599,7 @@ class DVSSimulator:
     lap = _Laps(self.profile)
     with jax.enable_x64(True):
       l0 = self._prev.astype(frames.dtype)
+      l0_host = self._prev_host.astype(frames.dtype)
       ref, last, t_prev = self._ref, self._last, self._t_prev
       for i in range(frames.shape[0]):
         # One frame at a time: no [N, H, W] device copy (and its page
@@ -593,29 +607,56 @@ class DVSSimulator:
         l1 = lap("input", jax.device_put(frames[i]))
         try:
           ref, last, codes = self._pair(l0, l1, ref, last, t_prev, int(t[i]),
-                                        lap)
+                                        lap, l0_host, frames[i])
         except ValueError:
           # The state buffers were donated to the failed call.
           self._prev = self._ref = self._last = self._t_prev = None
+          self._prev_host = None
           raise
         pairs.append((t_prev, codes))
-        l0, t_prev = l1, int(t[i])
-      self._prev = l0
+        l0, l0_host, t_prev = l1, frames[i], int(t[i])
+      self._prev, self._prev_host = l0, np.array(l0_host)
       self._ref, self._last, self._t_prev = ref, last, t_prev
     return lap("pack", _pack(pairs))
 
-  def _pair(self, l0, l1, ref, last, t0: int, t1: int, lap):
-    """One frame pair: a dense round, then compacted rounds while any pixel
-    has crossings left. Returns (ref, last, sorted int64 event codes)."""
+  def _pair(self, l0, l1, ref, last, t0: int, t1: int, lap, l0_host,
+            l1_host):
+    """One frame pair: a first round (dense, or compacted over the changed
+    pixels when few changed), then compacted rounds while any pixel has
+    crossings left. l0_host / l1_host: the frames' NumPy copies. Returns
+    (ref, last, sorted int64 event codes)."""
     args = (self._cp, self._cn, float(t0), float(t1 - t0), self._refractory)
-    ref, last, codes, pending, max_gap, finite = lap("device", _dense_round(
-        l0, l1, ref, last, *args, substeps=1, k_cap=self.dense_k))
-    if not bool(finite):
-      raise ValueError(f"log_frames contain NaN or inf (the frame at "
-                       f"{t1} us); the simulator must be reset")
-    parts = [_kept(np.asarray(codes))]
-    ids = lap("collect", np.flatnonzero(np.asarray(pending)))
     n_pix = self.height * self.width
+    # The pixels CARLA does not skip: the same float64 difference and test
+    # as `crossings` (exact on either side), so a compacted first round
+    # over them leaves every other pixel as the dense round would: no
+    # crossing, state untouched.
+    changed = np.flatnonzero(np.abs(
+        l1_host.astype(np.float64).reshape(-1)
+        - l0_host.astype(np.float64).reshape(-1)) > CARLA_TOLERANCE)
+    if changed.size * SPARSE_PAIR <= n_pix:
+      if not np.all(np.isfinite(l1_host)):
+        raise ValueError(f"log_frames contain NaN or inf (the frame at "
+                         f"{t1} us); the simulator must be reset")
+      m = _tail_size(changed.size, n_pix)
+      idx = np.full(m, n_pix, np.int32)
+      idx[:changed.size] = changed
+      lap("collect", None)
+      ref, last, codes, pending, max_gap = lap("device", _tail_round(
+          l0, l1, ref, last, *args[:2], jnp.asarray(idx), *args[2:],
+          substeps=1, k_cap=self.dense_k))
+      self.sparse_pairs += 1
+      parts = [_kept(np.asarray(codes))]
+      ids = lap("collect", idx[np.flatnonzero(np.asarray(pending))])
+    else:
+      ref, last, codes, pending, max_gap, finite = lap(
+          "device", _dense_round(l0, l1, ref, last, *args, substeps=1,
+                                 k_cap=self.dense_k))
+      if not bool(finite):
+        raise ValueError(f"log_frames contain NaN or inf (the frame at "
+                         f"{t1} us); the simulator must be reset")
+      parts = [_kept(np.asarray(codes))]
+      ids = lap("collect", np.flatnonzero(np.asarray(pending)))
     covered = False
     while ids.size:
       if covered:

@@ -41,6 +41,35 @@ def test_render_many_equals_render(scene):
     np.testing.assert_array_equal(fm.instance, fs.instance)
 
 
+@pytest.mark.parametrize("weather", [0, 3, 4, 5])  # clear fog dusk night
+def test_standing_camera_reuses_scenery_bit_for_bit(weather):
+  # A standing camera draws its scenery once per scene (the static layer)
+  # and only the vehicle pixels per frame; the frames must be the full
+  # render's, byte for byte (the dataset's checksums rest on it), in every
+  # weather: fog (depth), dusk and night (read noise, lamps, headlights).
+  from data_pipeline.world import renderer
+  s = world.Scene.create(town=3, route=1, weather=weather, duration_s=0.5,
+                         ego_speed=(0.0, 0.0), parking=False)
+  cam = world.Camera(W, H, 90.0)
+  times = [0.0, 0.01, 0.02, 0.25, 0.5]
+  full = renderer._render_batch(s, cam, times, reuse_static=False)
+  for chunk in (times[:2], times[2:]):  # the second batch reuses the layer
+    for f, g in zip(renderer._render_batch(s, cam, chunk),
+                    full[times.index(chunk[0]):]):
+      np.testing.assert_array_equal(f.gray, g.gray)
+      np.testing.assert_array_equal(f.instance, g.instance)
+      np.testing.assert_array_equal(f.depth, g.depth)
+  assert list(renderer._STATIC_LAYERS[s]) == [(cam, (
+      *map(float, (a[0] for a in s.ego_pose([0.0]))),))]
+  assert any(np.any(f.instance > 0) for f in full)  # vehicles drawn
+
+
+def test_moving_camera_has_no_static_layer(scene):
+  from data_pipeline.world import renderer
+  world.render_many(scene, world.Camera(W, H, 90.0), [1.0, 1.05])
+  assert scene not in renderer._STATIC_LAYERS
+
+
 def test_ground_depth_is_planar_ray_cast(scene):
   cam = world.Camera(W, H, 90.0)
   f = world.render(scene, cam, 2.0)

@@ -209,6 +209,49 @@ def test_substep_and_cap_invariance():
     assert sim.tail_rounds > 0 and sim.overflow_rounds == 0
 
 
+def _video_sparse(seed=7, n=10, h=32, w=48):
+  """8-bit frames where a small patch moves (a standing camera watching a
+  car), a pair with no change, and one pair where every pixel changes."""
+  rng = np.random.default_rng(seed)
+  gray = np.broadcast_to(rng.integers(0, 256, (h, w)), (n, h, w)).copy()
+  for i in range(n):
+    gray[i, 10:16, 3 + 2 * i:9 + 2 * i] = rng.integers(0, 256, (6, 6))
+  gray[4] = gray[3]  # nothing changes
+  gray[7] = rng.integers(0, 256, (h, w))  # everything changes
+  times = np.cumsum(rng.integers(1, 9000, n)).astype(np.int64)
+  return simulator.log_intensity(gray.astype(np.uint8)), times
+
+
+@pytest.mark.parametrize("sparse_pair", [0, 8, 1 << 30])
+def test_sparse_pairs_give_the_dense_events(monkeypatch, sparse_pair):
+  # A first round compacted over the changed pixels (few changed) must give
+  # the dense round's events and state: 0 = always compacted, 8 = the
+  # default choice per pair, 2^30 = dense unless nothing changed.
+  frames, times = _video_sparse()
+  sensor = _sensor(0.25, 0.4, 3000.0, sigma_pos=0.03, sigma_neg=0.03,
+                   noise_seed=3)
+  want = reference.simulate_reference(frames, times, sensor)
+  monkeypatch.setattr(simulator, "SPARSE_PAIR", sparse_pair)
+  sim = simulator.DVSSimulator(sensor, 32, 48).reset(frames[0], times[0])
+  got = np.concatenate([sim.step(frames[1:5], times[1:5]),
+                        sim.step(frames[5:], times[5:])])
+  _same_events(got, want)
+  # Pairs 6-7 and 7-8 change everywhere; pair 3-4 nowhere.
+  assert {0: 9, 8: 7, 1 << 30: 1}[sparse_pair] == sim.sparse_pairs
+  dense = simulator.DVSSimulator(sensor, 32, 48).reset(frames[0], times[0])
+  monkeypatch.setattr(simulator, "SPARSE_PAIR", 1 << 30)
+  dense.step(frames[1:], times[1:])
+  for k in ("ref", "last_us", "prev"):
+    np.testing.assert_array_equal(sim.state()[k], dense.state()[k])
+  # A NaN in a sparse pair is still caught.
+  monkeypatch.setattr(simulator, "SPARSE_PAIR", 0)
+  bad = frames[1:3].copy()
+  bad[1, 0, 0] = np.nan
+  with pytest.raises(ValueError, match="NaN"):
+    simulator.DVSSimulator(sensor, 32, 48).reset(frames[0], times[0]).step(
+        bad, times[1:3])
+
+
 def test_cap_overflow_never_drops_events():
   # Black -> white in one frame pair: ln(1.001 / 0.001) = 6.909, i.e. 27
   # crossings of C = 0.25 at once, far over K = 1 per round.
