@@ -74,6 +74,29 @@ def main(argv=None):
       fps = n_frames / many
       print(f"{h:>4}x{w:<5} {fov:>5.0f} {ms:>10.2f} {1e3 * single:>12.2f} "
             f"{fps:>9.1f} {fps / RENDER_HZ:>20.3f} {1e3 * gt:>7.2f}")
+  _standing(n_frames, repeats)
+
+
+def _standing(n_frames: int, repeats: int) -> None:
+  """The `small` preset's standing camera (360x640 sensor): render_many with
+  the scenery drawn once per scene against every frame in full."""
+  from data_pipeline import presets  # pylint: disable=g-import-not-at-top
+  p = presets.get("small")
+  scene = world.Scene.create(0, 3, duration_s=p.duration_s,
+                             ego_speed=p.ego_speed, parking=p.parking)
+  print(f"standing camera (small preset, town 0 route 3, "
+        f"{len(scene.traffic)} vehicles, weather {scene.weather.kind}), "
+        f"{p.sensor_height}x{p.sensor_width}, {p.render_hz} Hz:")
+  print(f"{'fov':>5} {'full ms/f':>10} {'reuse ms/f':>11} {'ratio':>6}")
+  times = np.arange(1, n_frames + 1) / p.render_hz
+  times = times[times <= p.duration_s]
+  for fov in (90.0, 160.0):
+    cam = world.Camera(p.sensor_width, p.sensor_height, fov)
+    world.render(scene, cam, 0.0)  # the camera caches and the static layer
+    full, reuse = (timing.median_seconds(
+        lambda r=r: world.render_many(scene, cam, times, reuse_static=r),
+        repeats) * 1e3 / len(times) for r in (False, True))
+    print(f"{fov:>5.0f} {full:>10.2f} {reuse:>11.2f} {full / reuse:>6.2f}")
 
 
 if __name__ == "__main__":

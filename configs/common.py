@@ -111,8 +111,8 @@ BY_MODE = {
         zoom=True),
     "cpu": dict(
         preset="small", build_workers=2, max_boxes=16, min_events=65536,
-        size="cpu", batch_size=4, seq_len=5, steps=3500, log_every=50,
-        eval_every=500, checkpoint_every=250, lr=2e-3, warmup_steps=100,
+        size="cpu", batch_size=4, seq_len=5, steps=5000, log_every=50,
+        eval_every=1000, checkpoint_every=500, lr=2e-3, warmup_steps=100,
         eval_configs="all", eval_seq_len=10, eval_batch_size=4,
         # Flips only: RVT's zoom augmentation held the 3 500-step run back
         # (validation AP 22.6 % without it against 19.6 / 18.5 % with it,
@@ -235,13 +235,16 @@ def _model(backbone: str, size: str, mode: str) -> ml_collections.ConfigDict:
 
 def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   t = ml_collections.ConfigDict()
-  # The CPU run: ~0.23 s per step of B 4 x L 5 at 90x160 inside a run on
-  # 2 AMD EPYC cores (E = 16; ~0.45 s on the Intel Xeon machine), so 3500
-  # steps (~14 min) fit the default run's 30-minute budget beside the
-  # dataset build and the evaluation. The detector is still
-  # optimisation-bound there: validation AP 13.9 % after 1500 steps, 21.2 %
-  # at step 3500 of a 4000-step run (docs/benchmark.md). At most 13 boxes
-  # per training frame in `small` 1.7.0 (E7), hence max_boxes 16.
+  # The CPU run: ~0.22 s per step of B 4 x L 5 at 90x160 inside a run on
+  # 2 AMD EPYC cores (E = 16; ~0.45 s on the Intel Xeon machine). The
+  # detector is optimisation-bound: on dataset 1.7.0 the same schedule
+  # stretched to 6000 steps reached validation AP 30.9 % against 24.3 % for
+  # 3500 (seed 0, docs/benchmark.md). 5000 steps (~18 min) are what fit the
+  # default run's 30 minutes beside the environment, the dataset build
+  # (~5 min since the standing camera's scenery is rendered once) and the
+  # evaluation; validation every 1000 steps (each costs ~18 s, 80 steps).
+  # At most 13 boxes per training frame in `small` 1.7.0 (E7), hence
+  # max_boxes 16.
   t.batch_size = m["batch_size"]
   t.seq_len = m["seq_len"]
   t.sampling = "mixed"

@@ -132,10 +132,18 @@ def ground_truth(scene, camera, t_s: float, instance=None) -> dict:
   y0 = np.full(v, np.inf)
   x1 = np.full(v, -np.inf)
   y1 = np.full(v, -np.inf)
-  np.minimum.at(x0, ids, xs)
-  np.minimum.at(y0, ids, ys)
-  np.maximum.at(x1, ids, xs + 1)
-  np.maximum.at(y1, ids, ys + 1)
+  if ids.size:
+    # Per-track min / max by segments of the pixels sorted by track (exact
+    # integers; ~10x faster than np.minimum.at).
+    order = np.argsort(ids, kind="stable")
+    sid = ids[order]
+    starts = np.flatnonzero(np.concatenate([[True], sid[1:] != sid[:-1]]))
+    tracks = sid[starts]
+    xs_s, ys_s = xs[order], ys[order]
+    x0[tracks] = np.minimum.reduceat(xs_s, starts)
+    y0[tracks] = np.minimum.reduceat(ys_s, starts)
+    x1[tracks] = np.maximum.reduceat(xs_s, starts) + 1
+    y1[tracks] = np.maximum.reduceat(ys_s, starts) + 1
   b = boxes[idx]
   xywh = np.stack([b[:, 0], b[:, 1], b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1)
   vb = np.stack([x0[idx], y0[idx], x1[idx] - x0[idx], y1[idx] - y0[idx]], 1)

@@ -689,7 +689,8 @@ def render(scene, camera: camera_lib.Camera, t_s: float) -> Frame:
 
 
 def render_many(scene, camera: camera_lib.Camera,
-                times_s: Sequence[float]) -> list[Frame]:
+                times_s: Sequence[float], *,
+                reuse_static: bool = True) -> list[Frame]:
   """Renders several times; identical to `render` per time, but faster.
 
   Times are processed in batches (the per-cuboid work is shared), so this
@@ -699,6 +700,9 @@ def render_many(scene, camera: camera_lib.Camera,
     scene: a `Scene`.
     camera: a `Camera`.
     times_s: float [T] seconds, each in [0, scene.duration_s].
+    reuse_static: when the ego stands, draw the scenery once per scene and
+      camera and only the vehicles per frame (the same bytes; False renders
+      every frame in full, for benchmarks and tests).
 
   Returns:
     A list of T `Frame`s in the order of `times_s`.
@@ -710,5 +714,5 @@ def render_many(scene, camera: camera_lib.Camera,
   per = max(1, -(-t.shape[0] // max(n_batches, 1)))
   out = []
   for i in range(0, t.shape[0], per):
-    out.extend(_render_batch(scene, camera, t[i:i + per]))
+    out.extend(_render_batch(scene, camera, t[i:i + per], reuse_static))
   return out
