@@ -29,7 +29,7 @@ and the figures into <base>/figures/ (of each model's lowest seed).
 Presets (the config argument after the colon, plus field overrides):
   cpu    The CPU-sized default configs (`small` dataset at 90x160, E = 16,
          batch 4 x L 5) with train.steps = CPU_STEPS = 1500 per model (the
-         default main job trains 3500; 12 runs of 1500 steps fit the study's
+         default main job trains 5000; 12 runs of 1500 steps fit the study's
          4-hour budget, see CPU_BUDGET_NOTE for the time per seed and the
          scaling); --steps sets another count.
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
@@ -69,11 +69,12 @@ MODELS: tuple[tuple[str, str, str], ...] = (
 DEFAULT_MODELS: tuple[str, ...] = study_stats.MODELS
 
 # Steps per model of the cpu preset. The configs' own default (the main
-# job) is 3500 steps, which fits one run in 30 minutes; twelve runs (4
-# models x 3 seeds) of it would take ~4 h on the AMD machine and ~8 h on
-# the Intel one (estimated from RVT's 0.23-0.26 s per step inside a run
-# there and SSMS at ~1.4x; not run), so the study trains 1500 each: its
-# rvt_joint is the main job's recipe on a shorter schedule.
+# job) is 5000 steps, which fits one run with its dataset build in 30
+# minutes; twelve runs (4 models x 3 seeds) of it would take ~5.5 h on the
+# AMD machine and ~11 h on the Intel one (estimated from RVT's 0.22-0.26 s
+# per step inside a run there and SSMS at ~1.4x; not run), so the study
+# trains 1500 each: its rvt_joint is the main job's recipe on a shorter
+# schedule.
 CPU_STEPS = 1500
 
 CPU_BUDGET_NOTE = """\
