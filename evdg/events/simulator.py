@@ -352,6 +352,15 @@ def _tail_size(n: int, n_pix: int) -> int:
   return min(max(256, _pow2_at_least(n)), n_pix)
 
 
+def _padded(ids: np.ndarray, n_pix: int, m: int | None = None) -> np.ndarray:
+  """int32 [m] flat pixel indices `ids` padded with n_pix (m defaults to
+  `_tail_size`)."""
+  idx = np.full(_tail_size(ids.size, n_pix) if m is None else m, n_pix,
+                np.int32)
+  idx[:ids.size] = ids
+  return idx
+
+
 # ---------------------------------------------------------------------------
 # Host side.
 
@@ -638,9 +647,7 @@ class DVSSimulator:
       if not np.all(np.isfinite(l1_host)):
         raise ValueError(f"log_frames contain NaN or inf (the frame at "
                          f"{t1} us); the simulator must be reset")
-      m = _tail_size(changed.size, n_pix)
-      idx = np.full(m, n_pix, np.int32)
-      idx[:changed.size] = changed
+      idx = _padded(changed, n_pix)
       lap("collect", None)
       ref, last, codes, pending, max_gap = lap("device", _tail_round(
           l0, l1, ref, last, *args[:2], jnp.asarray(idx), *args[2:],
@@ -674,8 +681,7 @@ class DVSSimulator:
       afford = 1 << max(0, afford.bit_length() - 1)
       s = min(need, max(self.max_substeps, afford))
       covered = s == need
-      idx = np.full(m, n_pix, np.int32)
-      idx[:ids.size] = ids
+      idx = _padded(ids, n_pix, m)
       lap("collect", None)
       ref, last, codes, pending, max_gap = lap("device", _tail_round(
           l0, l1, ref, last, *args[:2], jnp.asarray(idx), *args[2:],
