@@ -2,24 +2,28 @@
 
 What a training step would add if it simulated its own input: B rows x L
 windows of the default CPU run (4 x 5, 50 ms windows of 5 frames at
-100 Hz), each row with its own sensor setting (base, e1, e3 and an
-asymmetric 0.3 / 0.6, 2 ms one), straight to stacked histograms.
+100 Hz), each row its own training sequence and sensor setting (base, e1,
+e3 and an asymmetric 0.3 / 0.6, 2 ms one), straight to stacked histograms.
 
-Input: one sequence of the preset rendered by the world (`small`: a
-standing camera, 360x640 sensor pixels binned 4x4 to 90x160; ~30 s to
-render), its frames given as per-frame changes (`frame_deltas`, padded to
-the largest change count of the chunk rounded up to a multiple of 4096).
+Input: --sequences training sequences of the preset rendered by the world
+(`small`: a standing camera, 360x640 sensor pixels binned 4x4 to 90x160;
+~1 s each), spread over the split (its towns and weathers: dusk and night
+add read noise, so about half their pixels change every frame, against
+0.1-10 % in daylight). Each of --batches batches draws B distinct
+sequences and a start window; its frames are given as per-frame changes
+(`frame_deltas`, padded to the batch's largest change count rounded up to
+a power of two, as a training batch would be bucketed).
 
-Rows printed (medians of --repeats after a compiling call; wall time and
-process CPU time, which other jobs on the machine inflate less):
-  map        `simulate_batch` (rows one after the other: the library's)
-  vmap       the rows vectorised (every row's crossing loop runs as long
-             as the slowest row's)
-  one row    a single row (what one stream row costs)
+Rows printed (medians of --repeats after a compiling call per shape; wall
+time and process CPU time, which other jobs on the machine inflate less):
+  batches    `simulate_batch` over the drawn batches: per batch its
+             padding and time, then the mean (what a run pays on average)
+  per row    the first batch with each row's changes padded to the
+             largest row's (`simulate_batch`) instead of one list
   step       the default training step on synthetic events
              (`bench_train.time_row`), measured in the same run, and the
-             ratio simulation / step (the issue's budget: <= 0.25).
-The first row's histograms are checked against the host simulator
+             ratio mean simulation / step (the issue's budget: <= 0.25).
+Every batch's histograms are checked against the host simulator
 (`DVSSimulator` + `stacked_histogram`) before timing.
 
   ./run.sh bench sim_step            # small preset
@@ -53,17 +57,23 @@ SETTINGS = ("base", "e1", "e3",
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_bool("quick", False, "smoke preset, 2 repeats", flag_values=FLAGS)
-flags.DEFINE_integer("repeats", 5, "timed calls per row", flag_values=FLAGS)
+flags.DEFINE_integer("repeats", 3, "timed calls per batch", flag_values=FLAGS)
 flags.DEFINE_integer("batch", 4, "rows B", flag_values=FLAGS)
 flags.DEFINE_integer("windows", 5, "windows per row L", flag_values=FLAGS)
+flags.DEFINE_integer("sequences", 12, "training sequences rendered, spread "
+                     "over the split", flag_values=FLAGS)
+flags.DEFINE_integer("batches", 6, "batches drawn from them",
+                     flag_values=FLAGS)
+flags.DEFINE_integer("seed", 0, "seed of the batch draws", flag_values=FLAGS)
 flags.DEFINE_integer("step_repeats", 4, "timed training steps",
                      flag_values=FLAGS)
 
 
-def render(preset: presets.Preset) -> tuple[np.ndarray, np.ndarray]:
-  """uint8 [T, Hs, Ws] gray frames and int64 [T] times (µs) of the first
-  training sequence at 90 deg, as the build's simulators consume them."""
-  town, route = preset.sequences("train")[0]
+def render(preset: presets.Preset, position: int = 0
+           ) -> tuple[np.ndarray, np.ndarray]:
+  """uint8 [T, Hs, Ws] gray frames and int64 [T] times (µs) of training
+  sequence `position` at 90 deg, as the build's simulators consume them."""
+  town, route = preset.sequences("train")[position]
   chunks = []
 
   class Sink:
@@ -75,13 +85,15 @@ def render(preset: presets.Preset) -> tuple[np.ndarray, np.ndarray]:
           np.concatenate([c[1] for c in chunks]))
 
 
-def host_histograms(gray, times, sensor, preset, windows):
-  """The host path for one row: events, binned, windowed, histogrammed."""
+def host_histograms(gray, times, sensor, preset, windows, first=0):
+  """The host path for one row: events, binned, windowed, histogrammed;
+  windows [first, first + windows) of a sequence simulated from its
+  start."""
   s = sensors.get(sensor)
   sim = simulator.DVSSimulator(s, preset.sensor_height, preset.sensor_width)
   sim.reset(simulator.log_intensity(gray[0], s.log_eps), int(times[0]))
   p, out, buf = preset.substeps, [], None
-  for k in range(windows):
+  for k in range(first + windows):
     sl = slice(1 + k * p, 1 + (k + 1) * p)
     ev = generate.bin_events(
         sim.step(simulator.log_intensity(gray[sl], s.log_eps), times[sl]),
@@ -93,7 +105,7 @@ def host_histograms(gray, times, sensor, preset, windows):
     out.append(histogram.stacked_histogram(
         window, preset.height, preset.width, t_end - preset.window_us,
         t_end))
-  return np.stack(out)
+  return np.stack(out[first:])
 
 
 def _timed(fn, repeats):
@@ -107,6 +119,23 @@ def _timed(fn, repeats):
   return statistics.median(wall), statistics.median(cpu)
 
 
+def _inputs(gray, times, first, wn, p):
+  """(idx, val, rel, n): the changes of windows [first, first + wn) as
+  [Wn, P, n_max] arrays, their int32 times from the sequence start, and the
+  largest change count."""
+  a, b = first * p, (first + wn) * p
+  idx, val, n = sh.frame_deltas(gray[a:b + 1])
+  rel = (times[a + 1:b + 1] - times[0]).astype(np.int32).reshape(wn, p)
+  return (idx.reshape(wn, p, -1), val.reshape(wn, p, -1), rel,
+          int(n.max()))
+
+
+def _pad(a, size, fill):
+  out = np.full(a.shape[:-1] + (size,), fill, a.dtype)
+  out[..., :a.shape[-1]] = a
+  return out
+
+
 def main(argv=None):
   cli.parse(FLAGS, argv, prog="benchmarks/bench_sim_step.py", doc=__doc__)
   a = FLAGS
@@ -118,60 +147,101 @@ def main(argv=None):
         f"{preset.sensor_height}x{preset.sensor_width} -> "
         f"{preset.height}x{preset.width}, {p} frames per window; B x L = "
         f"{b} x {wn}; medians of {repeats}", flush=True)
+  n_train = len(preset.sequences("train"))
+  n_seq = max(b, min(a.sequences, n_train))
+  positions = np.linspace(0, n_train - 1, n_seq).round().astype(int)
   t0 = time.perf_counter()
-  gray, times = render(preset)
-  print(f"rendered {gray.shape[0]} frames in {time.perf_counter() - t0:.1f} s",
-        flush=True)
-  gray, times = gray[:1 + wn * p], times[:1 + wn * p]
-  _, _, n = sh.frame_deltas(gray)
-  size = int(-(-int(n.max()) // 4096) * 4096)
-  idx, val, _ = sh.frame_deltas(gray, size)
-  print(f"changed pixels per frame: median {int(np.median(n))} "
-        f"({100 * np.median(n) / gray[0].size:.1f} %), max {int(n.max())}, "
-        f"padded to {size}", flush=True)
+  seqs = {int(q): render(preset, int(q)) for q in positions}
+  print(f"rendered {len(seqs)} of {n_train} training sequences in "
+        f"{time.perf_counter() - t0:.1f} s; changed pixels per frame "
+        "(median): " + ", ".join(
+            f"#{q} {int(np.median(sh.frame_deltas(g)[2]))}"
+            for q, (g, _) in seqs.items()), flush=True)
   table = jnp.asarray(sh.log_table())
-  rel = (times[1:] - times[0]).astype(np.int32).reshape(wn, p)
-  rows = lambda x: jnp.asarray(np.broadcast_to(x, (b,) + x.shape))
-  i_b = rows(idx.reshape(wn, p, size))
-  v_b = rows(val.reshape(wn, p, size))
-  t_b = rows(rel)
-  settings = sh.stack_settings([SETTINGS[r % len(SETTINGS)]
-                                for r in range(b)])
-  one = sh.init_state(jnp.asarray(gray[0]), table, height=preset.height,
-                      width=preset.width)
-  states = jax.tree.map(lambda x: jnp.stack([x] * b), one)
   static = dict(sensor_width=preset.sensor_width, window_us=preset.window_us,
                 scale=preset.sensor_scale)
-  run_map = jax.jit(functools.partial(sh.simulate_batch, **static))
-  hist, _ = run_map(states, i_b, v_b, t_b, settings, table)
-  for r in range(min(b, len(SETTINGS))):
-    want = host_histograms(gray, times, SETTINGS[r], preset, wn)
-    if not np.array_equal(np.asarray(hist[r]), want):
-      raise AssertionError(f"row {r}: histograms differ from the host path")
-  print(f"histograms equal the host simulator's for {min(b, len(SETTINGS))} "
-        f"settings; events per window (clipped counts) "
-        f"{int(np.asarray(hist, np.int64).sum()) // (b * wn)}", flush=True)
-
-  vm = jax.jit(jax.vmap(functools.partial(sh.simulate_windows, **static),
-                        in_axes=(0, 0, 0, 0, 0, None)))
-  single = jax.jit(functools.partial(sh.simulate_windows, **static))
-  first = jax.tree.map(lambda x: x[0], settings)
-  results = {}
-  for name, fn in (
-      ("map", lambda: run_map(states, i_b, v_b, t_b, settings, table)),
-      ("vmap", lambda: vm(states, i_b, v_b, t_b, settings, table)),
-      ("one row", lambda: single(one, i_b[0], v_b[0], t_b[0], first,
-                                 table))):
-    wall, cpu = _timed(fn, repeats)
-    results[name] = wall
-    per = b * wn if name != "one row" else wn
-    print(f"{name:>8}: {wall * 1e3:8.1f} ms wall, {cpu * 1e3:8.1f} ms CPU "
-          f"({wall * 1e3 / per:.1f} ms per window)", flush=True)
+  run_map = jax.jit(functools.partial(sh.simulate_rows, **static))
+  prime = jax.jit(functools.partial(sh.simulate_windows, **static))
+  init = jax.jit(functools.partial(sh.init_state, height=preset.height,
+                                   width=preset.width))
+  settings = sh.stack_settings([SETTINGS[r % len(SETTINGS)]
+                                for r in range(b)])
+  rng = np.random.default_rng(a.seed)
+  times_map, first_batch = [], None
+  for k in range(a.batches):
+    pick = rng.choice(positions, b, replace=False)
+    rows, states = [], []
+    for r, q in enumerate(pick):
+      gray, times = seqs[int(q)]
+      n_win = (gray.shape[0] - 1) // p
+      first = int(rng.integers(n_win - wn + 1))
+      a_, b_ = first * p, (first + wn) * p
+      rows.append((int(q), first, gray[a_:b_ + 1],
+                   (times[a_ + 1:b_ + 1] - times[0]).astype(np.int32)
+                   .reshape(wn, p)))
+      # The row's state at its first window: the sequence simulated from
+      # its start (a stream row's carried state), not timed.
+      st = init(jnp.asarray(gray[0]), table)
+      for w in range(first):  # a window at a time: few compiled shapes
+        i0, v0, t0_, n0 = _inputs(gray, times, w, 1, p)
+        m0 = 1 << max(12, (n0 - 1).bit_length())
+        _, st = prime(st, jnp.asarray(_pad(i0, m0, gray[0].size)),
+                      jnp.asarray(_pad(v0, m0, 0)), jnp.asarray(t0_),
+                      jax.tree.map(lambda x, r=r: x[r], settings), table)
+      states.append(st)
+    # All rows' changes in one list per frame (`batch_deltas`), padded to
+    # a power of two as a training batch would be bucketed.
+    _, _, n = sh.batch_deltas([row[2] for row in rows])
+    size = 1 << max(12, (int(n.max()) - 1).bit_length())
+    idx, val, _ = sh.batch_deltas([row[2] for row in rows], size)
+    i_b = jnp.asarray(idx.reshape(wn, p, size))
+    v_b = jnp.asarray(val.reshape(wn, p, size))
+    t_b = jnp.asarray(np.stack([row[3] for row in rows]))
+    states = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    hist, _ = run_map(states, i_b, v_b, t_b, settings, table)
+    for r, (q, first, *_) in enumerate(rows):
+      gray, times = seqs[q]
+      want = host_histograms(gray, times, SETTINGS[r % len(SETTINGS)],
+                             preset, wn, first)
+      if not np.array_equal(np.asarray(hist[r]), want):
+        raise AssertionError(f"batch {k} row {r}: histograms differ from "
+                             "the host path")
+    wall, cpu = _timed(lambda: run_map(states, i_b, v_b, t_b, settings,
+                                       table), repeats)
+    times_map.append(wall)
+    if first_batch is None:
+      first_batch = (states, rows, t_b)
+    print(f"  batch {k}: sequences {[row[0] for row in rows]}, padded to "
+          f"{size} changes per frame (the rows together, largest "
+          f"{int(n.max())}),"
+          f" events per window {int(np.asarray(hist, np.int64).sum()) // (b * wn)}:"
+          f" {wall * 1e3:7.1f} ms wall, {cpu * 1e3:7.1f} ms CPU", flush=True)
+  mean = statistics.mean(times_map)
+  print(f" batches: mean {mean * 1e3:.1f} ms, median "
+        f"{statistics.median(times_map) * 1e3:.1f} ms over {a.batches} "
+        "(histograms equal the host simulator's in every batch)", flush=True)
+  # The first batch with each row's changes padded to the largest row's
+  # (`simulate_batch`): what one list per row would cost.
+  states, rows, t_b = first_batch
+  per_row = [sh.frame_deltas(row[2]) for row in rows]
+  m_row = 1 << max(12, (max(int(d[2].max()) for d in per_row) - 1)
+                   .bit_length())
+  n_pix = preset.sensor_height * preset.sensor_width
+  i_r = jnp.asarray(np.stack([_pad(d[0], m_row, n_pix).reshape(wn, p, m_row)
+                              for d in per_row]))
+  v_r = jnp.asarray(np.stack([_pad(d[1], m_row, 0).reshape(wn, p, m_row)
+                              for d in per_row]))
+  per = jax.jit(functools.partial(sh.simulate_batch, **static))
+  wall, cpu = _timed(lambda: per(states, i_r, v_r, t_b, settings, table),
+                     repeats)
+  print(f" per row: {wall * 1e3:7.1f} ms wall, {cpu * 1e3:7.1f} ms CPU "
+        f"(batch 0 with each row padded to {m_row}: {b * m_row} entries per "
+        f"frame; {times_map[0] * 1e3:.1f} ms as one list)", flush=True)
   step = bench_train.time_row("", 90, 160, 2 if a.quick else a.step_repeats)
   print(f"    step: {step['step_s'] * 1e3:8.1f} ms (default training step, "
         f"B x L {step['batch']}, 90x160)")
-  print(f"simulation / step: {results['map'] / step['step_s']:.2f} "
-        f"(budget 0.25)")
+  print(f"simulation / step: {mean / step['step_s']:.2f} (mean over the "
+        "batches; budget 0.25)")
 
 
 if __name__ == "__main__":

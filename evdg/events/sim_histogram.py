@@ -5,18 +5,28 @@ a loop (it compacts the pixels that still have crossings with host-side
 `flatnonzero` and sorts the event codes). A training step that only needs
 the detector's input can instead simulate inside the jitted computation:
 the sensor setting (ON / OFF thresholds, refractory period) is a traced
-per-row input, so the rows of one batch can each have their own setting
-(`jax.vmap` over rows), and a streamed row carries the simulator's state
-from one chunk to the next. The events are never materialised: each kept
-crossing is counted straight into its stacked-histogram cell.
+per-row input, so the rows of one batch can each have their own setting,
+and a streamed row carries the simulator's state from one chunk to the
+next. The events are never materialised: each kept crossing is counted
+straight into its stacked-histogram cell.
+
+Rows. The B rows of a batch are simulated as one flat sensor of B * N
+pixels (`simulate_rows`; row b's pixel i is entry b * N + i, and each entry
+looks its row's setting and frame times up), so a frame's work is the sum
+of its rows' changed pixels (`batch_deltas`). A standing camera changes
+0.1-10 % of its pixels per frame in daylight but ~50 % at dusk and night
+(read noise), so padding every row to the largest row's count, as one
+list per row would, costs up to 4x more on a mixed batch; `vmap` over rows
+was slower still (every row's loop ran as long as the slowest row's).
 
 Exactness. The crossings are `simulator.crossings`, the same float64
 arithmetic in the same order as the event simulator, run under a scoped
 `jax.enable_x64` (only inside this computation; the rest of a traced step
-stays 32-bit). The schedule differs (every pixel gets one dense crossing
-per frame pair, then the pixels with crossings left are compacted inside
-jit with `jnp.nonzero(size=...)` and advanced several crossings at a time
-until none is left), but a pixel's crossings and their timestamps do not
+stays 32-bit). The schedule differs (one cheap test per changed pixel
+finds those whose next level is inside the frame pair's interval; only
+those are compacted inside jit, by blocks, with `jnp.nonzero(size=...)`,
+and advanced several crossings at a time until none is left), but a
+pixel's crossings and their timestamps do not
 depend on the schedule, so the histogram equals
 `histogram.stacked_histogram` of the events `simulator.DVSSimulator` gives
 on the same frames, binned to the stored grid (`x // scale`, `y // scale`)
@@ -72,8 +82,9 @@ NEVER = np.iinfo(np.int32).min
 def f64_bits(values) -> np.ndarray:
   """float64 values -> uint32 [..., 2], their bit patterns (little-endian
   words, as `lax.bitcast_convert_type` reads them)."""
-  a = np.ascontiguousarray(np.asarray(values, np.float64))
-  return a.view(np.uint32).reshape(a.shape + (2,))
+  # np.array, not ascontiguousarray, which makes a 0-d value 1-d.
+  a = np.array(values, np.float64, order="C")
+  return a.reshape(-1).view(np.uint32).reshape(a.shape + (2,))
 
 
 def bits_f64(bits) -> np.ndarray:
@@ -146,7 +157,7 @@ def row_setting(sensor) -> Setting:
 
 def stack_settings(settings) -> Setting:
   """[B] settings (anything `row_setting` takes, or `Setting`s) -> one
-  `Setting` of uint32 [B, 2] arrays (vmap's input)."""
+  `Setting` of uint32 [B, 2] arrays (`simulate_rows`' input)."""
   rows = [s if isinstance(s, Setting) else row_setting(s) for s in settings]
   return Setting(*(np.stack([np.asarray(getattr(r, f), np.uint32)
                              for r in rows]) for f in Setting._fields))
@@ -234,28 +245,39 @@ def _pending(c, valid, pix):
                            (nxt < l0) & (nxt >= l1))
 
 
-def _pair(state, idx, val, t1, setting, table, counts, t_win, span, *,
-          n_bins, clip, scale, grid, width_s, tail_blocks):
-  """One frame pair over the pixels that change: each one's first
-  crossing, then those with crossings left, compacted, until none is.
+def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
+          n_bins, clip, scale, grid, width_s, n_pix, tail_blocks):
+  """One frame pair of every row: the changed pixels with a crossing are
+  found with one cheap test, then advanced in compacted sets until none
+  has a crossing left.
+
+  The rows are one flat sensor of B * N pixels (row b's pixel i is entry
+  b * N + i), so a batch costs the sum of its rows' changes, not B times
+  the largest.
 
   Args:
-    state: (prev f32 [N], ref f64 [N], last f64 [N], t0 int32).
-    idx: int32 [M] flat sensor pixels whose gray level changes (N: pad).
+    state: (prev f32 [B*N], ref f64 [B*N], last f64 [B*N]).
+    idx: int32 [M] flat entries b * N + pixel whose gray level changes
+      (B * N: padding).
     val: uint8 [M] their new gray levels.
-    t1: int32 frame time; the rest as `simulate_windows`.
+    t0, t1: int32 [B] each row's frame times (the pair's start and end).
+    setting: (cp, cn, tr) float64 [B] each.
+    counts: uint8 [2 * n_bins + 2, B * cells] the windows' counts.
+    t_win: int32 [B] each row's window start; the rest as
+      `simulate_windows` (n_pix = N, one row's sensor pixels).
 
   Returns:
     (prev, ref, last, counts) after the pair.
   """
-  prev, ref, last, t0 = state
-  n_pix = prev.shape[0]
+  prev, ref, last = state
+  total = prev.shape[0]
   m = idx.shape[0]
   f64 = jnp.float64
   h, w = grid
-  cp, cn, tr = (_to_f64(a) for a in setting)
-  valid = idx < n_pix
-  at = jnp.minimum(idx, n_pix - 1)  # padding reads pixel N-1, never writes
+  cp, cn, tr = setting
+  valid = idx < total
+  at = jnp.minimum(idx, total - 1)  # padding reads the last entry, never writes
+  row = at // n_pix
   l0 = prev[at].astype(f64)
   l1_32 = table[val]
   l1 = l1_32.astype(f64)
@@ -263,52 +285,55 @@ def _pair(state, idx, val, t1, setting, table, counts, t_win, span, *,
   valid = valid & (jnp.abs(d) > simulator.CARLA_TOLERANCE)
   # Direction from the frame pair, not from the reference (CARLA).
   up = l1 >= l0
-  step = jnp.where(up, cp, -cn)
-  # Scalar / array: correctly rounded (see `simulator.crossings`).
-  rate = (t1 - t0).astype(f64) / jnp.where(valid, d, 1.0)
-  cell = (at // width_s // scale) * w + (at % width_s) // scale
-  pix = (l0, l1, up, step, rate, t0.astype(f64), tr, cell,
-         up.astype(jnp.int32))
-  cross = functools.partial(_crossing, t_win=t_win, span=span,
-                            n_bins=n_bins, cells=h * w, clip=clip)
-  r0 = ref[at]
-  c, valid, la, r, counts = cross((r0, valid, last[at], r0, counts), pix)
-  pending = _pending(c, valid, pix)
+  step = jnp.where(up, cp[row], -cn[row])
+  # Most changed pixels do not reach the next level: one test finds those
+  # that do, and only they pay for timestamps, the refractory test and the
+  # histogram.
+  pending = _pending(ref[at], valid, (l0, l1, up, step))
+  cross = functools.partial(_crossing, span=span, n_bins=n_bins,
+                            cells=total // n_pix * h * w, clip=clip)
 
   def compacted(carry):
-    # The pixels with crossings left (usually a few percent), advanced
-    # TAIL_K crossings per iteration until all are done. They are gathered
-    # by blocks of BLOCK consecutive entries, so the compaction scans M /
-    # BLOCK flags (a prefix sum over all M costs as much as a crossing
-    # pass); more than tail_blocks blocks take another round of this loop.
-    c, valid, la, r, counts, pending = carry
+    # The pixels with crossings, gathered by blocks of BLOCK consecutive
+    # entries (the compaction scans M / BLOCK flags; a prefix sum over all
+    # M costs as much as a crossing pass), advanced TAIL_K crossings per
+    # iteration until all are done; more than tail_blocks blocks take
+    # another round of this loop.
+    ref, last, counts, pending = carry
     blocks = jnp.any(pending.reshape(-1, BLOCK), axis=1)
     nb = blocks.shape[0]
     jb = jnp.nonzero(blocks, size=tail_blocks, fill_value=nb)[0]
     j = (jb[:, None] * BLOCK + jnp.arange(BLOCK)).reshape(-1)
-    ok = j < m
     jj = jnp.minimum(j, m - 1)
-    sub = tuple(a if jnp.ndim(a) == 0 else a[jj] for a in pix)
+    sel = (j < m) & pending[jj]
+    a, r = at[jj], row[jj]
+    sl0, sl1, sup, sstep = l0[jj], l1[jj], up[jj], step[jj]
+    # Array / array: correctly rounded (see `simulator.crossings`).
+    rate = (t1 - t0)[r].astype(f64) / jnp.where(sel, sl1 - sl0, 1.0)
+    px = a - r * n_pix
+    cell = r * (h * w) + (px // width_s // scale) * w + (px % width_s) // scale
+    sub = (sl0, sl1, sup, sstep, rate, t0[r].astype(f64), tr[r], cell,
+           sup.astype(jnp.int32))
+    tw = t_win[r]
 
     def body(k):
       k = k[:5]
       for _ in range(TAIL_K):
-        k = cross(k, sub)
+        k = cross(k, sub, tw)
       return k + (_pending(k[0], k[1], sub),)
 
-    k = (c[jj], valid[jj] & pending[jj] & ok, la[jj], r[jj], counts)
+    c0 = ref[a]
+    k = (c0, sel, last[a], c0, counts)
     k = jax.lax.while_loop(lambda k: jnp.any(k[5]), body,
                            k + (_pending(k[0], k[1], sub),))
-    sc = lambda a, v: a.at[j].set(v, mode="drop")
-    return (sc(c, k[0]), sc(valid, k[1]), sc(la, k[2]), sc(r, k[3]), k[4],
+    put = jnp.where(sel, a, total)  # unselected entries write nothing
+    return (ref.at[put].set(k[3], mode="drop"),
+            last.at[put].set(k[2], mode="drop"), k[4],
             pending.at[j].set(False, mode="drop"))
 
-  _, _, la, r, counts, _ = jax.lax.while_loop(
-      lambda k: jnp.any(k[5]), compacted, (c, valid, la, r, counts, pending))
-  # Padding entries point past the end: dropped.
-  prev = prev.at[idx].set(l1_32, mode="drop")
-  ref = ref.at[idx].set(r, mode="drop")
-  last = last.at[idx].set(la, mode="drop")
+  ref, last, counts, _ = jax.lax.while_loop(
+      lambda k: jnp.any(k[3]), compacted, (ref, last, counts, pending))
+  prev = prev.at[idx].set(l1_32, mode="drop")  # padding points past the end
   return prev, ref, last, counts
 
 
@@ -353,115 +378,203 @@ def frame_deltas(gray, size: int | None = None):
   return idx, val, n
 
 
-def simulate_windows(state: SimState, idx: jax.Array, val: jax.Array,
-                     times: jax.Array, setting: Setting, table: jax.Array,
-                     *, sensor_width: int, window_us: int, scale: int,
-                     n_bins: int = 10, clip: int = 10,
-                     tail_size: int | None = None):
-  """Stacked histograms of consecutive label windows of one row.
+def batch_deltas(grays, size: int | None = None):
+  """`frame_deltas` of B rows as one flat list per frame (`simulate_rows`'
+  input): row b's pixel i is entry b * N + i, so the list is as long as the
+  rows' changes together, not B times the largest.
 
-  Window k is `[times[k, -1] - window_us, times[k, -1])`; its P frames
-  (the last one the label frame) follow the state's frame and are given as
-  their changes (`frame_deltas`).
+  The entries stay in row then pixel order: the order does not change the
+  counts (each pixel appears once per frame, and saturating increments
+  commute), and ascending pixels keep the state's gathers local (sorting
+  them by the size of the change, to group those that cross, measured
+  slower).
 
   Args:
-    state: the row's `SimState` (from `init_state` or a previous call).
-    idx: int32 [Wn, P, M] per frame the flat sensor pixels that change
-      (padded with Hs * Ws).
+    grays: B uint8 [T, Hs, Ws] frame sequences (the same T, Hs and Ws).
+    size: pad each frame's list to this length (default: the largest).
+
+  Returns:
+    (idx int32 [T - 1, size] entries, padded with B * N; val uint8
+    [T - 1, size] the levels at frame k + 1; n int64 [T - 1] the changes of
+    each frame over all rows).
+
+  Raises:
+    ValueError: rows of other shapes, or `size` below the largest count.
+  """
+  rows = [np.asarray(g) for g in grays]
+  if not rows or any(g.shape != rows[0].shape for g in rows):
+    raise ValueError("grays must be B >= 1 uint8 [T, Hs, Ws] arrays of one "
+                     f"shape, got {[g.shape for g in rows]}")
+  parts = [frame_deltas(g) for g in rows]
+  n_pix = rows[0][0].size
+  total = len(rows) * n_pix
+  n = np.sum([pt[2] for pt in parts], axis=0)
+  size = int(n.max()) if size is None else int(size)
+  if size < n.max():
+    raise ValueError(f"size={size} is below the largest change count "
+                     f"{int(n.max())}")
+  idx = np.full((n.size, size), total, np.int32)
+  val = np.zeros((n.size, size), np.uint8)
+  for k in range(n.size):
+    at = 0
+    for b, (ix, vl, nb) in enumerate(parts):
+      c = int(nb[k])
+      idx[k, at:at + c] = ix[k, :c] + b * n_pix
+      val[k, at:at + c] = vl[k, :c]
+      at += c
+  return idx, val, n
+
+
+def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
+                  times: jax.Array, settings: Setting, table: jax.Array, *,
+                  sensor_width: int, window_us: int, scale: int,
+                  n_bins: int = 10, clip: int = 10,
+                  tail_size: int | None = None):
+  """Stacked histograms of consecutive label windows of B rows, each with
+  its own state and setting, simulated together as one flat sensor.
+
+  Window k of row b is `[times[b, k, -1] - window_us, times[b, k, -1])`;
+  its P frames (the last one the label frame) follow the state's frame and
+  are given as the changes of all rows together (`batch_deltas`).
+
+  Args:
+    states: `SimState` with a leading [B] axis on every leaf (from
+      `init_state` or a previous call).
+    idx: int32 [Wn, P, M] per frame the changed entries b * N + pixel of
+      every row (padded with B * N; N = Hs * Ws).
     val: uint8 [Wn, P, M] their new gray levels.
-    times: int32 [Wn, P] the frames' times, µs from the sequence's first
-      frame, strictly increasing after `state.time`, each window's last
-      frame `window_us` after the previous window's (label period =
+    times: int32 [B, Wn, P] each row's frame times, µs from its sequence's
+      first frame, strictly increasing after `states.time`, each window's
+      last frame `window_us` after the previous window's (label period =
       window).
-    setting: the row's `Setting`.
+    settings: uint32 [B, 2] per field (`stack_settings`).
     table: float32 [256] `log_table` of the sensor's log_eps.
-    sensor_width: Ws (static); Hs = prev.size / Ws.
+    sensor_width: Ws (static); Hs = N / Ws.
     window_us: window length in µs (static; the label period).
     scale: the preset's sensor_scale (static): the stored grid is
       (Hs / scale) x (Ws / scale).
     n_bins, clip: the stacked histogram's bins per polarity and clip.
-    tail_size: pixels advanced together after every changed pixel's first
-      crossing, rounded up to blocks of BLOCK (static; default M / 16, at
-      least 256). Smaller is cheaper per round, larger overflows into
-      another round less often; the counts do not depend on it.
+    tail_size: entries advanced together by a round of the loop over the
+      pixels with crossings, rounded up to blocks of BLOCK (static;
+      default M / 8, at least 256). Smaller is cheaper per round, larger
+      takes fewer rounds; the counts do not depend on it.
 
   Returns:
-    (histograms uint8 [Wn, 2 * n_bins, H, W], channel `p * n_bins + bin`
-    as `histogram.stacked_histogram`; the new `SimState`).
+    (histograms uint8 [B, Wn, 2 * n_bins, H, W], channel `p * n_bins + bin`
+    as `histogram.stacked_histogram`; the new states).
   """
-  n_pix = state.prev.shape[0]
+  b, n_pix = states.prev.shape
   ws = int(sensor_width)
   if n_pix % ws or (n_pix // ws) % scale or ws % scale:
     raise ValueError(f"a {n_pix}-pixel state is not Hs x {ws} with both "
                      f"sides multiples of scale={scale}")
   h, w = n_pix // ws // scale, ws // scale
   histogram._check_static(h, w, n_bins, clip, "window")  # pylint: disable=protected-access
+  if times.shape[0] != b or idx.shape[:2] != times.shape[1:]:
+    raise ValueError(f"times [B, Wn, P] = {times.shape} does not match "
+                     f"{b} states and idx [Wn, P, M] = {idx.shape}")
   m = idx.shape[-1]
   if m % BLOCK or not m:  # whole blocks to compact; padding is dropped
     extra = BLOCK - m % BLOCK
-    idx = jnp.pad(idx, ((0, 0), (0, 0), (0, extra)), constant_values=n_pix)
+    idx = jnp.pad(idx, ((0, 0), (0, 0), (0, extra)),
+                  constant_values=b * n_pix)
     val = jnp.pad(val, ((0, 0), (0, 0), (0, extra)))
     m += extra
   if tail_size is None:
-    tail_size = max(256, m // 16)
+    tail_size = max(256, m // 8)
   tail_blocks = int(max(1, min(-(-int(tail_size) // BLOCK), m // BLOCK)))
   pair = functools.partial(_pair, n_bins=n_bins, clip=clip, scale=scale,
-                           grid=(h, w), width_s=ws, tail_blocks=tail_blocks)
+                           grid=(h, w), width_s=ws, n_pix=n_pix,
+                           tail_blocks=tail_blocks)
   with jax.enable_x64(True):
     span = jnp.int32(window_us)
+    setting = tuple(_to_f64(a).reshape(b) for a in settings)  # float64 [B]
 
-    def window(st, inputs):
-      ix, vl, ts = inputs
+    def window(carry, inputs):
+      prev, ref, last, t, spill = carry
+      ix, vl, ts = inputs  # [P, M], [P, M], [P, B]
       t_win = ts[-1] - window_us
-      counts = jnp.zeros((2 * n_bins + 2, h * w), jnp.uint8)
+      counts = jnp.zeros((2 * n_bins + 2, b * h * w), jnp.uint8)
       # The previous window's events at its end open this one (saturated
       # counts add up exactly: min(min(a, clip) + b, clip) = min(a + b,
       # clip)).
-      counts = counts.at[0].set(st.spill[0].reshape(-1))
-      counts = counts.at[n_bins].set(st.spill[1].reshape(-1))
+      counts = counts.at[0].set(spill[:, 0].reshape(-1))
+      counts = counts.at[n_bins].set(spill[:, 1].reshape(-1))
 
       def one(c, xs):
         prev, ref, last, t0, counts = c
         i, v, t1 = xs
-        prev, ref, last, counts = pair((prev, ref, last, t0), i, v, t1,
+        prev, ref, last, counts = pair((prev, ref, last), i, v, t0, t1,
                                        setting, table, counts, t_win, span)
         return (prev, ref, last, t1, counts), None
 
-      last = jnp.where(st.last == NEVER, -jnp.inf,
-                       st.last.astype(jnp.float64))
       (prev, ref, last, t, counts), _ = jax.lax.scan(
-          one, (st.prev, _to_f64(st.ref), last, st.time, counts),
-          (ix, vl, ts))
-      ref = _to_bits(ref)
-      last = jnp.where(jnp.isinf(last), NEVER, last.astype(jnp.int32))
-      hist = counts[:2 * n_bins]
-      spill = counts[2 * n_bins:].reshape(2, h, w)
-      return SimState(prev, ref, last, t, spill), hist.reshape(
-          2 * n_bins, h, w)
+          one, (prev, ref, last, t, counts), (ix, vl, ts))
+      hist = counts[:2 * n_bins].reshape(2 * n_bins, b, h, w)
+      spill = counts[2 * n_bins:].reshape(2, b, h, w)
+      return ((prev, ref, last, t, jnp.swapaxes(spill, 0, 1)),
+              jnp.swapaxes(hist, 0, 1))
 
-    state, hists = jax.lax.scan(window, state, (idx, val, times))
-  return hists, state
+    last = jnp.where(states.last == NEVER, -jnp.inf,
+                     states.last.astype(jnp.float64)).reshape(-1)
+    carry = (states.prev.reshape(-1), _to_f64(states.ref).reshape(-1), last,
+             states.time, states.spill)
+    (prev, ref, last, t, spill), hists = jax.lax.scan(
+        window, carry, (idx, val, jnp.transpose(times, (1, 2, 0))))
+    last = jnp.where(jnp.isinf(last), NEVER, last.astype(jnp.int32))
+    out = SimState(prev.reshape(b, n_pix), _to_bits(ref).reshape(b, n_pix, 2),
+                   last.reshape(b, n_pix), t, spill)
+  return jnp.swapaxes(hists, 0, 1), out
+
+
+def simulate_windows(state: SimState, idx: jax.Array, val: jax.Array,
+                     times: jax.Array, setting: Setting, table: jax.Array,
+                     **static):
+  """`simulate_rows` for one row.
+
+  Args:
+    state: the row's `SimState` (from `init_state` or a previous call).
+    idx: int32 [Wn, P, M] per frame the flat sensor pixels that change
+      (padded with Hs * Ws; `frame_deltas`).
+    val: uint8 [Wn, P, M] their new gray levels.
+    times: int32 [Wn, P] the frames' times (as `simulate_rows`).
+    setting: the row's `Setting`; table: float32 [256] `log_table`.
+    **static: the keyword arguments of `simulate_rows`.
+
+  Returns:
+    (histograms uint8 [Wn, 2 * n_bins, H, W], the new `SimState`).
+  """
+  one = lambda x: jnp.asarray(x)[None]
+  hist, st = simulate_rows(jax.tree.map(one, state), idx, val, one(times),
+                           jax.tree.map(one, setting), table, **static)
+  return hist[0], jax.tree.map(lambda x: x[0], st)
 
 
 def simulate_batch(states: SimState, idx: jax.Array, val: jax.Array,
                    times: jax.Array, settings: Setting, table: jax.Array,
                    **static):
-  """`simulate_windows` for B rows, each with its own setting and state.
+  """`simulate_rows` with each row's changes given separately.
 
   Args:
     states: `SimState` with a leading [B] axis on every leaf.
-    idx, val: [B, Wn, P, M]; times: [B, Wn, P]; settings: uint32 [B, 2]
-      per field (`stack_settings`); table: float32 [256], shared.
-    **static: the keyword arguments of `simulate_windows`.
+    idx, val: [B, Wn, P, M] per row as `frame_deltas` (pixels padded with
+      Hs * Ws); times: [B, Wn, P]; settings: uint32 [B, 2] per field
+      (`stack_settings`); table: float32 [256], shared.
+    **static: the keyword arguments of `simulate_rows`.
 
   Returns:
     (uint8 [B, Wn, 2 * n_bins, H, W], the new states).
 
-  The rows run one after the other (`lax.map`), not vectorised (`vmap`):
-  each row's loop over its pixels with crossings left then stops when that
-  row is done, where a vectorised loop would run every row as long as the
-  slowest (measured ~1.5x slower on the CPU; `./run.sh bench sim_step`).
+  The rows' lists are joined into one of B * M entries per frame; when
+  the rows change very different numbers of pixels, `batch_deltas` makes a
+  shorter list (the sum of the rows' changes) and `simulate_rows` costs
+  less.
   """
-  one = functools.partial(simulate_windows, **static)
-  return jax.lax.map(lambda a: one(*a, table),
-                     (states, idx, val, times, settings))
+  idx, val = jnp.asarray(idx), jnp.asarray(val)
+  b, wn, p, m = idx.shape
+  n_pix = states.prev.shape[1]
+  off = (jnp.arange(b, dtype=jnp.int32) * n_pix)[:, None, None, None]
+  flat = jnp.where(idx < n_pix, idx + off, b * n_pix)
+  flat = jnp.transpose(flat, (1, 2, 0, 3)).reshape(wn, p, b * m)
+  val = jnp.transpose(val, (1, 2, 0, 3)).reshape(wn, p, b * m)
+  return simulate_rows(states, flat, val, times, settings, table, **static)

@@ -179,6 +179,44 @@ def test_rows_of_one_batch_have_their_own_settings():
   assert not np.array_equal(hist[0], hist[1])
 
 
+def test_rows_as_one_list_equal_each_row_simulated_alone():
+  """`batch_deltas` + `simulate_rows`: rows of different sequences (one
+  nearly still, so the rows change very different numbers of pixels), each
+  with its own setting, in one flat list per frame, give each row's own
+  histograms and states; the list is as long as the rows' changes
+  together."""
+  seqs = [_frames(1 + 2 * P, 16, 24, seed=7),
+          _frames(1 + 2 * P, 16, 24, seed=8, static_share=0.9),
+          _frames(1 + 2 * P, 16, 24, seed=9)]
+  names = [ASYMMETRIC, "e3", "e1"]
+  table = jnp.asarray(sh.log_table())
+  idx, val, n = sh.batch_deltas(seqs)
+  per_row = [sh.frame_deltas(f)[2] for f in seqs]
+  np.testing.assert_array_equal(n, np.sum(per_row, axis=0))
+  assert idx.shape == (2 * P, int(n.max()))
+  assert np.all((idx < 3 * 16 * 24) == (np.arange(idx.shape[1]) < n[:, None]))
+  states = jax.tree.map(lambda *a: jnp.stack(a), *[
+      sh.init_state(jnp.asarray(f[0]), table, height=8, width=12)
+      for f in seqs])
+  times = jnp.stack([_inputs(f)[2] for f in seqs])
+  run = jax.jit(functools.partial(sh.simulate_rows, sensor_width=24,
+                                  window_us=WINDOW_US, scale=2))
+  hist, out = run(states, jnp.asarray(idx.reshape(2, P, -1)),
+                  jnp.asarray(val.reshape(2, P, -1)), times,
+                  sh.stack_settings(names), table)
+  assert hist.shape == (3, 2, 20, 8, 12)
+  for row, (f, name) in enumerate(zip(seqs, names)):
+    np.testing.assert_array_equal(hist[row], _host(f, name, 2))
+    _, alone = _device(f, name, 2)
+    for a, b in zip(jax.tree.leaves(alone),
+                    jax.tree.leaves(jax.tree.map(lambda x: x[row], out))):
+      np.testing.assert_array_equal(a, b)
+  with pytest.raises(ValueError, match="one shape"):
+    sh.batch_deltas([seqs[0], seqs[0][:, :8]])
+  with pytest.raises(ValueError, match="below the largest"):
+    sh.batch_deltas(seqs, 1)
+
+
 def test_frame_deltas():
   frames = _frames(4, 6, 8, seed=6, static_share=0.25)
   idx, val, n = sh.frame_deltas(frames)
@@ -210,6 +248,10 @@ def test_bad_settings_and_shapes_are_refused():
                         table, sensor_width=24, window_us=WINDOW_US,
                         scale=5)
   assert sh.bits_f64(sh.f64_bits([0.2, -np.inf])).tolist() == [0.2, -np.inf]
+  # A scalar is one value, not a list of one: uint32 [2].
+  assert sh.f64_bits(0.5).shape == (2,)
+  assert sh.row_setting("base").pos_threshold.shape == (2,)
+  assert sh.stack_settings(["base", "e1"]).pos_threshold.shape == (2, 2)
 
 
 @pytest.fixture(scope="module")
