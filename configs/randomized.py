@@ -20,6 +20,10 @@ Own arguments (beside those of configs/joint.py):
              joint mixture as a special case (events resimulated, equal to
              the dataset's)
   draws=N    settings drawn per training sequence (default 7)
+  in_step    simulate nothing ahead: the training step simulates each row
+             from the kept frames with the row's setting, the sensor's
+             state carried along a stream (evdg.events.sim_histogram;
+             one device)
 
 Ranges: --config.randomize.th_p_min=0.2 etc. (`evdg.sensor_distribution`).
 """
@@ -30,11 +34,13 @@ from evdg import sensors
 
 
 def get_config(arg=None):
-  own, rest = common.split_arg(arg, discrete=False, draws=7)
+  own, rest = common.split_arg(arg, discrete=False, draws=7, in_step=False)
   c = common.base_config(rest, "randomized", "randomized")
   c.randomize = sensor_distribution.config_dict(
       settings=sensors.TRAIN_SET if own.discrete else (),
-      draws_per_sequence=own.draws)
+      draws_per_sequence=own.draws, in_step=own.in_step)
   if own.discrete:
     c.name += "_discrete"
+  if own.in_step:
+    c.name += "_in_step"
   return c

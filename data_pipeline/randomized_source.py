@@ -31,15 +31,19 @@ cost ~5 min of a run (about as much as its 1 500 training steps) and
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 from typing import Any, Mapping, Sequence, Union
+
+import numpy as np
 
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import resimulated_source
 from data_pipeline import resimulation
 from data_pipeline import reader
+from evdg import errors
 from evdg import sensor_distribution as dist_lib
 from evdg import sensors
 
@@ -85,7 +89,8 @@ class RandomizedDataset:
                dist: dist_lib.SettingDistribution | None = None, *,
                draws_per_sequence: int = 7, seed: int = 0,
                validate_on: Sequence[str] = sensors.TRAIN_SET,
-               prefetch_workers: int = 1, simulator=None):
+               prefetch_workers: int = 1, in_step: bool = False,
+               simulator=None):
     """Args:
       synthetic: the generated dataset (`sources.SyntheticDataset`) whose
         paper configurations are read as stored.
@@ -96,6 +101,9 @@ class RandomizedDataset:
       prefetch_workers: > 1: a training split simulates all its draws
         when it opens, in this many processes (`ResimulatedSplit.prefetch`);
         1: each draw on first use.
+      in_step: the training split simulates nothing: its frames carry the
+        kept frames of their window instead of events, and the training
+        step simulates them (`InStepFrames`).
       simulator: the simulator module (default `evdg.events.simulator`).
     """
     if (isinstance(draws_per_sequence, bool)
@@ -109,6 +117,7 @@ class RandomizedDataset:
     self.draws_per_sequence, self.seed = draws_per_sequence, int(seed)
     self.validate_on = tuple(sensors.parse_names(list(validate_on)))
     self.prefetch_workers = int(prefetch_workers)
+    self.in_step = bool(in_step)
     self.resimulated = resimulated_source.ResimulatedDataset(
         self.preset, self.data_dir, simulator=simulator)
 
@@ -122,7 +131,8 @@ class RandomizedDataset:
                draws_per_sequence=int(r["draws_per_sequence"]),
                seed=int(config.seed),
                validate_on=sensors.parse_names(r["validate_on"]),
-               prefetch_workers=int(r["prefetch_workers"]))
+               prefetch_workers=int(r["prefetch_workers"]),
+               in_step=bool(r["in_step"]))
 
   @staticmethod
   def problems(config) -> list[str]:
@@ -141,6 +151,19 @@ class RandomizedDataset:
       sensors.parse_names(r["validate_on"])
     except ValueError as e:
       out.append(f"randomize.validate_on: {e}")
+    if not isinstance(r["in_step"], bool):
+      out.append(f"randomize.in_step={r['in_step']!r} must be a bool")
+    elif r["in_step"]:
+      names = [n.strip() for n in str(config.mixture.names).split(",")
+               if n.strip()]
+      if names != [RANDOMIZED]:
+        out.append(f"randomize.in_step simulates the {RANDOMIZED!r} draws "
+                   f"in the step; the mixture must be {RANDOMIZED!r} alone, "
+                   f"got {','.join(names)} (paper configurations come as "
+                   "events: train them without in_step)")
+      if config.data.get("source", "synthetic") != "synthetic":
+        out.append("randomize.in_step needs the generated dataset's kept "
+                   "frames (data.source=synthetic)")
     return out
 
   def frame_size(self) -> tuple[int, int]:
@@ -274,7 +297,12 @@ class RandomizedSplit:
                    for sid, base, sensor in data.draws(split)}
     specs = list(dict.fromkeys(s.name for _, s in self._draws.values()))
     self._resim = data.resimulated.split(split, specs)
-    if data.prefetch_workers > 1:
+    self._frames = None
+    if data.in_step:
+      self._frames = InStepFrames(data.preset, split, data.data_dir)
+      self.sim_geometry = self._frames.geometry(
+          [s for _, s in self._draws.values()])
+    elif data.prefetch_workers > 1:
       self._resim.prefetch([(s.name, base) for base, s
                             in self._draws.values()], data.prefetch_workers)
 
@@ -305,6 +333,111 @@ class RandomizedSplit:
     if config != RANDOMIZED:
       return self._plain.frame(config, sequence_id, index)
     base, sensor = self._draws[sequence_id]
-    ex = self._resim.frame(sensor.name, base, index)
+    if self._frames is not None:
+      ex = self._frames.example(
+          self._resim._labels(sensor.name)[base], base, sensor, index)  # pylint: disable=protected-access
+    else:
+      ex = self._resim.frame(sensor.name, base, index)
     ex.update(config=RANDOMIZED, sequence_id=sequence_id, setting=sensor.name)
     return ex
+
+
+class InStepFrames:
+  """The kept frames of a split, window by window, for a training step
+  that simulates its own events (`randomize.in_step`).
+
+  An example of label frame k carries, instead of events, `frames` (uint8
+  [P, Hs, Ws] the frames of its window, the label frame last),
+  `frame_times_us` (int64 [P], µs from the sequence's first frame),
+  `prior_frame` / `prior_time_us` (the frame before the window and its
+  time: where a row that starts at k begins its sensor) and `sim_setting`
+  (`sim_histogram.Setting` of the draw); the boxes and window times are
+  the dataset's. Readers and decoded chunks are kept in small LRU caches:
+  a stream row reads chunk k + 1 right after chunk k, and the prior frame
+  of window k is the last frame of chunk k.
+  """
+
+  READERS = 64  # open frames files (3 FoVs x 108 training scenes in small)
+  CHUNKS = 48  # decoded chunks (~1.2 MB each in small)
+
+  def __init__(self, preset, split: str, data_dir: str):
+    self.preset, self.split, self.data_dir = preset, split, data_dir
+    self._readers: "collections.OrderedDict" = collections.OrderedDict()
+    self._chunks: "collections.OrderedDict" = collections.OrderedDict()
+
+  def geometry(self, settings):
+    """The `sim_histogram.SimGeometry` of the preset.
+
+    Raises:
+      ValueError: settings of another log_eps than the first's, or with
+        threshold noise (not simulated in the step).
+    """
+    from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
+    eps = {s.log_eps for s in settings}
+    if len(eps) > 1:
+      raise ValueError(f"in-step simulation needs one log_eps for all "
+                       f"draws, got {sorted(eps)}")
+    noisy = [s.name for s in settings if s.has_noise]
+    if noisy:
+      raise ValueError(f"in-step simulation takes noise-free settings; "
+                       f"{noisy[0]!r} has threshold noise")
+    p = self.preset
+    return sim_histogram.SimGeometry(p.sensor_height, p.sensor_width,
+                                     p.sensor_scale, p.window_us,
+                                     float(eps.pop()) if eps else 1e-3)
+
+  def _reader(self, base: str, sensor):
+    key = (base, sensor.fov_deg)
+    if key in self._readers:
+      self._readers.move_to_end(key)
+      return self._readers[key]
+    town, route = resimulation.parse_sequence(self.preset, self.split, base)
+    got = resimulation._open_frames(self.preset, self.split, town, route,  # pylint: disable=protected-access
+                                    sensor, self.data_dir)
+    self._readers[key] = got
+    if len(self._readers) > self.READERS:
+      _, (old, _) = self._readers.popitem(last=False)
+      old.close()
+    return got
+
+  def _chunk(self, base: str, sensor, c: int) -> np.ndarray:
+    key = (base, sensor.fov_deg, c)
+    if key in self._chunks:
+      self._chunks.move_to_end(key)
+      return self._chunks[key]
+    reader, damaged = self._reader(base, sensor)
+    try:
+      a = reader.chunk(c)
+    except resimulation._DAMAGE as e:  # pylint: disable=protected-access
+      raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
+    self._chunks[key] = a
+    if len(self._chunks) > self.CHUNKS:
+      self._chunks.popitem(last=False)
+    return a
+
+  def example(self, rows, base: str, sensor, index: int) -> dict[str, Any]:
+    """Label frame `index` of sequence `base` under `sensor` (the schema
+    fields of its record, the window's frames in place of events)."""
+    from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
+    if not 0 <= index < len(rows):
+      raise IndexError(f"frame {index} out of range: {base} has "
+                       f"{len(rows)}")
+    r = rows[index]
+    reader, _ = self._reader(base, sensor)
+    off, times = reader.chunk_offsets, reader.times_us
+    window = self._chunk(base, sensor, index + 1)
+    t = times[off[index + 1]:off[index + 2]]
+    if int(t[-1]) != int(r["t_end_us"]):
+      raise errors.DataFileError(
+          f"the kept frames of {self.preset.name}/{self.split}/{base} end "
+          f"window {index} at {int(t[-1])} us, the dataset's record at "
+          f"{int(r['t_end_us'])} us: frames of another build; delete them "
+          "and render them again with: "
+          f"{layout.frames_command(self.preset.name, sensor.fov_deg, self.data_dir)}")
+    prior = self._chunk(base, sensor, index)[-1]
+    out = {k: v for k, v in r.items() if k != "events"}
+    out.update(frames=window, frame_times_us=t - times[0],
+               prior_frame=prior,
+               prior_time_us=int(times[off[index + 1] - 1] - times[0]),
+               sim_setting=sim_histogram.row_setting(sensor))
+    return out

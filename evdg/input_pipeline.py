@@ -161,14 +161,57 @@ class MixtureSampler:
       raise ValueError("sampler state does not match the batch layout")
 
 
-def histograms_given(frames: Sequence[Sequence[dict]]) -> bool:
-  """Whether the [B][L] examples carry ready histograms (`histogram`)
-  rather than events; a mix of both is refused (one batch, one input)."""
-  kinds = {"histogram" in f for row in frames for f in row}
+def input_kind(frames: Sequence[Sequence[dict]]) -> str:
+  """What the [B][L] examples carry: "events", ready "histogram"s, or the
+  "frames" of their window (the step simulates them); a mix is refused
+  (one batch, one input)."""
+  kinds = {"histogram" if "histogram" in f else
+           "frames" if "frames" in f else "events"
+           for row in frames for f in row}
   if len(kinds) > 1:
-    raise ValueError("a batch mixes examples with events and examples with "
-                     "given histograms")
-  return kinds == {True}
+    raise ValueError(f"a batch mixes examples with {' and '.join(sorted(kinds))}")
+  return kinds.pop()
+
+
+def histograms_given(frames: Sequence[Sequence[dict]]) -> bool:
+  """Whether the [B][L] examples carry ready histograms (`histogram`)."""
+  return input_kind(frames) == "histogram"
+
+
+# The smallest padded change count of an in-step batch (all rows' changed
+# pixels per frame; powers of two above it, each its own compiled step).
+MIN_CHANGES = 1 << 16
+
+
+def _sim_block(frames: Sequence[Sequence[dict]],
+               min_changes: int = MIN_CHANGES) -> dict[str, np.ndarray]:
+  """The `sim` block of a batch of frame examples (`model_input.
+  simulated_histograms` reads it): every row's frames from the one before
+  its chunk to its last window's label frame, as one list of changes per
+  frame (`sim_histogram.batch_deltas`)."""
+  from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
+  grays = [np.concatenate([row[0]["prior_frame"][None]]
+                          + [f["frames"] for f in row]) for row in frames]
+  idx, val, n = sim_histogram.batch_deltas(grays)
+  size = padding.bucket_size(int(n.max()) if n.size else 0, min_changes)
+  L, P = len(frames[0]), frames[0][0]["frames"].shape[0]
+  pad = size - idx.shape[1]
+  total = len(frames) * grays[0][0].size
+  idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=total)
+  val = np.pad(val, ((0, 0), (0, pad)))
+  setting = lambda field: np.stack([np.asarray(
+      getattr(row[0]["sim_setting"], field), np.uint32) for row in frames])
+  return {
+      "idx": idx.reshape(L, P, size), "val": val.reshape(L, P, size),
+      "times": np.stack([np.stack([f["frame_times_us"] for f in row])
+                         for row in frames]).astype(np.int32),
+      "first": np.stack([row[0]["prior_frame"] for row in frames]),
+      "first_time": np.asarray([row[0]["prior_time_us"] for row in frames],
+                               np.int32),
+      "pos_threshold": setting("pos_threshold"),
+      "neg_threshold": setting("neg_threshold"),
+      "refractory_us": setting("refractory_us"),
+  }
 
 
 def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
@@ -179,11 +222,15 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
   A source whose examples carry a ready `histogram` (uint8 [2 n_bins, H,
   W], e.g. RVT's preprocessed data, `data_pipeline.rvt_source`) instead of
   `events` gets `histograms` in the batch and no `events`: the histograms
-  are stacked as stored, nothing is recomputed or clipped.
+  are stacked as stored, nothing is recomputed or clipped. A source whose
+  examples carry their window's `frames` (in-step simulation,
+  `randomized_source.InStepFrames`) gets a `sim` block instead
+  (`_sim_block`: the rows' frame changes, times, first frames and sensor
+  settings), which the training step simulates.
 
   Args:
     frames: frames[b][l] = schema example (all of one resolution, all with
-      `events` or all with `histogram`).
+      `events`, all with `histogram` or all with `frames`).
     max_boxes: M, boxes per frame are padded (or, if more, the largest kept).
     config_index: configuration name -> integer id (for per-config logging).
     min_events: the smallest event bucket (`padding.bucket_size`).
@@ -194,14 +241,19 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
       events    {t int32 us since the window start, x, y uint16, p uint8,
                  valid bool}, each [B, L, N] (`padding.pad_events` rows),
                  or, for given histograms,
-      histograms uint8 [B, L, 2 n_bins, H, W],
+      histograms uint8 [B, L, 2 n_bins, H, W], or, for frames,
+      sim       {idx int32 / val uint8 [L, P, M] the changes of all rows,
+                 times int32 [B, L, P], first uint8 [B, Hs, Ws],
+                 first_time int32 [B], pos_threshold / neg_threshold /
+                 refractory_us uint32 [B, 2]},
       window_us int32 [B, L] window lengths in microseconds,
       boxes     float32 [B, L, M, 4] (x, y, w, h) top-left pixels,
       labels    int32 [B, L, M], box_valid bool [B, L, M],
       config_id int32 [B], frame_index int32 [B, L].
   """
   B, L = len(frames), len(frames[0])
-  given = histograms_given(frames)
+  kind = input_kind(frames)
+  given = kind != "events"
   out = {
       "window_us": np.zeros((B, L), np.int32),
       "boxes": np.zeros((B, L, max_boxes, 4), np.float32),
@@ -210,9 +262,11 @@ def collate(frames: Sequence[Sequence[dict]], max_boxes: int,
       "config_id": np.zeros((B,), np.int32),
       "frame_index": np.zeros((B, L), np.int32),
   }
-  if given:
+  if kind == "histogram":
     out["histograms"] = np.stack([np.stack([f["histogram"] for f in row])
                                   for row in frames])
+  elif kind == "frames":
+    out["sim"] = _sim_block(frames)
   else:
     most = max(f["events"].shape[0] for row in frames for f in row)
     n = padding.bucket_size(most, min_events)
@@ -291,7 +345,7 @@ class BatchIterator:
     frames = [[self.source.frame(s.config, s.sequence_id, s.start + l)
                for l in range(L)] for s in slots]
     bucket = self.bucket
-    given = histograms_given(frames)
+    given = input_kind(frames) != "events"
     if self.agree is not None and not given:
       most = max(f["events"].shape[0] for row in frames for f in row)
       bucket = self.agree(padding.bucket_size(most, bucket))

@@ -236,7 +236,12 @@ def config_dict(settings: Sequence[str] = (), **overrides
       validate_on=",".join(sensors.TRAIN_SET),
       # Processes that simulate every draw when training starts (2 = the
       # CPU machine's cores; 1 = each draw on first use, in the trainer).
-      prefetch_workers=2))
+      prefetch_workers=2,
+      # True: nothing is simulated ahead; the training step simulates each
+      # row's histograms from the kept frames with the row's setting
+      # (evdg.events.sim_histogram), carrying the sensor's state along a
+      # stream. The mixture must then be "randomized" alone.
+      in_step=False))
   for k, v in overrides.items():
     if k not in cd:
       raise KeyError(f"unknown randomize field {k!r}; known: "

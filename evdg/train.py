@@ -42,6 +42,7 @@ from evdg import augment as augment_lib
 from evdg import boxes as boxes_lib
 from evdg import checkpoint as ckpt_lib
 from evdg import config_check
+from evdg import errors
 from evdg import evaluation
 from evdg import input_pipeline
 from evdg import losses
@@ -54,11 +55,18 @@ from evdg import runtime
 from evdg import sensors
 from evdg import sharding
 from evdg import train_state as train_state_lib
+from evdg.events import sim_histogram
 from evdg.models import h2 as h2_lib
 
 
-def make_train_step(config, model, tx, schedule, height, width):
-  """Builds the pure train step `(state, batch) -> (state, metrics)`."""
+def make_train_step(config, model, tx, schedule, height, width,
+                    sim_geometry=None):
+  """Builds the pure train step `(state, batch) -> (state, metrics)`.
+
+  With `sim_geometry` (the training source's `SimGeometry`), batches with
+  a `sim` block (frames, not events) are simulated inside the step from
+  the rows' carried simulator states (`state.sim`).
+  """
   dc, lc = config.data, config.loss
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
                                                                width))
@@ -77,9 +85,18 @@ def make_train_step(config, model, tx, schedule, height, width):
     seq_len = batch["window_us"].shape[1]
     # The counts stay uint8 through the augmentation (a gather and a mask,
     # exact in any dtype): a quarter of the bytes to move.
-    x = model_input.event_histograms(batch, height=height, width=width,
-                                     n_bins=dc.n_bins, clip=dc.clip,
-                                     binning=dc.binning, dtype=None)
+    sim = state.sim
+    if "sim" in batch:
+      if sim is None or sim_geometry is None:
+        raise ValueError("a batch of frames needs the step's simulator "
+                         "state (train state .sim) and sim_geometry")
+      x, sim = model_input.simulated_histograms(
+          sim, batch["sim"], batch["reset"], geometry=sim_geometry,
+          n_bins=dc.n_bins, clip=dc.clip)
+    else:
+      x = model_input.event_histograms(batch, height=height, width=width,
+                                       n_bins=dc.n_bins, clip=dc.clip,
+                                       binning=dc.binning, dtype=None)
     boxes, box_valid = batch["boxes"], batch["box_valid"]
     if aug_random.enabled:
       # One transform per row, drawn from the row's sequence seed: stream
@@ -141,7 +158,7 @@ def make_train_step(config, model, tx, schedule, height, width):
     metrics["train/l2_params"] = optax.tree.norm(params)
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=new_bs,
-        opt_state=opt_state, ema=ema,
+        opt_state=opt_state, ema=ema, sim=sim,
         # Truncated backprop: the carried state enters the next step as data
         # (in the dtype it is kept in, whatever the compute dtype).
         rnn=jax.tree.map(lambda n, o: jax.lax.stop_gradient(n).astype(o.dtype),
@@ -170,6 +187,18 @@ def state_shardings(state: train_state_lib.TrainState, mesh):
   return s.replace(rnn=jax.tree.map(lambda _: bat, state.rnn))
 
 
+def check_in_step_devices(sim_geometry, devices: int, processes: int):
+  """Raises `errors.ConfigError` when a source of frames (in-step
+  simulation; `sim_geometry` not None) would train on several devices or
+  processes: a batch is simulated as one list of changes for all its rows
+  (`sim_histogram.batch_deltas`), which has no batch axis to shard."""
+  if sim_geometry is not None and (devices > 1 or processes > 1):
+    raise errors.ConfigError(
+        f"randomize.in_step simulates a batch as one flat sensor and runs "
+        f"on one device; this run has {devices} devices in {processes} "
+        "processes: set num_devices=1 (or train with in_step=False)")
+
+
 class NonFiniteLossError(RuntimeError):
   """Training produced a non-finite loss; the last good checkpoint stays."""
 
@@ -183,16 +212,23 @@ def mixture_of(config, sensor_names: bool = True
 
 
 def restore_or_init(config, model, tx, height, width, ckpt, sampler,
-                    mesh=None):
+                    mesh=None, sim_geometry=None):
   """A fresh state, or the latest checkpoint's (state, sampler) if any.
 
   With `mesh`, the state is placed on it first (`state_shardings`), so a
   checkpoint is restored straight into those shardings, each process
-  reading the shards its devices hold.
+  reading the shards its devices hold. With `sim_geometry` the state
+  holds the rows' simulator states (`state.sim`, blank until a row's
+  first sequence starts).
   """
   state = train_state_lib.create_train_state(
       config, model, tx, jax.random.key_data(jax.random.key(config.seed)),
       height, width)
+  if sim_geometry is not None:
+    g = sim_geometry
+    state = state.replace(sim=sim_histogram.blank_states(
+        config.train.batch_size, sensor_height=g.sensor_height,
+        sensor_width=g.sensor_width, scale=g.scale))
   if mesh is not None:
     state = sharding.put_global(state, state_shardings(state, mesh))
   # The newest readable step; damaged newer ones are set aside with a
@@ -412,6 +448,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
                                                         ""))
   mesh = sharding.make_mesh(config.num_devices or None)
   sharding.check_batch_divisible(config.train.batch_size, mesh)
+  # A source of frames (in-step simulation) says what its sensor is.
+  sim_geometry = getattr(train_src, "sim_geometry", None)
+  check_in_step_devices(sim_geometry, mesh.size, jax.process_count())
   tc = config.train
   sampler = input_pipeline.MixtureSampler(
       train_src, names, weights, tc.batch_size, tc.seq_len, tc.sampling,
@@ -432,11 +471,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
              log=logging.info if not config.progress else print)
   try:
     state, start = restore_or_init(config, model, tx, height, width, ckpt,
-                                   sampler, mesh)
+                                   sampler, mesh, sim_geometry)
     run.writer.truncate_after(start)
     step_fn = jit_train_step(
-        make_train_step(config, model, tx, schedule, height, width), mesh,
-        state_shardings(state, mesh))
+        make_train_step(config, model, tx, schedule, height, width,
+                        sim_geometry), mesh, state_shardings(state, mesh))
     state, last = run.loop(state, start, step_fn)
     res = run.evaluate_at_end(state) if config.eval.at_end else None
   finally:

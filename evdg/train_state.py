@@ -31,6 +31,10 @@ class TrainState:
     ema: the exponential moving average of `params` (`optim.ema_decay` >
       0), which validation, the final evaluation and restored models use;
       None when off.
+    sim: the DVS simulator's state per batch row when the step simulates
+      its input (`randomize.in_step`; `sim_histogram.SimState` with a
+      leading [B] axis), carried along a stream as `rnn` is; None
+      otherwise.
   """
   step: jax.Array
   params: Any
@@ -39,6 +43,7 @@ class TrainState:
   rng: jax.Array
   rnn: Any
   ema: Any = None
+  sim: Any = None
 
 
 def eval_params(state: TrainState):

@@ -122,6 +122,22 @@ class SimState(NamedTuple):
   spill: jax.Array
 
 
+class SimGeometry(NamedTuple):
+  """What an in-step simulation needs to know of the sensor (static).
+
+  Attributes:
+    sensor_height, sensor_width: Hs, Ws, the simulated sensor's pixels.
+    scale: events are binned scale x scale onto the stored grid.
+    window_us: the label window (µs).
+    log_eps: the sensor's log(x + eps) offset (every row's).
+  """
+  sensor_height: int
+  sensor_width: int
+  scale: int
+  window_us: int
+  log_eps: float = 1e-3
+
+
 class Setting(NamedTuple):
   """One row's sensor setting as traced values (a pytree).
 
@@ -189,6 +205,24 @@ def init_state(first_frame: jax.Array, table: jax.Array, *, height: int,
                                                    jnp.int32),
                     jnp.zeros((), jnp.int32),
                     jnp.zeros((2, height, width), jnp.uint8))
+
+
+def blank_states(rows: int, *, sensor_height: int, sensor_width: int,
+                 scale: int) -> SimState:
+  """`SimState`s of `rows` rows that hold no sequence yet (zeros, never
+  fired): placeholders a row replaces with `init_state` when its first
+  sequence starts (a training state's `sim` before the first step).
+
+  Returns:
+    `SimState` with a leading [rows] axis on every leaf.
+  """
+  n = int(sensor_height) * int(sensor_width)
+  h, w = int(sensor_height) // int(scale), int(sensor_width) // int(scale)
+  return SimState(jnp.zeros((rows, n), jnp.float32),
+                  jnp.zeros((rows, n, 2), jnp.uint32),
+                  jnp.full((rows, n), NEVER, jnp.int32),
+                  jnp.zeros((rows,), jnp.int32),
+                  jnp.zeros((rows, 2, h, w), jnp.uint8))
 
 
 def _crossing(carry, pix, t_win, span, *, n_bins, cells, clip):
