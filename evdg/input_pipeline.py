@@ -192,13 +192,10 @@ def _sim_block(frames: Sequence[Sequence[dict]],
   from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
   grays = [np.concatenate([row[0]["prior_frame"][None]]
                           + [f["frames"] for f in row]) for row in frames]
-  idx, val, n = sim_histogram.batch_deltas(grays)
-  size = padding.bucket_size(int(n.max()) if n.size else 0, min_changes)
+  idx, val, _ = sim_histogram.batch_deltas(
+      grays, lambda most: padding.bucket_size(most, min_changes))
   L, P = len(frames[0]), frames[0][0]["frames"].shape[0]
-  pad = size - idx.shape[1]
-  total = len(frames) * grays[0][0].size
-  idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=total)
-  val = np.pad(val, ((0, 0), (0, pad)))
+  size = idx.shape[1]
   setting = lambda field: np.stack([np.asarray(
       getattr(row[0]["sim_setting"], field), np.uint32) for row in frames])
   return {

@@ -88,7 +88,8 @@ def simulated_histograms(states: sim_histogram.SimState, sim, reset, *,
     n_bins, clip: the histogram settings (`config.data`).
 
   Returns:
-    (uint8 [B, L, H, W, 2 * n_bins] counts, the rows' new states).
+    (uint8 [B, L, 2 * n_bins, H, W] counts, as a source's given
+    `histograms`; the rows' new states).
   """
   g = geometry
   h, w = g.sensor_height // g.scale, g.sensor_width // g.scale
@@ -105,7 +106,7 @@ def simulated_histograms(states: sim_histogram.SimState, sim, reset, *,
       states, sim["idx"], sim["val"], sim["times"], settings, table,
       sensor_width=g.sensor_width, window_us=g.window_us, scale=g.scale,
       n_bins=n_bins, clip=clip)
-  return jnp.moveaxis(hist, 2, -1), states
+  return hist, states
 
 
 def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:

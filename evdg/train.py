@@ -25,6 +25,7 @@ non-finite values at those points (before anything is written).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import pathlib
 import time
@@ -59,14 +60,8 @@ from evdg.events import sim_histogram
 from evdg.models import h2 as h2_lib
 
 
-def make_train_step(config, model, tx, schedule, height, width,
-                    sim_geometry=None):
-  """Builds the pure train step `(state, batch) -> (state, metrics)`.
-
-  With `sim_geometry` (the training source's `SimGeometry`), batches with
-  a `sim` block (frames, not events) are simulated inside the step from
-  the rows' carried simulator states (`state.sim`).
-  """
+def make_train_step(config, model, tx, schedule, height, width):
+  """Builds the pure train step `(state, batch) -> (state, metrics)`."""
   dc, lc = config.data, config.loss
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
                                                                width))
@@ -85,18 +80,9 @@ def make_train_step(config, model, tx, schedule, height, width,
     seq_len = batch["window_us"].shape[1]
     # The counts stay uint8 through the augmentation (a gather and a mask,
     # exact in any dtype): a quarter of the bytes to move.
-    sim = state.sim
-    if "sim" in batch:
-      if sim is None or sim_geometry is None:
-        raise ValueError("a batch of frames needs the step's simulator "
-                         "state (train state .sim) and sim_geometry")
-      x, sim = model_input.simulated_histograms(
-          sim, batch["sim"], batch["reset"], geometry=sim_geometry,
-          n_bins=dc.n_bins, clip=dc.clip)
-    else:
-      x = model_input.event_histograms(batch, height=height, width=width,
-                                       n_bins=dc.n_bins, clip=dc.clip,
-                                       binning=dc.binning, dtype=None)
+    x = model_input.event_histograms(batch, height=height, width=width,
+                                     n_bins=dc.n_bins, clip=dc.clip,
+                                     binning=dc.binning, dtype=None)
     boxes, box_valid = batch["boxes"], batch["box_valid"]
     if aug_random.enabled:
       # One transform per row, drawn from the row's sequence seed: stream
@@ -158,7 +144,7 @@ def make_train_step(config, model, tx, schedule, height, width,
     metrics["train/l2_params"] = optax.tree.norm(params)
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=new_bs,
-        opt_state=opt_state, ema=ema, sim=sim,
+        opt_state=opt_state, ema=ema,
         # Truncated backprop: the carried state enters the next step as data
         # (in the dtype it is kept in, whatever the compute dtype).
         rnn=jax.tree.map(lambda n, o: jax.lax.stop_gradient(n).astype(o.dtype),
@@ -185,6 +171,32 @@ def state_shardings(state: train_state_lib.TrainState, mesh):
   rep, bat = sharding.replicated(mesh), sharding.batch_sharded(mesh)
   s = jax.tree.map(lambda _: rep, state)
   return s.replace(rnn=jax.tree.map(lambda _: bat, state.rnn))
+
+
+def make_sim_fn(sim_geometry, data_config):
+  """The jitted in-step simulation `(sim states, batch) -> (sim states,
+  batch with histograms)` for a source of frames (`randomize.in_step`).
+
+  It runs on the device before each training step: the `sim` block of a
+  batch (the rows' frame changes, times and settings) becomes its
+  `histograms` (uint8 [B, L, 2 n_bins, H, W]), as if the source had given
+  them, and the rows' simulator states advance. A function of its own
+  rather than a part of the training step: each padded change count
+  (powers of two) then compiles this small computation (seconds), not
+  the whole step (a minute on 2 cores), and the histograms never leave
+  the device.
+  """
+  sim = jax.jit(functools.partial(
+      model_input.simulated_histograms, geometry=sim_geometry,
+      n_bins=data_config.n_bins, clip=data_config.clip), donate_argnums=0)
+
+  def run(states, batch):
+    hist, states = sim(states, batch["sim"], batch["reset"])
+    batch = {k: v for k, v in batch.items() if k != "sim"}
+    batch["histograms"] = hist
+    return states, batch
+
+  return run
 
 
 def check_in_step_devices(sim_geometry, devices: int, processes: int):
@@ -283,6 +295,8 @@ class _Run:
   batches: input_pipeline.BatchIterator
   writer: metrics_log.MetricsWriter
   log: Callable[..., Any]
+  # The in-step simulation (`make_sim_fn`) for a source of frames.
+  sim_fn: Callable[..., Any] | None = None
   _val_src: Any = None
 
   def meta(self) -> dict:
@@ -308,6 +322,9 @@ class _Run:
         batch = sharding.shard_batch(host_batch, self.mesh, tc.batch_size)
         if t_mark is not None:  # the first step includes compilation
           t_data += time.perf_counter() - t0
+        if "sim" in batch:
+          sim, batch = self.sim_fn(state.sim, batch)
+          state = state.replace(sim=sim)
         state, metrics = step_fn(state, batch)
         losses_seen.add(step, metrics["train/total_loss"])
         if t_mark is None:
@@ -468,14 +485,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
              height=height, width=width, mesh=mesh, model=model, ckpt=ckpt,
              sampler=sampler, batches=batches,
              writer=metrics_log.MetricsWriter(workdir),
-             log=logging.info if not config.progress else print)
+             log=logging.info if not config.progress else print,
+             sim_fn=(make_sim_fn(sim_geometry, config.data)
+                     if sim_geometry is not None else None))
   try:
     state, start = restore_or_init(config, model, tx, height, width, ckpt,
                                    sampler, mesh, sim_geometry)
     run.writer.truncate_after(start)
     step_fn = jit_train_step(
-        make_train_step(config, model, tx, schedule, height, width,
-                        sim_geometry), mesh, state_shardings(state, mesh))
+        make_train_step(config, model, tx, schedule, height, width), mesh,
+        state_shardings(state, mesh))
     state, last = run.loop(state, start, step_fn)
     res = run.evaluate_at_end(state) if config.eval.at_end else None
   finally:

@@ -412,7 +412,7 @@ def frame_deltas(gray, size: int | None = None):
   return idx, val, n
 
 
-def batch_deltas(grays, size: int | None = None):
+def batch_deltas(grays, size=None):
   """`frame_deltas` of B rows as one flat list per frame (`simulate_rows`'
   input): row b's pixel i is entry b * N + i, so the list is as long as the
   rows' changes together, not B times the largest.
@@ -425,7 +425,8 @@ def batch_deltas(grays, size: int | None = None):
 
   Args:
     grays: B uint8 [T, Hs, Ws] frame sequences (the same T, Hs and Ws).
-    size: pad each frame's list to this length (default: the largest).
+    size: pad each frame's list to this length (default: the largest), or
+      a function of the largest count that gives the length (a bucket).
 
   Returns:
     (idx int32 [T - 1, size] entries, padded with B * N; val uint8
@@ -439,23 +440,31 @@ def batch_deltas(grays, size: int | None = None):
   if not rows or any(g.shape != rows[0].shape for g in rows):
     raise ValueError("grays must be B >= 1 uint8 [T, Hs, Ws] arrays of one "
                      f"shape, got {[g.shape for g in rows]}")
-  parts = [frame_deltas(g) for g in rows]
+  if rows[0].dtype != np.uint8 or rows[0].ndim != 3 or rows[0].shape[0] < 2:
+    raise ValueError(f"grays must be uint8 [T >= 2, Hs, Ws], got "
+                     f"{rows[0].dtype} {rows[0].shape}")
   n_pix = rows[0][0].size
   total = len(rows) * n_pix
-  n = np.sum([pt[2] for pt in parts], axis=0)
-  size = int(n.max()) if size is None else int(size)
-  if size < n.max():
+  flat = [g.reshape(g.shape[0], -1) for g in rows]
+  # changed[k][b]: row b's pixels that change from frame k to k + 1; the
+  # padded arrays are written once, straight from these.
+  changed = [[np.flatnonzero(f[k + 1] != f[k]) for f in flat]
+             for k in range(rows[0].shape[0] - 1)]
+  n = np.asarray([sum(c.size for c in ck) for ck in changed], np.int64)
+  most = int(n.max())
+  size = most if size is None else int(size(most) if callable(size)
+                                       else size)
+  if size < most:
     raise ValueError(f"size={size} is below the largest change count "
-                     f"{int(n.max())}")
+                     f"{most}")
   idx = np.full((n.size, size), total, np.int32)
   val = np.zeros((n.size, size), np.uint8)
-  for k in range(n.size):
+  for k, ck in enumerate(changed):
     at = 0
-    for b, (ix, vl, nb) in enumerate(parts):
-      c = int(nb[k])
-      idx[k, at:at + c] = ix[k, :c] + b * n_pix
-      val[k, at:at + c] = vl[k, :c]
-      at += c
+    for b, c in enumerate(ck):
+      idx[k, at:at + c.size] = c + b * n_pix
+      val[k, at:at + c.size] = flat[b][k + 1, c]
+      at += c.size
   return idx, val, n
 
 

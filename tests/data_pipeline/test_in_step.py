@@ -82,13 +82,13 @@ def test_stream_rows_equal_the_stored_dataset_chunk_after_chunk(kept):
     hist, states = run(states, batch["sim"],
                        np.full(len(draws), pos == 0))
     hist = np.asarray(hist)
-    assert hist.shape == (3, L, 90, 160, 20) and hist.dtype == np.uint8
+    assert hist.shape == (3, L, 20, 90, 160) and hist.dtype == np.uint8
     for b, sid in enumerate(draws):
       for l in range(L):
         r = stored[sid][pos + l]
         want = histogram.stacked_histogram(r["events"], 90, 160,
                                            r["t_start_us"], r["t_end_us"])
-        np.testing.assert_array_equal(np.moveaxis(hist[b, l], -1, 0), want)
+        np.testing.assert_array_equal(hist[b, l], want)
         checked += int(want.sum() > 0)
   assert checked >= 3 * 6  # windows with events, of every row
 
@@ -122,8 +122,7 @@ def test_a_row_that_starts_mid_sequence_starts_its_sensor_there(kept):
     i0, i1 = np.searchsorted(buf["t"], [t0, t1])
     want = histogram.stacked_histogram(buf[i0:i1], 90, 160, t0, t1)
     buf = buf[i1:]
-    np.testing.assert_array_equal(np.moveaxis(np.asarray(hist[0, l]), -1, 0),
-                                  want)
+    np.testing.assert_array_equal(np.asarray(hist[0, l]), want)
   assert np.asarray(hist).sum() > 0
 
 
