@@ -111,8 +111,11 @@ BY_MODE = {
         zoom=True),
     "cpu": dict(
         preset="small", build_workers=2, max_boxes=16, min_events=65536,
-        size="cpu", batch_size=4, seq_len=5, steps=5000, log_every=50,
-        eval_every=1000, checkpoint_every=500, lr=2e-3, warmup_steps=100,
+        # L 3 x 8 000 steps: the frames of L 5 x 5 000 in more, cheaper
+        # steps (validation 29.2 / 28.9 % against 27.4 / 27.9, seeds 0 / 1;
+        # docs/benchmark.md).
+        size="cpu", batch_size=4, seq_len=3, steps=8000, log_every=50,
+        eval_every=2000, checkpoint_every=500, lr=2e-3, warmup_steps=100,
         eval_configs="all", eval_seq_len=10, eval_batch_size=4,
         # Flips only: RVT's zoom augmentation held the 3 500-step run back
         # (validation AP 22.6 % without it against 19.6 / 18.5 % with it,
@@ -235,14 +238,15 @@ def _model(backbone: str, size: str, mode: str) -> ml_collections.ConfigDict:
 
 def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   t = ml_collections.ConfigDict()
-  # The CPU run: ~0.22 s per step of B 4 x L 5 at 90x160 inside a run on
-  # 2 AMD EPYC cores (E = 16; ~0.45 s on the Intel Xeon machine). The
-  # detector is optimisation-bound: on dataset 1.7.0 the same schedule
-  # stretched to 6000 steps reached validation AP 30.9 % against 24.3 % for
-  # 3500 (seed 0, docs/benchmark.md). 5000 steps (~18 min) are what fit the
-  # default run's 30 minutes beside the environment, the dataset build
-  # (~5 min since the standing camera's scenery is rendered once) and the
-  # evaluation; validation every 1000 steps (each costs ~18 s, 80 steps).
+  # The CPU run: ~0.13 s per step of B 4 x L 3 at 90x160 inside a run on
+  # 2 AMD EPYC cores (E = 16; the Intel Xeon machine is ~2x slower). The
+  # detector is optimisation-bound: on dataset 1.7.0 the L 5 schedule
+  # stretched from 3500 to 6000 steps reached validation AP 30.9 % against
+  # 24.3 % (seed 0), and the frames of 5000 L 5 steps in 8000 L 3 steps
+  # scored 29.2 / 28.9 % against 27.4 / 27.9 (seeds 0 / 1,
+  # docs/benchmark.md). 8000 steps (~17 min) fit the default run's 30
+  # minutes beside the environment, the dataset build (~5 min) and the
+  # evaluation; validation every 2000 steps (each costs ~18 s).
   # At most 13 boxes per training frame in `small` 1.7.0 (E7), hence
   # max_boxes 16.
   t.batch_size = m["batch_size"]

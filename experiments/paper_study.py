@@ -69,12 +69,13 @@ MODELS: tuple[tuple[str, str, str], ...] = (
 DEFAULT_MODELS: tuple[str, ...] = study_stats.MODELS
 
 # Steps per model of the cpu preset. The configs' own default (the main
-# job) is 5000 steps, which fits one run with its dataset build in 30
-# minutes; twelve runs (4 models x 3 seeds) of it would take ~5.5 h on the
-# AMD machine and ~11 h on the Intel one (estimated from RVT's 0.22-0.26 s
-# per step inside a run there and SSMS at ~1.4x; not run), so the study
-# trains 1500 each: its rvt_joint is the main job's recipe on a shorter
-# schedule.
+# job) is 8000 steps of L 3 (the frames of 5000 steps of L 5), which fits
+# one run with its dataset build in 30 minutes; twelve runs (4 models x 3
+# seeds) of it would take ~5.5 h on the AMD machine and ~11 h on the Intel
+# one (estimated from RVT's 0.22-0.26 s per L 5 step inside a run there and
+# SSMS at ~1.4x; not run), so the study trains 1500 steps of L 5 each, with
+# validation every 500: its rvt_joint is the main job's model and data on
+# a shorter schedule.
 CPU_STEPS = 1500
 
 CPU_BUDGET_NOTE = """\
@@ -105,7 +106,10 @@ true positives."""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS}},
+    # The study keeps its recipe (L 5) when the default run's changes.
+    "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS,
+                                     "train.seq_len": 5,
+                                     "train.eval_every": 500}},
     "smoke": {"arg": "smoke", "overrides": {}},
     "paper": {"arg": "paper", "overrides": {}},
 }
