@@ -1,7 +1,7 @@
 """Benchmark: DVS simulation inside jit (`sim_histogram`) against the step.
 
 What a training step would add if it simulated its own input: B rows x L
-windows of the default CPU run (4 x 5, 50 ms windows of 5 frames at
+windows of the default CPU run (4 x 3, 50 ms windows of 5 frames at
 100 Hz), each row its own training sequence and sensor setting (base, e1,
 e3 and an asymmetric 0.3 / 0.6, 2 ms one), straight to stacked histograms.
 
@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import bench_train
+from configs import joint
 from data_pipeline import generate
 from data_pipeline import presets
 from evdg import cli
@@ -59,7 +60,8 @@ FLAGS = flags.FlagValues()
 flags.DEFINE_bool("quick", False, "smoke preset, 2 repeats", flag_values=FLAGS)
 flags.DEFINE_integer("repeats", 3, "timed calls per batch", flag_values=FLAGS)
 flags.DEFINE_integer("batch", 4, "rows B", flag_values=FLAGS)
-flags.DEFINE_integer("windows", 5, "windows per row L", flag_values=FLAGS)
+flags.DEFINE_integer("windows", 0, "windows per row L (0: the default "
+                     "training config's seq_len)", flag_values=FLAGS)
 flags.DEFINE_integer("sequences", 12, "training sequences rendered, spread "
                      "over the split", flag_values=FLAGS)
 flags.DEFINE_integer("batches", 6, "batches drawn from them",
@@ -141,7 +143,8 @@ def main(argv=None):
   a = FLAGS
   preset = presets.get("smoke" if a.quick else "small")
   repeats = 2 if a.quick else a.repeats
-  b, wn, p = a.batch, a.windows, preset.substeps
+  b, p = a.batch, preset.substeps
+  wn = a.windows or joint.get_config("").train.seq_len
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}, allocator "
         f"{runtime.active_allocator()}; preset {preset.name}: sensor "
         f"{preset.sensor_height}x{preset.sensor_width} -> "
