@@ -155,25 +155,31 @@ def test_training_in_the_step_equals_training_on_simulated_events(
   (the same histograms); a run killed after its step-2 checkpoint resumes
   with the simulator state it saved and ends with the same loss."""
   from evdg import train  # pylint: disable=g-import-not-at-top
-  out = {}
-  for in_step in (False, True):
-    c = _config(kept, in_step)
-    data = sources.from_config(c)
-    wd = tmp_path / f"in_step_{in_step}"
-    res = train.train_and_evaluate(c, str(wd), data)
-    assert res["final_step"] == 3
-    out[in_step] = _losses(wd)
-  assert [s for s, _ in out[True]] == [1, 2, 3]
-  np.testing.assert_allclose([v for _, v in out[True]],
-                             [v for _, v in out[False]], rtol=1e-6)
-  # Resume: keep the step-2 checkpoint only, train again to step 3.
-  c = _config(kept, True)
-  wd = tmp_path / "in_step_True"
   import shutil  # pylint: disable=g-import-not-at-top
-  for d in (wd / "checkpoints").iterdir():
-    if d.name.isdigit() and int(d.name) > 2:
-      shutil.rmtree(d)
-  train.train_and_evaluate(c, str(wd), sources.from_config(c))
+  out = {}
+  # Compiled without most optimisations (both runs alike): a third of the
+  # compile time, the same comparison.
+  jax.config.update("jax_disable_most_optimizations", True)
+  try:
+    for in_step in (False, True):
+      c = _config(kept, in_step)
+      data = sources.from_config(c)
+      wd = tmp_path / f"in_step_{in_step}"
+      res = train.train_and_evaluate(c, str(wd), data)
+      assert res["final_step"] == 3
+      out[in_step] = _losses(wd)
+    assert [s for s, _ in out[True]] == [1, 2, 3]
+    np.testing.assert_allclose([v for _, v in out[True]],
+                               [v for _, v in out[False]], rtol=1e-6)
+    # Resume: keep the step-2 checkpoint only, train again to step 3.
+    c = _config(kept, True)
+    wd = tmp_path / "in_step_True"
+    for d in (wd / "checkpoints").iterdir():
+      if d.name.isdigit() and int(d.name) > 2:
+        shutil.rmtree(d)
+    train.train_and_evaluate(c, str(wd), sources.from_config(c))
+  finally:
+    jax.config.update("jax_disable_most_optimizations", False)
   np.testing.assert_allclose(_losses(wd)[-1][1], out[True][-1][1],
                              rtol=1e-6)
 
