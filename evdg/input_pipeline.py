@@ -173,13 +173,9 @@ def input_kind(frames: Sequence[Sequence[dict]]) -> str:
   return kinds.pop()
 
 
-def histograms_given(frames: Sequence[Sequence[dict]]) -> bool:
-  """Whether the [B][L] examples carry ready histograms (`histogram`)."""
-  return input_kind(frames) == "histogram"
-
-
 # The smallest padded change count of an in-step batch (all rows' changed
-# pixels per frame; powers of two above it, each its own compiled step).
+# pixels per frame; powers of two above it, each compiling the in-step
+# simulation once, `train.make_sim_fn`).
 MIN_CHANGES = 1 << 16
 
 

@@ -210,8 +210,8 @@ def init_state(first_frame: jax.Array, table: jax.Array, *, height: int,
 def blank_states(rows: int, *, sensor_height: int, sensor_width: int,
                  scale: int) -> SimState:
   """`SimState`s of `rows` rows that hold no sequence yet (zeros, never
-  fired): placeholders a row replaces with `init_state` when its first
-  sequence starts (a training state's `sim` before the first step).
+  fired), which a row replaces with `init_state` when its first sequence
+  starts: a training state's `sim` before the first step.
 
   Returns:
     `SimState` with a leading [rows] axis on every leaf.
@@ -377,7 +377,8 @@ def frame_deltas(gray, size: int | None = None):
   A pixel whose gray level does not change between two frames has
   |L1 - L0| = 0 and CARLA skips it (no crossing, no state change), so the
   simulator only needs, per frame, the pixels that change and their new
-  levels. On a standing camera that is ~10 % of the pixels.
+  levels. On `small`'s standing camera that is 0.1-10 % of the pixels
+  in daylight and ~50 % at dusk and night (read noise).
 
   Args:
     gray: uint8 [T, Hs, Ws] consecutive gray frames (T >= 2; frame 0 the
@@ -392,24 +393,8 @@ def frame_deltas(gray, size: int | None = None):
   Raises:
     ValueError: not uint8 [T, Hs, Ws], or `size` below the largest count.
   """
-  g = np.asarray(gray)
-  if g.dtype != np.uint8 or g.ndim != 3 or g.shape[0] < 2:
-    raise ValueError(f"gray must be uint8 [T >= 2, Hs, Ws], got {g.dtype} "
-                     f"{g.shape}")
-  flat = g.reshape(g.shape[0], -1)
-  changed = [np.flatnonzero(flat[k + 1] != flat[k])
-             for k in range(g.shape[0] - 1)]
-  n = np.asarray([c.size for c in changed], np.int64)
-  size = int(n.max()) if size is None else int(size)
-  if size < n.max():
-    raise ValueError(f"size={size} is below the largest change count "
-                     f"{int(n.max())}")
-  idx = np.full((len(changed), size), flat.shape[1], np.int32)
-  val = np.zeros((len(changed), size), np.uint8)
-  for k, c in enumerate(changed):
-    idx[k, :c.size] = c
-    val[k, :c.size] = flat[k + 1, c]
-  return idx, val, n
+  # One row of `batch_deltas`: its entries are the pixels themselves.
+  return batch_deltas([gray], size)
 
 
 def batch_deltas(grays, size=None):
