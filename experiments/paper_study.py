@@ -196,12 +196,32 @@ def is_finished(workdir) -> bool:
   return (pathlib.Path(workdir) / "results.json").exists()
 
 
+# Each finished run's wall time, written next to its results.json so that a
+# study resumed over several invocations (or machines' sessions) still
+# reports what its runs cost in all.
+RUN_TIME_FILE = "study_run_time.json"
+
+
+def recorded_time(workdir) -> float | None:
+  """The wall seconds `run_all` recorded for a finished run (None if it ran
+  outside the study or before the record existed)."""
+  f = pathlib.Path(workdir) / RUN_TIME_FILE
+  try:
+    return float(json.loads(f.read_text())["wall_s"])
+  except (OSError, ValueError, KeyError, TypeError):
+    return None
+
+
 def run_all(runs: Sequence[dict[str, Any]], base, log=print
             ) -> dict[str, float | None]:
   """Runs every unfinished run (sequentially, in a subprocess each).
 
+  A run that finishes here gets `<workdir>/study_run_time.json` (its wall
+  seconds, the date and the CPU), which later invocations read back.
+
   Returns:
-    {run name: wall seconds of this invocation's run, or None if skipped}.
+    {run name: wall seconds of the run -- measured now, or recorded when an
+    earlier invocation ran it; None for a finished run without a record}.
 
   Raises:
     subprocess.CalledProcessError: a run failed (the finished ones stay;
@@ -218,15 +238,46 @@ def run_all(runs: Sequence[dict[str, Any]], base, log=print
     wd = base / r["name"]
     if is_finished(wd):
       log(f"[study] {r['name']}: finished, skipped ({wd}/results.json)")
-      times[r["name"]] = None
+      times[r["name"]] = recorded_time(wd)
       continue
     cmd = command(r, base.resolve())
     log("[study] " + " ".join(cmd))
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=REPO, env=env)
     times[r["name"]] = time.perf_counter() - t0
+    (wd / RUN_TIME_FILE).write_text(json.dumps({
+        "wall_s": times[r["name"]],
+        "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "cpu": _cpu_name(), "cores": os.cpu_count()}))
     log(f"[study] {r['name']}: {times[r['name']] / 60:.1f} min")
   return times
+
+
+def _cpu_name() -> str:
+  """The CPU's model name (Linux), or the platform's processor string."""
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      if line.startswith("model name"):
+        return line.split(":", 1)[1].strip()
+  except OSError:
+    pass
+  import platform  # pylint: disable=g-import-not-at-top
+  return platform.processor() or "unknown"
+
+
+def time_summary(times: dict[str, float | None]) -> str:
+  """One markdown paragraph: the runs' summed wall time and how many runs
+  have no record (e.g. trained outside the study)."""
+  known = [t for t in times.values() if t is not None]
+  missing = sorted(n for n, t in times.items() if t is None)
+  total = sum(known)
+  text = (f"Time: {len(known)} of {len(times)} runs recorded, "
+          f"{int(total // 3600)} h {int(total % 3600 // 60):02d} min of "
+          "training and evaluation in all (summed over the runs, whichever "
+          "invocation ran them; the dataset build is not included).")
+  if missing:
+    text += " No record: " + ", ".join(missing) + "."
+  return text
 
 
 # ---------------------------------------------------------------------------
@@ -363,7 +414,7 @@ def write_study(workdirs: Sequence[str], base, preset: str,
       `run_name` makes them (`<model>` or `<model>_s<k>`).
     base: the study folder.
     preset: the preset name (printed as the scale the study ran at).
-    times: wall seconds per run of this invocation (None = skipped).
+    times: wall seconds per run (`run_all`'s; None = no record).
     figures: also write the PNG figures into <base>/figures/ (of each
       model's lowest seed).
     fig4: include the predictions figure (restores the trained models).
@@ -403,6 +454,8 @@ def write_study(workdirs: Sequence[str], base, preset: str,
           "## AP (points) per configuration and test-set average, mean ± "
           "sample std over seeds (Table 2 layout)\n\n"
           f"{study_stats.seed_tables(study_stats.seed_summary(ap))}\n")
+  if times:
+    md += "\n" + time_summary(times) + "\n"
   bars_md, stats = error_bars(ap, records, n_boot, boot_seed,
                               flat_tolerance, log=log)
   md += bars_md

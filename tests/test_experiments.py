@@ -250,6 +250,27 @@ def test_study_report_and_finished_runs_skipped(tmp_path):
     _png_ok(p)
 
 
+def test_study_time_recorded_per_run_survives_resumption(tmp_path):
+  wds = _synthetic(tmp_path)
+  # As if an earlier invocation had trained two of the runs.
+  for name, wall in (("rvt_static", 1800.0), ("ssms_joint", 2700.0)):
+    (tmp_path / name / paper_study.RUN_TIME_FILE).write_text(
+        json.dumps({"wall_s": wall, "finished": "x", "cpu": "y"}))
+  (tmp_path / "rvt_joint" / paper_study.RUN_TIME_FILE).write_text("{bad")
+  times = paper_study.run_all(paper_study.study_runs("smoke"), tmp_path,
+                              log=lambda _: None)
+  assert times == {"rvt_static": 1800.0, "rvt_joint": None,
+                   "ssms_static": None, "ssms_joint": 2700.0}
+  text = paper_study.time_summary(times)
+  assert text.startswith("Time: 2 of 4 runs recorded, 1 h 15 min ")
+  assert text.endswith("No record: rvt_joint, ssms_static.")
+  md = paper_study.write_study(wds, tmp_path, "smoke", times, figures=False,
+                               log=lambda _: None)
+  assert text in md
+  assert json.loads((tmp_path / "study.json").read_text())[
+      "run_seconds"] == times
+
+
 def _synthetic_seeded(tmp_path, seeds=2, models=None):
   """Four models x `seeds` evaluated runs with match records: a detector
   that finds the one box of each frame in some sequences (more for joint
