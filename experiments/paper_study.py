@@ -28,10 +28,10 @@ and the figures into <base>/figures/ (of each model's lowest seed).
 
 Presets (the config argument after the colon, plus field overrides):
   cpu    The CPU-sized default configs (`small` dataset at 90x160, E = 16,
-         batch 4 x L 5) with train.steps = CPU_STEPS = 1500 per model (the
-         default main job trains 5000; 12 runs of 1500 steps fit the study's
-         4-hour budget, see CPU_BUDGET_NOTE for the time per seed and the
-         scaling); --steps sets another count.
+         batch 4 x L 3) with train.steps = CPU_STEPS = 5000 per model (the
+         default main job trains longer; 12 runs of 5000 steps fit the
+         study's 4-hour budget, see CPU_BUDGET_NOTE for the time per seed
+         and the scaling); --steps sets another count.
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
          tests.
   paper  `:paper`, the paper's recipe (RVT-B / SSMS-B, 720x1280, batch 8,
@@ -68,48 +68,46 @@ MODELS: tuple[tuple[str, str, str], ...] = (
 )
 DEFAULT_MODELS: tuple[str, ...] = study_stats.MODELS
 
-# Steps per model of the cpu preset. The configs' own default (the main
-# job) is 8000 steps of L 3 (the frames of 5000 steps of L 5), which fits
-# one run with its dataset build in 30 minutes; twelve runs (4 models x 3
-# seeds) of it would take ~5.5 h on the AMD machine and ~11 h on the Intel
-# one (estimated from RVT's 0.22-0.26 s per L 5 step inside a run there and
-# SSMS at ~1.4x; not run), so the study trains 1500 steps of L 5 each, with
-# validation every 500: its rvt_joint is the main job's model and data on
-# a shorter schedule.
-CPU_STEPS = 1500
+# Steps per model of the cpu preset: the main job's recipe (B 4 x L 3, the
+# same lr and one-cycle schedule) on a shorter schedule, so that twelve
+# runs (4 models x 3 seeds) fit 4 hours on 2 cores (CPU_BUDGET_NOTE). Its
+# rvt_joint is the main job's model and data trained for 5000 steps
+# instead of the main job's own count. (Before 2026-12-24: 1500 steps of
+# L 5, models at ~10 % set-average AP whose differences sat in the noise.)
+CPU_STEPS = 5000
 
 CPU_BUDGET_NOTE = """\
 cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
-CPU_STEPS = 1500 steps of batch 4 x L 5 at 90x160 (the configs' cpu model,
-E = 16, the `small` dataset, 1.6.0 then), validation every 500 steps, the final
-streaming evaluation of all 14 configurations per model (14 x 120 test
-frames), plus building `small` once. Measured 2026-12-17 on 2 cores: the
-RVT joint run took 15.7 min (0.45 s per step, quiet); the build took 22
-min beside other jobs. SSMS steps were ~1.4x RVT's at 180x320 (1.35 vs 1.9
-s, 2026-12-15) and were not timed at 90x160, so one seed of the four
-models is ~70 min by that ratio (estimated). The study prints each run's
-wall time and records it in <base>/study.json, and metrics.jsonl has
-`perf/frames_per_s`: on a slower machine pass --steps.
+3 seeds x CPU_STEPS = 5000 steps of batch 4 x L 3 at 90x160 (the configs'
+cpu model, E = 16, the `small` dataset 1.7.0), validation every 2500 steps,
+the final streaming evaluation of all 14 configurations per model (14 x 120
+test frames), plus building `small` once (~5 min). Measured 2026-12-24 on 2
+AMD EPYC cores: an RVT step of L 3 costs ~0.137 s inside a quiet run; SSMS
+ran at 1.31x RVT's step time side by side (400 steps each, beside another
+run). So one seed of the four models is ~2 x 5000 x (0.137 + 0.18) s = 53
+min of steps plus ~3 min per run of compilation, validation and evaluation
+(~65 min), and --seeds=3 ~3.3 h with the build (estimated from those step
+times; the study records each run's wall time, see docs/study.md). On the
+2-core Intel Xeon machine steps cost about twice as much: pass --steps
+(~2500 there).
 
-With --seeds=N the study is 4 N runs and its time grows N-fold (the
-dataset is built once): ~N x 70 min + the build at 1500 steps (--seeds=3:
-~3.5-4 h, estimated). One run costs about steps x its step time (RVT ~0.45
-s, SSMS ~0.65 s estimated) plus ~4 min of compilation, validation and
-final evaluation (nearly independent of the steps), so a budget of T
-minutes and a build of D minutes allow about
-  steps ~ (T - D - 4 N x 4) x 60 / (2 N x (0.45 + 0.65))
-per model (T = 240, D = 20, N = 3: ~1560). The bootstrap adds ~0.6 s per
-run and configuration at B = 1000 (measured on synthetic records of the
-cpu scale's size, 120 frames and 12 000 detections per configuration): ~2
-min for 12 runs x 14 configurations; it scales with B and the number of
-true positives."""
+In general a budget of T minutes, a build of D minutes and N seeds allow
+about
+  steps ~ (T - D - 4 N x 3) x 60 / (2 N x (t_rvt + t_ssms))
+per model (T = 240, D = 5, N = 3, t = 0.137 / 0.18 s: ~6300; 5000 leaves
+room for a slower machine). The bootstrap adds ~0.6 s per run and
+configuration at B = 1000 (measured on synthetic records of the cpu
+scale's size, 120 frames and 12 000 detections per configuration): ~2 min
+for 12 runs x 14 configurations; it scales with B and the number of true
+positives."""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The study keeps its recipe (L 5) when the default run's changes.
+    # The study names its recipe, so that a change of the main job's
+    # does not change the study's silently.
     "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS,
-                                     "train.seq_len": 5,
-                                     "train.eval_every": 500}},
+                                     "train.seq_len": 3,
+                                     "train.eval_every": 2500}},
     "smoke": {"arg": "smoke", "overrides": {}},
     "paper": {"arg": "paper", "overrides": {}},
 }
