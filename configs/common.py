@@ -110,7 +110,11 @@ BY_MODE = {
         eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2,
         zoom=True),
     "cpu": dict(
-        preset="small", build_workers=2, max_boxes=16, min_events=65536,
+        # min_events: the busiest training window of `small` 1.7.0 holds
+        # 125 755 events (E1), so a bucket of 2^17 from the start saves the
+        # recompile at the first busy batch (~25 s; the losses are the same
+        # to the bit, the padded events are masked).
+        preset="small", build_workers=2, max_boxes=16, min_events=131072,
         # L 3 x 8 000 steps: the frames of L 5 x 5 000 in more, cheaper
         # steps (validation 29.2 / 28.9 % against 27.4 / 27.9, seeds 0 / 1;
         # docs/benchmark.md).
@@ -274,6 +278,8 @@ def _optim(m: dict) -> ml_collections.ConfigDict:
   o.b1 = 0.9
   o.b2 = 0.999
   o.eps = 1e-8
+  # Decoupled weight decay on the kernels (AdamW; 0 = Adam, as RVT).
+  o.weight_decay = 0.0
   # Exponential moving average of the parameters (0 = off): validation,
   # the final evaluation and restored models then use the average.
   o.ema_decay = 0.0

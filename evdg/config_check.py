@@ -174,6 +174,7 @@ RULES: dict[str, Rule] = {
     "optim.b2": real(0.0, 1.0, hi_open=True),
     "optim.eps": real(0.0, lo_open=True),
     "optim.ema_decay": real(0.0, 1.0, hi_open=True),
+    "optim.weight_decay": real(0.0),
     **{f"augment.{kind}.{k}": r for kind in ("random", "stream")
        for k, r in _AUGMENT.items()},
     "loss.h2_weight": real(0.0),

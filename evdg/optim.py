@@ -6,10 +6,16 @@ RVT uses PyTorch's OneCycleLR with `anneal_strategy='linear'`,
 warm-up, then linear down to lr/1e4 at the last step. optax's
 `linear_onecycle_schedule` is a three-phase schedule with another shape, so
 the schedule is two joined linear pieces.
+
+RVT trains without weight decay; `weight_decay` > 0 switches Adam for AdamW
+(decoupled decay, scaled by the schedule's learning rate) on the weight
+matrices and convolution kernels only (arrays of rank >= 2): biases,
+normalisation scales and LayerScale gammas are not pulled towards zero.
 """
 
 from __future__ import annotations
 
+import jax
 import optax
 
 
@@ -41,7 +47,8 @@ def make_optimizer(config, total_steps: int
                    ) -> tuple[optax.GradientTransformation, optax.Schedule]:
   """`chain(clip(clip_value), adam(onecycle))` from a config block with
   fields lr, warmup_steps, div_factor, final_div_factor, clip_value, b1, b2,
-  eps; `total_steps` is the length of the run."""
+  eps and optionally weight_decay (AdamW on rank >= 2 arrays when > 0);
+  `total_steps` is the length of the run."""
   sched = onecycle_schedule(config.lr, total_steps,
                             config.warmup_steps, config.div_factor,
                             config.final_div_factor)
@@ -49,5 +56,18 @@ def make_optimizer(config, total_steps: int
   if config.clip_value and config.clip_value > 0:
     # RVT clips gradients by value (element-wise), not by global norm.
     parts.append(optax.clip(config.clip_value))
-  parts.append(optax.adam(sched, b1=config.b1, b2=config.b2, eps=config.eps))
+  wd = float(config.get("weight_decay", 0.0))
+  if wd > 0:
+    parts.append(optax.adamw(sched, b1=config.b1, b2=config.b2,
+                             eps=config.eps, weight_decay=wd,
+                             mask=decay_mask))
+  else:
+    # Plain Adam keeps the optimiser state of runs from before the option.
+    parts.append(optax.adam(sched, b1=config.b1, b2=config.b2,
+                            eps=config.eps))
   return optax.chain(*parts), sched
+
+
+def decay_mask(params):
+  """True for the arrays weight decay applies to: rank >= 2 (kernels)."""
+  return jax.tree.map(lambda x: x.ndim >= 2, params)

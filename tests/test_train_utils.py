@@ -34,6 +34,29 @@ def test_clip_is_by_value():
   np.testing.assert_allclose(upd["w"], [-1.0, 1.0, 0.0], atol=1e-4)
 
 
+def test_weight_decay_shrinks_kernels_only():
+  cfg = ml_collections.ConfigDict(dict(
+      lr=0.1, warmup_steps=1, div_factor=1.0, final_div_factor=1.0,
+      clip_value=1.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.5))
+  tx, _ = optim.make_optimizer(cfg, total_steps=10)
+  params = {"kernel": jnp.full((2, 3), 2.0), "bias": jnp.full(3, 2.0)}
+  zero = jax.tree.map(jnp.zeros_like, params)
+  upd, _ = tx.update(zero, tx.init(params), params)
+  # No gradient: the kernel decays by lr * wd * p, the bias stays.
+  np.testing.assert_allclose(upd["kernel"], -0.1 * 0.5 * 2.0, rtol=1e-6)
+  np.testing.assert_array_equal(upd["bias"], 0.0)
+  # weight_decay 0 (and configs without the field) is plain Adam.
+  cfg.weight_decay = 0.0
+  a, _ = optim.make_optimizer(cfg, total_steps=10)
+  del cfg.weight_decay
+  b, _ = optim.make_optimizer(cfg, total_steps=10)
+  ref = optax.chain(optax.clip(1.0),
+                    optax.adam(optim.onecycle_schedule(0.1, 10, 1)))
+  for tx in (a, b):
+    assert (jax.tree.structure(tx.init(params))
+            == jax.tree.structure(ref.init(params)))
+
+
 def test_checkpoint_keeps_latest_and_best(tmp_path):
   ck = checkpoint.Checkpointer(tmp_path, keep=1)
   tx = optax.adam(1e-3)
