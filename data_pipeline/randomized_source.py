@@ -90,7 +90,7 @@ class RandomizedDataset:
                draws_per_sequence: int = 7, seed: int = 0,
                validate_on: Sequence[str] = sensors.TRAIN_SET,
                prefetch_workers: int = 1, in_step: bool = False,
-               simulator=None):
+               frames_cache_mb: float = 0.0, simulator=None):
     """Args:
       synthetic: the generated dataset (`sources.SyntheticDataset`) whose
         paper configurations are read as stored.
@@ -104,6 +104,7 @@ class RandomizedDataset:
       in_step: the training split simulates nothing: its frames carry the
         kept frames of their window instead of events, and the training
         step simulates them (`InStepFrames`).
+      frames_cache_mb: with in_step, memory for decoded kept frames (MiB).
       simulator: the simulator module (default `evdg.events.simulator`).
     """
     if (isinstance(draws_per_sequence, bool)
@@ -118,6 +119,7 @@ class RandomizedDataset:
     self.validate_on = tuple(sensors.parse_names(list(validate_on)))
     self.prefetch_workers = int(prefetch_workers)
     self.in_step = bool(in_step)
+    self.frames_cache_mb = float(frames_cache_mb)
     self.resimulated = resimulated_source.ResimulatedDataset(
         self.preset, self.data_dir, simulator=simulator)
 
@@ -132,7 +134,8 @@ class RandomizedDataset:
                seed=int(config.seed),
                validate_on=sensors.parse_names(r["validate_on"]),
                prefetch_workers=int(r["prefetch_workers"]),
-               in_step=bool(r["in_step"]))
+               in_step=bool(r["in_step"]),
+               frames_cache_mb=float(r["frames_cache_mb"]))
 
   @staticmethod
   def problems(config) -> list[str]:
@@ -151,6 +154,10 @@ class RandomizedDataset:
       sensors.parse_names(r["validate_on"])
     except ValueError as e:
       out.append(f"randomize.validate_on: {e}")
+    mb = r["frames_cache_mb"]
+    if (isinstance(mb, bool) or not isinstance(mb, (int, float))
+        or not mb >= 0):
+      out.append(f"randomize.frames_cache_mb={mb!r} must be a number >= 0")
     if not isinstance(r["in_step"], bool):
       out.append(f"randomize.in_step={r['in_step']!r} must be a bool")
     elif r["in_step"]:
@@ -299,7 +306,8 @@ class RandomizedSplit:
     self._resim = data.resimulated.split(split, specs)
     self._frames = None
     if data.in_step:
-      self._frames = InStepFrames(data.preset, split, data.data_dir)
+      self._frames = InStepFrames(data.preset, split, data.data_dir,
+                                  cache_mb=data.frames_cache_mb)
       self.sim_geometry = self._frames.geometry(
           [s for _, s in self._draws.values()])
     elif data.prefetch_workers > 1:
@@ -352,18 +360,24 @@ class InStepFrames:
   `prior_frame` / `prior_time_us` (the frame before the window and its
   time: where a row that starts at k begins its sensor) and `sim_setting`
   (`sim_histogram.Setting` of the draw); the boxes and window times are
-  the dataset's. Readers and decoded chunks are kept in small LRU caches:
-  a stream row reads chunk k + 1 right after chunk k, and the prior frame
-  of window k is the last frame of chunk k.
+  the dataset's. Open readers and decoded chunks are kept in LRU caches:
+  a stream row reads chunk k + 1 right after chunk k, the prior frame of
+  window k is the last frame of chunk k, and with `cache_mb` large enough
+  for the split (~4.1 GB for `small`'s training frames) every chunk is
+  inflated once per run, not at every visit (zlib inflation of ~30 chunks
+  was most of a batch's host time).
   """
 
   READERS = 64  # open frames files (3 FoVs x 108 training scenes in small)
-  CHUNKS = 48  # decoded chunks (~1.2 MB each in small)
+  MIN_CHUNKS = 48  # decoded chunks kept whatever cache_mb (~1.2 MB each)
 
-  def __init__(self, preset, split: str, data_dir: str):
+  def __init__(self, preset, split: str, data_dir: str,
+               cache_mb: float = 0.0):
     self.preset, self.split, self.data_dir = preset, split, data_dir
     self._readers: "collections.OrderedDict" = collections.OrderedDict()
     self._chunks: "collections.OrderedDict" = collections.OrderedDict()
+    self._budget = int(max(float(cache_mb), 0.0) * 2**20)
+    self._bytes = 0
 
   def geometry(self, settings):
     """The `sim_histogram.SimGeometry` of the preset.
@@ -411,9 +425,16 @@ class InStepFrames:
     except resimulation._DAMAGE as e:  # pylint: disable=protected-access
       raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
     self._chunks[key] = a
-    if len(self._chunks) > self.CHUNKS:
-      self._chunks.popitem(last=False)
+    self._bytes += a.nbytes
+    while (len(self._chunks) > self.MIN_CHUNKS
+           and self._bytes > self._budget):
+      self._bytes -= self._chunks.popitem(last=False)[1].nbytes
     return a
+
+  @property
+  def cached_bytes(self) -> int:
+    """Bytes of decoded chunks held now."""
+    return self._bytes
 
   def example(self, rows, base: str, sensor, index: int) -> dict[str, Any]:
     """Label frame `index` of sequence `base` under `sensor` (the schema

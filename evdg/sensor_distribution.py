@@ -241,7 +241,12 @@ def config_dict(settings: Sequence[str] = (), **overrides
       # row's histograms from the kept frames with the row's setting
       # (evdg.events.sim_histogram), carrying the sensor's state along a
       # stream. The mixture must then be "randomized" alone.
-      in_step=False))
+      in_step=False,
+      # Memory (MiB) for the kept frames the in-step training has decoded
+      # (least recently used out): all of `small`'s training frames at its
+      # 3 FoVs take ~4.1 GB decoded, so with this much each chunk is
+      # inflated once per run instead of at every visit. 0 = none kept.
+      frames_cache_mb=4608.0))
   for k, v in overrides.items():
     if k not in cd:
       raise KeyError(f"unknown randomize field {k!r}; known: "

@@ -184,6 +184,32 @@ def test_training_in_the_step_equals_training_on_simulated_events(
                              rtol=1e-6)
 
 
+def test_decoded_frames_are_kept_within_the_memory_budget(kept):
+  """cache_mb bounds the decoded chunks (beyond a floor of MIN_CHUNKS); the
+  examples do not depend on what is cached."""
+  small = _split(kept, settings=("e1",))
+  big = _split(kept, settings=("e1",), frames_cache_mb=64.0)
+  sid = small.sequences(RANDOMIZED)[0]
+  n = small.num_frames(RANDOMIZED, sid)
+  for src in (small, big):
+    src._frames.MIN_CHUNKS = 2  # pylint: disable=protected-access
+  for _ in range(2):  # the second pass reads the chunks big has kept
+    for k in range(n):
+      a, b = (s.frame(RANDOMIZED, sid, k) for s in (small, big))
+      np.testing.assert_array_equal(a["frames"], b["frames"])
+      np.testing.assert_array_equal(a["prior_frame"], b["prior_frame"])
+  # pylint: disable=protected-access
+  held = {s: list(s._frames._chunks.values()) for s in (small, big)}
+  assert len(held[small]) == 2 and len(held[big]) == n + 1  # every chunk
+  for s in (small, big):
+    assert s._frames.cached_bytes == sum(c.nbytes for c in held[s])
+  # pylint: enable=protected-access
+  c = randomized_config.get_config("smoke,in_step")
+  c.randomize.frames_cache_mb = -1.0
+  assert any("frames_cache_mb" in p for p in
+             randomized_source.RandomizedDataset.problems(c))
+
+
 def test_in_step_needs_the_randomized_mixture_alone_and_one_device(kept):
   c = randomized_config.get_config("smoke,in_step")
   assert c.randomize.in_step and c.name.endswith("_in_step")
