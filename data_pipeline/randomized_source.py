@@ -350,12 +350,21 @@ class RandomizedSplit:
     return ex
 
 
+def _nbytes(value) -> int:
+  """Bytes of an array or of (nested tuples of) arrays."""
+  if isinstance(value, tuple):
+    return sum(_nbytes(v) for v in value)
+  return int(value.nbytes)
+
+
 class InStepFrames:
   """The kept frames of a split, window by window, for a training step
   that simulates its own events (`randomize.in_step`).
 
   An example of label frame k carries, instead of events, `frames` (uint8
   [P, Hs, Ws] the frames of its window, the label frame last),
+  `frame_changes` (their `sim_histogram.frame_changes` against the frame
+  before each),
   `frame_times_us` (int64 [P], µs from the sequence's first frame),
   `prior_frame` / `prior_time_us` (the frame before the window and its
   time: where a row that starts at k begins its sensor) and `sim_setting`
@@ -424,12 +433,31 @@ class InStepFrames:
       a = reader.chunk(c)
     except resimulation._DAMAGE as e:  # pylint: disable=protected-access
       raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
-    self._chunks[key] = a
-    self._bytes += a.nbytes
+    self._keep(key, a)
+    return a
+
+  def _changes(self, base: str, sensor, c: int):
+    """Chunk c's frames as `sim_histogram.frame_changes` against their
+    predecessors (the first against chunk c - 1's last frame): what the
+    step's simulation reads, kept so that no batch lists them again."""
+    from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
+    key = ("changes", base, sensor.fov_deg, c)
+    if key in self._chunks:
+      self._chunks.move_to_end(key)
+      return self._chunks[key]
+    frames = self._chunk(base, sensor, c)
+    prior = self._chunk(base, sensor, c - 1)[-1]
+    got = tuple(sim_histogram.frame_changes(
+        np.concatenate([prior[None], frames])))
+    self._keep(key, got)
+    return got
+
+  def _keep(self, key, value) -> None:
+    self._chunks[key] = value
+    self._bytes += _nbytes(value)
     while (len(self._chunks) > self.MIN_CHUNKS
            and self._bytes > self._budget):
-      self._bytes -= self._chunks.popitem(last=False)[1].nbytes
-    return a
+      self._bytes -= _nbytes(self._chunks.popitem(last=False)[1])
 
   @property
   def cached_bytes(self) -> int:
@@ -457,7 +485,9 @@ class InStepFrames:
           f"{layout.frames_command(self.preset.name, sensor.fov_deg, self.data_dir)}")
     prior = self._chunk(base, sensor, index)[-1]
     out = {k: v for k, v in r.items() if k != "events"}
-    out.update(frames=window, frame_times_us=t - times[0],
+    out.update(frames=window,
+               frame_changes=self._changes(base, sensor, index + 1),
+               frame_times_us=t - times[0],
                prior_frame=prior,
                prior_time_us=int(times[off[index + 1] - 1] - times[0]),
                sim_setting=sim_histogram.row_setting(sensor))

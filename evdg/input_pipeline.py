@@ -179,6 +179,12 @@ def input_kind(frames: Sequence[Sequence[dict]]) -> str:
 MIN_CHANGES = 1 << 16
 
 
+def _consecutive(row: Sequence[dict]) -> bool:
+  """Whether each window of a row starts where the one before it ended."""
+  return all(int(b["prior_time_us"]) == int(a["frame_times_us"][-1])
+             for a, b in zip(row, row[1:]))
+
+
 def _sim_block(frames: Sequence[Sequence[dict]],
                min_changes: int = MIN_CHANGES) -> dict[str, np.ndarray]:
   """The `sim` block of a batch of frame examples (`model_input.
@@ -186,10 +192,18 @@ def _sim_block(frames: Sequence[Sequence[dict]],
   its chunk to its last window's label frame, as one list of changes per
   frame (`sim_histogram.batch_deltas`)."""
   from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
-  grays = [np.concatenate([row[0]["prior_frame"][None]]
-                          + [f["frames"] for f in row]) for row in frames]
-  idx, val, _ = sim_histogram.batch_deltas(
-      grays, lambda most: padding.bucket_size(most, min_changes))
+  bucket = lambda most: padding.bucket_size(most, min_changes)
+  if all(_consecutive(row) and "frame_changes" in row[0] for row in frames):
+    # The loader's kept changes: each window's are against the frame
+    # before it, which in a row of consecutive windows is the previous
+    # window's last frame, so they are `batch_deltas` of the joined frames.
+    idx, val, _ = sim_histogram.assemble_deltas(
+        [[d for f in row for d in f["frame_changes"]] for row in frames],
+        frames[0][0]["prior_frame"].size, bucket)
+  else:
+    grays = [np.concatenate([row[0]["prior_frame"][None]]
+                            + [f["frames"] for f in row]) for row in frames]
+    idx, val, _ = sim_histogram.batch_deltas(grays, bucket)
   L, P = len(frames[0]), frames[0][0]["frames"].shape[0]
   size = idx.shape[1]
   setting = lambda field: np.stack([np.asarray(

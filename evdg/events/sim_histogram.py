@@ -397,6 +397,73 @@ def frame_deltas(gray, size: int | None = None):
   return batch_deltas([gray], size)
 
 
+def frame_changes(gray):
+  """Each frame's changed pixels, unpadded: one row of `batch_deltas`.
+
+  Args:
+    gray: uint8 [T, Hs, Ws] consecutive gray frames (T >= 2).
+
+  Returns:
+    T - 1 pairs (idx int32 [n_k] the flat pixels whose level changes from
+    frame k to k + 1, ascending; val uint8 [n_k] their levels at k + 1).
+    They depend on the frames only, so a loader may keep them with the
+    frames (`assemble_deltas` pads and joins the rows of a batch).
+
+  Raises:
+    ValueError: not uint8 [T >= 2, Hs, Ws].
+  """
+  g = np.asarray(gray)
+  if g.dtype != np.uint8 or g.ndim != 3 or g.shape[0] < 2:
+    raise ValueError(f"grays must be uint8 [T >= 2, Hs, Ws], got "
+                     f"{g.dtype} {g.shape}")
+  flat = g.reshape(g.shape[0], -1)
+  out = []
+  for k in range(flat.shape[0] - 1):
+    c = np.flatnonzero(flat[k + 1] != flat[k]).astype(np.int32)
+    out.append((c, flat[k + 1, c]))
+  return out
+
+
+def assemble_deltas(changes, n_pix: int, size=None):
+  """Joins B rows' `frame_changes` into `simulate_rows`' flat lists.
+
+  Args:
+    changes: B lists (one per row) of the same number of (idx, val) pairs.
+    n_pix: N, the sensor pixels of one row (Hs * Ws).
+    size: as `batch_deltas`.
+
+  Returns:
+    As `batch_deltas`.
+
+  Raises:
+    ValueError: rows with different frame counts, or `size` below the
+      largest count.
+  """
+  if not changes or any(len(c) != len(changes[0]) for c in changes):
+    raise ValueError("every row needs the same number of frames, got "
+                     f"{[len(c) for c in changes]}")
+  total = len(changes) * n_pix
+  frames = len(changes[0])
+  n = np.asarray([sum(row[k][0].size for row in changes)
+                  for k in range(frames)], np.int64)
+  most = int(n.max()) if n.size else 0
+  size = most if size is None else int(size(most) if callable(size)
+                                       else size)
+  if size < most:
+    raise ValueError(f"size={size} is below the largest change count "
+                     f"{most}")
+  idx = np.full((frames, size), total, np.int32)
+  val = np.zeros((frames, size), np.uint8)
+  for k in range(frames):
+    at = 0
+    for b, row in enumerate(changes):
+      c, v = row[k]
+      idx[k, at:at + c.size] = c + b * n_pix
+      val[k, at:at + c.size] = v
+      at += c.size
+  return idx, val, n
+
+
 def batch_deltas(grays, size=None):
   """`frame_deltas` of B rows as one flat list per frame (`simulate_rows`'
   input): row b's pixel i is entry b * N + i, so the list is as long as the
@@ -406,7 +473,8 @@ def batch_deltas(grays, size=None):
   counts (each pixel appears once per frame, and saturating increments
   commute), and ascending pixels keep the state's gathers local (sorting
   them by the size of the change, to group those that cross, measured
-  slower).
+  slower). `frame_changes` + `assemble_deltas` are the two halves, for a
+  loader that keeps each chunk's changes.
 
   Args:
     grays: B uint8 [T, Hs, Ws] frame sequences (the same T, Hs and Ws).
@@ -425,32 +493,8 @@ def batch_deltas(grays, size=None):
   if not rows or any(g.shape != rows[0].shape for g in rows):
     raise ValueError("grays must be B >= 1 uint8 [T, Hs, Ws] arrays of one "
                      f"shape, got {[g.shape for g in rows]}")
-  if rows[0].dtype != np.uint8 or rows[0].ndim != 3 or rows[0].shape[0] < 2:
-    raise ValueError(f"grays must be uint8 [T >= 2, Hs, Ws], got "
-                     f"{rows[0].dtype} {rows[0].shape}")
-  n_pix = rows[0][0].size
-  total = len(rows) * n_pix
-  flat = [g.reshape(g.shape[0], -1) for g in rows]
-  # changed[k][b]: row b's pixels that change from frame k to k + 1; the
-  # padded arrays are written once, straight from these.
-  changed = [[np.flatnonzero(f[k + 1] != f[k]) for f in flat]
-             for k in range(rows[0].shape[0] - 1)]
-  n = np.asarray([sum(c.size for c in ck) for ck in changed], np.int64)
-  most = int(n.max())
-  size = most if size is None else int(size(most) if callable(size)
-                                       else size)
-  if size < most:
-    raise ValueError(f"size={size} is below the largest change count "
-                     f"{most}")
-  idx = np.full((n.size, size), total, np.int32)
-  val = np.zeros((n.size, size), np.uint8)
-  for k, ck in enumerate(changed):
-    at = 0
-    for b, c in enumerate(ck):
-      idx[k, at:at + c.size] = c + b * n_pix
-      val[k, at:at + c.size] = flat[b][k + 1, c]
-      at += c.size
-  return idx, val, n
+  return assemble_deltas([frame_changes(g) for g in rows], rows[0][0].size,
+                         size)
 
 
 def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,

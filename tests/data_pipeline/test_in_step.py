@@ -200,10 +200,26 @@ def test_decoded_frames_are_kept_within_the_memory_budget(kept):
       np.testing.assert_array_equal(a["prior_frame"], b["prior_frame"])
   # pylint: disable=protected-access
   held = {s: list(s._frames._chunks.values()) for s in (small, big)}
-  assert len(held[small]) == 2 and len(held[big]) == n + 1  # every chunk
+  assert len(held[small]) == 2
+  # Every chunk's frames, and the changes of every window's chunk.
+  assert sum(isinstance(c, np.ndarray) for c in held[big]) == n + 1
+  assert sum(isinstance(c, tuple) for c in held[big]) == n
   for s in (small, big):
-    assert s._frames.cached_bytes == sum(c.nbytes for c in held[s])
+    assert s._frames.cached_bytes == sum(
+        randomized_source._nbytes(c) for c in held[s])
   # pylint: enable=protected-access
+  # The kept changes give the sim block that listing the frames gives, for
+  # rows of consecutive windows and (falling back) for a row that is not.
+  rows = [[big.frame(RANDOMIZED, sid, k + l) for l in range(3)]
+          for k in (0, 4)]
+  rows.append([rows[0][0], rows[1][1], rows[1][2]])
+  for grid in (rows[:2], rows):
+    plain = [[{k: v for k, v in f.items() if k != "frame_changes"}
+              for f in row] for row in grid]
+    a, b = (input_pipeline.collate(g, 8, {RANDOMIZED: 0})["sim"]
+            for g in (grid, plain))
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k])
   c = randomized_config.get_config("smoke,in_step")
   c.randomize.frames_cache_mb = -1.0
   assert any("frames_cache_mb" in p for p in
