@@ -372,9 +372,10 @@ class InStepFrames:
   the dataset's. Open readers and decoded chunks are kept in LRU caches:
   a stream row reads chunk k + 1 right after chunk k, the prior frame of
   window k is the last frame of chunk k, and with `cache_mb` large enough
-  for the split (~4.1 GB for `small`'s training frames) every chunk is
-  inflated once per run, not at every visit (zlib inflation of ~30 chunks
-  was most of a batch's host time).
+  for the split (~8.3 GB for `small`'s training frames and their changes)
+  every chunk is inflated and listed once per run, not at every visit
+  (zlib inflation of ~30 chunks and listing their changes were most of a
+  batch's host time).
   """
 
   READERS = 64  # open frames files (3 FoVs x 108 training scenes in small)

@@ -242,11 +242,13 @@ def config_dict(settings: Sequence[str] = (), **overrides
       # (evdg.events.sim_histogram), carrying the sensor's state along a
       # stream. The mixture must then be "randomized" alone.
       in_step=False,
-      # Memory (MiB) for the kept frames the in-step training has decoded
-      # (least recently used out): all of `small`'s training frames at its
-      # 3 FoVs take ~4.1 GB decoded, so with this much each chunk is
-      # inflated once per run instead of at every visit. 0 = none kept.
-      frames_cache_mb=4608.0))
+      # Memory (MiB) for what the in-step training has decoded: the kept
+      # frames and their changed pixels, least recently used out (a floor
+      # of 48 chunks is always kept). All of `small`'s training split at
+      # its 3 FoVs takes ~8.3 GB (frames 3.6, changes 4.7: at dusk and
+      # night read noise changes half the pixels, 5 bytes each); with 8192
+      # every chunk is decoded and listed once per run.
+      frames_cache_mb=2048.0))
   for k, v in overrides.items():
     if k not in cd:
       raise KeyError(f"unknown randomize field {k!r}; known: "
