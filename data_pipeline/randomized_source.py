@@ -379,7 +379,9 @@ class InStepFrames:
   """
 
   READERS = 64  # open frames files (3 FoVs x 108 training scenes in small)
-  MIN_CHUNKS = 48  # decoded chunks kept whatever cache_mb (~1.2 MB each)
+  # Cache entries kept whatever cache_mb: a chunk's frames (~1.2 MB in
+  # small) or its changes; a batch of 4 rows x 3 windows reads ~28.
+  MIN_CHUNKS = 48
 
   def __init__(self, preset, split: str, data_dir: str,
                cache_mb: float = 0.0):

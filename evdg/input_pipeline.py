@@ -193,7 +193,8 @@ def _sim_block(frames: Sequence[Sequence[dict]],
   frame (`sim_histogram.batch_deltas`)."""
   from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
   bucket = lambda most: padding.bucket_size(most, min_changes)
-  if all(_consecutive(row) and "frame_changes" in row[0] for row in frames):
+  if all(_consecutive(row) and all("frame_changes" in f for f in row)
+         for row in frames):
     # The loader's kept changes: each window's are against the frame
     # before it, which in a row of consecutive windows is the previous
     # window's last frame, so they are `batch_deltas` of the joined frames.

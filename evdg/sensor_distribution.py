@@ -244,7 +244,7 @@ def config_dict(settings: Sequence[str] = (), **overrides
       in_step=False,
       # Memory (MiB) for what the in-step training has decoded: the kept
       # frames and their changed pixels, least recently used out (a floor
-      # of 48 chunks is always kept). All of `small`'s training split at
+      # of 48 entries is always kept). All of `small`'s training split at
       # its 3 FoVs takes ~8.3 GB (frames 3.6, changes 4.7: at dusk and
       # night read noise changes half the pixels, 5 bytes each); with 8192
       # every chunk is decoded and listed once per run.

@@ -90,9 +90,8 @@ min of steps plus ~3 min per run of compilation, validation and evaluation
 times; the study records each run's wall time, see docs/study.md).
 Measured the same day, quiet: the six RVT runs (static and joint, 3 seeds)
 took 586-632 s each, 1 h 00 min in all, so the whole study should take
-~2.3 h with SSMS at 1.31x. On the
-2-core Intel Xeon machine steps cost about twice as much: pass --steps
-(~2500 there).
+~2.3 h with SSMS at 1.31x. On the 2-core Intel Xeon machine steps cost
+about twice as much: pass --steps (~2500 there).
 
 In general a budget of T minutes, a build of D minutes and N seeds allow
 about
