@@ -202,22 +202,97 @@ def is_finished(workdir) -> bool:
 RUN_TIME_FILE = "study_run_time.json"
 
 
-def recorded_time(workdir) -> float | None:
-  """The wall seconds `run_all` recorded for a finished run (None if it ran
-  outside the study or before the record existed)."""
+# While a run trains, its record is rewritten every HEARTBEAT_S seconds with
+# "complete": false, so a study killed mid-run (even by SIGKILL) loses at
+# most that much of the run's time, and the invocation that resumes the run
+# adds its own seconds to the earlier ones.
+HEARTBEAT_S = 30.0
+
+
+def _read_record(workdir) -> dict | None:
   f = pathlib.Path(workdir) / RUN_TIME_FILE
   try:
-    return float(json.loads(f.read_text())["wall_s"])
+    rec = json.loads(f.read_text())
+    rec["wall_s"] = float(rec["wall_s"])
+    return rec
   except (OSError, ValueError, KeyError, TypeError):
     return None
+
+
+def recorded_time(workdir) -> float | None:
+  """The wall seconds `run_all` recorded for a finished run, summed over
+  the invocations that trained it (None if it ran outside the study, before
+  the record existed, or its record is incomplete: the run is unfinished)."""
+  rec = _read_record(workdir)
+  if rec is None or not rec.get("complete", True):
+    return None
+  return rec["wall_s"]
+
+
+def _earlier_seconds(workdir) -> tuple[float, int]:
+  """(seconds, invocations) that earlier, interrupted invocations spent on
+  an unfinished run (0, 0 without a record)."""
+  rec = _read_record(workdir)
+  if rec is None or rec.get("complete", True):
+    # No record, or a complete one left by a run whose results.json was
+    # since removed: the run starts its account again.
+    return 0.0, 0
+  return rec["wall_s"], int(rec.get("invocations", 1))
+
+
+def _write_record(workdir, wall_s: float, invocations: int,
+                  complete: bool) -> None:
+  wd = pathlib.Path(workdir)
+  wd.mkdir(parents=True, exist_ok=True)
+  tmp = wd / (RUN_TIME_FILE + ".tmp")
+  tmp.write_text(json.dumps({
+      "wall_s": wall_s, "complete": complete, "invocations": invocations,
+      "finished" if complete else "updated":
+          time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+      "cpu": _cpu_name(), "cores": os.cpu_count()}))
+  tmp.replace(wd / RUN_TIME_FILE)  # atomic: a kill never leaves half a file
+
+
+def _run_timed(cmd, workdir, env, heartbeat_s: float = HEARTBEAT_S) -> float:
+  """Runs `cmd` to completion, keeping `workdir`'s time record current.
+
+  Returns the run's wall seconds over all its invocations (this one plus
+  the interrupted earlier ones).
+
+  Raises:
+    subprocess.CalledProcessError: the command failed (its seconds stay in
+      the record, marked incomplete).
+  """
+  earlier, n = _earlier_seconds(workdir)
+  t0 = time.perf_counter()
+  proc = subprocess.Popen(cmd, cwd=REPO, env=env)
+  try:
+    while True:
+      try:
+        rc = proc.wait(timeout=heartbeat_s)
+        break
+      except subprocess.TimeoutExpired:
+        _write_record(workdir, earlier + time.perf_counter() - t0, n + 1,
+                      complete=False)
+  finally:
+    if proc.poll() is None:  # interrupted here (e.g. Ctrl-C): stop the run
+      proc.terminate()
+      proc.wait()
+    wall = earlier + time.perf_counter() - t0
+    done = proc.returncode == 0
+    _write_record(workdir, wall, n + 1, complete=done)
+  if rc != 0:
+    raise subprocess.CalledProcessError(rc, cmd)
+  return wall
 
 
 def run_all(runs: Sequence[dict[str, Any]], base, log=print
             ) -> dict[str, float | None]:
   """Runs every unfinished run (sequentially, in a subprocess each).
 
-  A run that finishes here gets `<workdir>/study_run_time.json` (its wall
-  seconds, the date and the CPU), which later invocations read back.
+  Each run started here keeps `<workdir>/study_run_time.json` (its wall
+  seconds summed over the invocations that trained it, the date and the
+  CPU) current while it trains; later invocations read it back.
 
   Returns:
     {run name: wall seconds of the run -- measured now, or recorded when an
@@ -242,13 +317,7 @@ def run_all(runs: Sequence[dict[str, Any]], base, log=print
       continue
     cmd = command(r, base.resolve())
     log("[study] " + " ".join(cmd))
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=REPO, env=env)
-    times[r["name"]] = time.perf_counter() - t0
-    (wd / RUN_TIME_FILE).write_text(json.dumps({
-        "wall_s": times[r["name"]],
-        "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-        "cpu": _cpu_name(), "cores": os.cpu_count()}))
+    times[r["name"]] = _run_timed(cmd, wd, env)
     log(f"[study] {r['name']}: {times[r['name']] / 60:.1f} min")
   return times
 

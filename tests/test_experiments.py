@@ -271,6 +271,40 @@ def test_study_time_recorded_per_run_survives_resumption(tmp_path):
       "run_seconds"] == times
 
 
+def test_study_run_time_adds_interrupted_invocations(tmp_path):
+  """A run's time record is kept current while it trains (so a kill loses
+  at most a heartbeat) and the invocation that resumes it adds its seconds
+  to the earlier ones; a failed run stays incomplete, not reported."""
+  wd = tmp_path / "run"
+  rec = wd / paper_study.RUN_TIME_FILE
+  # The child checks that the heartbeat wrote an incomplete record while it
+  # was still running, and exits 3 otherwise.
+  probe = [sys.executable, "-c",
+           "import json, sys, time; time.sleep(0.6); "
+           f"r = json.load(open({str(rec)!r})); "
+           "sys.exit(0 if r['complete'] is False else 3)"]
+  # As if an earlier invocation was killed after 100 s.
+  wd.mkdir()
+  rec.write_text(json.dumps({"wall_s": 100.0, "complete": False,
+                             "invocations": 1}))
+  assert paper_study.recorded_time(wd) is None
+  wall = paper_study._run_timed(probe, wd, dict(os.environ), heartbeat_s=0.1)
+  assert 100.6 <= wall < 130
+  r = json.loads(rec.read_text())
+  assert r["complete"] and r["invocations"] == 2 and r["wall_s"] == wall
+  assert paper_study.recorded_time(wd) == wall
+  # A complete record left by a run whose results were removed: the new
+  # run starts its account from zero.
+  fail = [sys.executable, "-c", "import sys, time; time.sleep(0.2); "
+          "sys.exit(5)"]
+  with pytest.raises(subprocess.CalledProcessError):
+    paper_study._run_timed(fail, wd, dict(os.environ), heartbeat_s=0.05)
+  r = json.loads(rec.read_text())
+  assert not r["complete"] and r["invocations"] == 1
+  assert 0.2 <= r["wall_s"] < 30
+  assert paper_study.recorded_time(wd) is None
+
+
 def _synthetic_seeded(tmp_path, seeds=2, models=None):
   """Four models x `seeds` evaluated runs with match records: a detector
   that finds the one box of each frame in some sequences (more for joint
