@@ -348,11 +348,13 @@ def run_needs(config, mixture: Sequence[str],
 
   Returns:
     {name: splits}: train and validation of the mixture, `eval.split` of
-    the evaluated configurations (the union for one in both). On `small`,
-    the default run's 7 evaluation-only configurations then need no
-    train and validation scenes: 42 % less to render and simulate.
+    the evaluated configurations (the union for one in both; nothing for
+    them when `eval.at_end` is off: the run never reads that split). On
+    `small`, the default run's 7 evaluation-only configurations then need
+    no train and validation scenes: 42 % less to render and simulate.
   """
   split = config.eval.get("split", "test")
+  evaluated = evaluated if config.eval.get("at_end", True) else ()
   return layout.merge_needs({n: TRAIN_SPLITS for n in mixture},
                             {n: (split,) for n in evaluated})
 

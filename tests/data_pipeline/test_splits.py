@@ -277,6 +277,11 @@ def test_run_needs_of_the_default_run():
                  "--configs=base --splits=train,validation && python -m "
                  "data_pipeline.generate --preset=small --configs=e2 "
                  "--splits=validation")
+  # A run that skips the final evaluation reads no test (or other
+  # eval.split) scenes, so none are built for it.
+  c.eval.at_end = False
+  needs = sources.run_needs(c, mixture, evaluation.config_names(c))
+  assert needs == {n: presets.SPLITS[:2] for n in sensors.TRAIN_SET}
 
 
 def test_stats_skip_configurations_without_the_split(tmp_path, capsys):
