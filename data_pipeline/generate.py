@@ -89,6 +89,7 @@ import numpy as np
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
+from data_pipeline import workers as workers_lib
 from evdg import cli
 from evdg import sensors as sensors_lib
 from evdg.events.types import empty_events
@@ -681,7 +682,8 @@ def _units_in_workers(p, units, raw_dir, workers, bar, frames_dir):
   # spawn: JAX must not be forked; each worker imports and compiles once.
   ctx = multiprocessing.get_context("spawn")
   with ctx.Manager() as manager, cf.ProcessPoolExecutor(
-      workers, mp_context=ctx) as ex:
+      workers, mp_context=ctx, initializer=workers_lib.exit_with_parent,
+      initargs=(os.getpid(),)) as ex:
     ticks = manager.Queue()  # per-label-frame progress from the workers
     futures = {ex.submit(_do_unit, p.name, u, raw_dir, None, None,
                          _Tick(ticks, 1 + len(u.configs)), frames_dir): u

@@ -35,6 +35,7 @@ from data_pipeline import presets as presets_lib
 from data_pipeline import reader
 from data_pipeline import resimulation
 from data_pipeline import schema
+from data_pipeline import workers as workers_lib
 from evdg import errors
 from evdg import sensors as sensors_lib
 
@@ -293,7 +294,10 @@ class ResimulatedSplit:
     # spawn, not fork: the parent may hold JAX's threads.
     with concurrent.futures.ProcessPoolExecutor(
         min(workers, len(todo)),
-        mp_context=multiprocessing.get_context("spawn")) as pool:
+        mp_context=multiprocessing.get_context("spawn"),
+        # A killed parent takes its workers with it (data_pipeline.workers).
+        initializer=workers_lib.exit_with_parent,
+        initargs=(os.getpid(),)) as pool:
       futures = [pool.submit(resimulation.resimulate_windows, d.preset.name,
                              self._split, sid, self._sensor(config),
                              d.data_dir) for config, sid in todo]
