@@ -46,6 +46,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import time
@@ -344,6 +345,17 @@ def time_summary(times: dict[str, float | None]) -> str:
           f"{int(total // 3600)} h {int(total % 3600 // 60):02d} min of "
           "training and evaluation in all (summed over the runs, whichever "
           "invocation ran them; the dataset build is not included).")
+  per_model = {}
+  for n, t in times.items():
+    if t is not None:
+      # Seeded runs are named <model>_s<seed> (`study_runs`).
+      m = re.sub(r"_s\d+$", "", n)
+      k, total_m = per_model.get(m, (0, 0.0))
+      per_model[m] = (k + 1, total_m + t)
+  if len(per_model) > 1:
+    text += " Per model: " + ", ".join(
+        f"{m} {k} run{'s' if k > 1 else ''} {t / 60:.0f} min"
+        for m, (k, t) in per_model.items()) + "."
   if missing:
     text += " No record: " + ", ".join(missing) + "."
   return text

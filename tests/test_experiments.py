@@ -263,7 +263,14 @@ def test_study_time_recorded_per_run_survives_resumption(tmp_path):
                    "ssms_static": None, "ssms_joint": 2700.0}
   text = paper_study.time_summary(times)
   assert text.startswith("Time: 2 of 4 runs recorded, 1 h 15 min ")
+  assert "Per model: rvt_static 1 run 30 min, ssms_joint 1 run 45 min." in text
   assert text.endswith("No record: rvt_joint, ssms_static.")
+  # Seeds of one model are summed under the model's name.
+  seeded = paper_study.time_summary({"rvt_joint_s0": 600.0,
+                                     "rvt_joint_s1": 660.0,
+                                     "ssms_joint_s0": 900.0})
+  assert "Per model: rvt_joint 2 runs 21 min, ssms_joint 1 run 15 min." in (
+      seeded)
   md = paper_study.write_study(wds, tmp_path, "smoke", times, figures=False,
                                log=lambda _: None)
   assert text in md
