@@ -89,9 +89,10 @@ run). So one seed of the four models is ~2 x 5000 x (0.137 + 0.18) s = 53
 min of steps plus ~3 min per run of compilation, validation and evaluation
 (~65 min), and --seeds=3 ~3.3 h with the build (estimated from those step
 times; the study records each run's wall time, see docs/study.md).
-Measured the same day, quiet: the six RVT runs (static and joint, 3 seeds)
-took 586-632 s each, 1 h 00 min in all, so the whole study should take
-~2.3 h with SSMS at 1.31x. On the 2-core Intel Xeon machine steps cost
+Measured the same day, quiet, one run at a time: the whole study took
+2 h 33 min (RVT runs 586-632 s each, SSMS runs 14.7-16.3 min, 1.56x RVT:
+more than the 1.31x of the side-by-side probe), plus the build. On the
+2-core Intel Xeon machine steps cost
 about twice as much: pass --steps (~2500 there).
 
 In general a budget of T minutes, a build of D minutes and N seeds allow
