@@ -43,6 +43,7 @@ Presets (the config argument after the colon, plus field overrides):
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pathlib
@@ -90,10 +91,11 @@ min of steps plus ~3 min per run of compilation, validation and evaluation
 (~65 min), and --seeds=3 ~3.3 h with the build (estimated from those step
 times; the study records each run's wall time, see docs/study.md).
 Measured the same day, quiet, one run at a time: the whole study took
-2 h 33 min (RVT runs 586-632 s each, SSMS runs 14.7-16.3 min, 1.56x RVT:
-more than the 1.31x of the side-by-side probe), plus the build. On the
-2-core Intel Xeon machine steps cost
-about twice as much: pass --steps (~2500 there).
+2 h 33 min (RVT runs 586-632 s each, SSMS runs 14.7-16.3 min in a later
+quiet sitting, ~1.56x: more than the 1.31x of the side-by-side probe),
+plus the build. On the
+2-core Intel Xeon machine steps cost about twice as much: pass --steps
+(~2500 there).
 
 In general a budget of T minutes, a build of D minutes and N seeds allow
 about
@@ -281,8 +283,7 @@ def _run_timed(cmd, workdir, env, heartbeat_s: float = HEARTBEAT_S) -> float:
       proc.terminate()
       proc.wait()
     wall = earlier + time.perf_counter() - t0
-    done = proc.returncode == 0
-    _write_record(workdir, wall, n + 1, complete=done)
+    _write_record(workdir, wall, n + 1, complete=proc.returncode == 0)
   if rc != 0:
     raise subprocess.CalledProcessError(rc, cmd)
   return wall
@@ -324,6 +325,7 @@ def run_all(runs: Sequence[dict[str, Any]], base, log=print
   return times
 
 
+@functools.cache  # the heartbeat asks every 30 s; the CPU does not change
 def _cpu_name() -> str:
   """The CPU's model name (Linux), or the platform's processor string."""
   try:
