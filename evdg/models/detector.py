@@ -73,6 +73,8 @@ class RecurrentDetector(nn.Module):
       blocks (RVT and SSMS: 1e-5).
     fpn_stages: the backbone stages the neck fuses, see check_fpn_stages
       ((2, 3, 4) = strides 8 / 16 / 32, RVT and SSMS).
+    head_hidden: hidden channels of the YOLOX head; 0 = RVT's rule,
+      256 * C_last / 1024 (64 for RVT-T, 32 for the E = 16 CPU model).
   """
   num_classes: int
   embed_dim: int
@@ -85,6 +87,7 @@ class RecurrentDetector(nn.Module):
   s5_kwargs: Any = None
   layer_scale_init: float = attention_lib.LAYER_SCALE_INIT
   fpn_stages: Tuple[int, ...] = FPN_STAGES
+  head_hidden: int = 0
 
   @property
   def head_strides(self) -> Tuple[int, ...]:
@@ -175,7 +178,9 @@ class RecurrentDetector(nn.Module):
     p = pafpn.YOLOPAFPN(in_channels=chans, depth=self.fpn_depth,
                         name="fpn")(flat, train)
     raw = yolox_head.YOLOXHead(
-        num_classes=self.num_classes, width=chans[-1] / 1024,
+        num_classes=self.num_classes,
+        width=(self.head_hidden / 256 if self.head_hidden
+               else chans[-1] / 1024),
         in_channels=chans, strides=self.head_strides, name="head")(p, train)
     return raw.reshape((l, b) + raw.shape[1:]), new_state
 
@@ -186,7 +191,8 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
   Args:
     config: ConfigDict with `num_classes`, `backbone` (embed_dim, dim_head,
       partition_split, in_channels, temporal, lstm_scan, s5) and `fpn`
-      (depth; stages, default (2, 3, 4)).
+      (depth; stages, default (2, 3, 4)); optional `head.hidden` (0 =
+      RVT's width rule).
   Returns:
     An unbound RecurrentDetector.
   """
@@ -199,6 +205,11 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
       or not np.isfinite(ls_init) or ls_init < 0):
     raise ValueError("backbone.layer_scale_init must be a finite number >= "
                      f"0, got {ls_init!r}")
+  head = config.get("head", None)
+  hidden = 0 if head is None else head.get("hidden", 0)
+  if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 0:
+    raise ValueError(f"head.hidden must be an int >= 0 (0 = RVT's width "
+                     f"rule), got {hidden!r}")
   s5_kwargs = None
   if bb.temporal == "s5":
     s5_kwargs = dict(bb.s5.to_dict())
@@ -209,7 +220,8 @@ def from_config(config: ml_collections.ConfigDict) -> RecurrentDetector:
       in_channels=int(bb.in_channels), temporal=bb.temporal,
       lstm_scan=bool(bb.lstm_scan), s5_kwargs=s5_kwargs,
       layer_scale_init=float(ls_init),
-      fpn_stages=check_fpn_stages(config.fpn.get("stages", FPN_STAGES)))
+      fpn_stages=check_fpn_stages(config.fpn.get("stages", FPN_STAGES)),
+      head_hidden=hidden)
 
 
 def param_count(variables: Any) -> int:

@@ -88,6 +88,10 @@ def get(name: str, num_classes: int = 2,
   # Backbone stages the neck fuses: (2, 3, 4) = strides 8 / 16 / 32 (RVT,
   # SSMS); (1, 2, 3) = strides 4 / 8 / 16 for very small objects.
   c.fpn.stages = (2, 3, 4)
+
+  c.head = ml_collections.ConfigDict()
+  # Hidden channels of the YOLOX head; 0 = RVT's rule, 256 * C4 / 1024.
+  c.head.hidden = 0
   return c
 
 

@@ -5,6 +5,7 @@ import functools
 import chex
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 
@@ -248,6 +249,33 @@ def test_fpn_stages_move_the_head_to_strides_4_8_16():
   for bad in ((1, 2), (2, 3, 5), (0, 1, 2), (1, 3, 4), (2, 4, 3)):
     cfg.fpn.stages = bad
     with pytest.raises(ValueError, match="fpn.stages"):
+      det.from_config(cfg)
+
+
+def test_head_hidden_sets_the_head_width():
+  """head.hidden sets the YOLOX head's hidden channels (every stem and
+  branch convolution); 0 keeps RVT's rule, 256 * C4 / 1024 (the tiny
+  model's C4 = 64 gives 16); negative or non-int values are refused."""
+  cfg = presets.get("rvt_tiny", num_classes=2)
+  assert cfg.head.hidden == 0
+  x = _inputs(jax.random.key(3), 1)
+
+  def head_widths(cfg):
+    model = det.from_config(cfg)
+    s0 = model.initial_state(B, H, W)
+    shapes = jax.eval_shape(lambda: model.init(
+        jax.random.key(0), x, s0, jnp.ones((1, B), bool)))["params"]["head"]
+    return {name: leaf["bn"]["scale"].shape[-1] for name, leaf in shapes.items()
+            if name.startswith(("stems_", "cls_convs_", "reg_convs_"))}
+
+  widths = head_widths(cfg)
+  assert len(widths) == 3 * 5 and set(widths.values()) == {16}
+  cfg.head.hidden = 40
+  widths = head_widths(cfg)
+  assert len(widths) == 15 and set(widths.values()) == {40}
+  for bad in (-1, 2.5, True):
+    cfg.head = ml_collections.ConfigDict({"hidden": bad})
+    with pytest.raises(ValueError, match="head.hidden"):
       det.from_config(cfg)
 
 
