@@ -296,11 +296,13 @@ def _augment(zoom: bool = True) -> ml_collections.ConfigDict:
   g.random = ml_collections.ConfigDict(dict(
       enabled=True, prob_hflip=0.5, prob_zoom=0.8, zoom_in_weight=8.0,
       zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
-      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0,
+      prob_shift=0.0, shift_max=0.0))
   g.stream = ml_collections.ConfigDict(dict(
       enabled=True, prob_hflip=0.5, prob_zoom=0.5, zoom_in_weight=0.0,
       zoom_out_weight=2.0, zoom_in_min=1.0, zoom_in_max=1.5,
-      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0))
+      zoom_out_min=1.0, zoom_out_max=1.2, min_box_size=1.0,
+      prob_shift=0.0, shift_max=0.0))
   if not zoom:
     g.random.prob_zoom = g.stream.prob_zoom = 0.0
   return g

@@ -11,6 +11,12 @@ P(in) = 0.64, P(out) = 0.16, P(none) = 0.2):
             pasted on zeros at a uniform top-left corner.
 RVT's streaming mode uses p_zoom = 0.5 with zoom-out only: `STREAM_CONFIG`.
 
+Beyond RVT, a sample that draws no zoom may be translated instead (p =
+`prob_shift`, off by default): the frame moves by whole pixels (dy, dx),
+each uniform in [-round(shift_max * size), round(shift_max * size)], onto
+zeros, as a camera aimed slightly elsewhere would see it. Unlike a zoom it
+keeps every vehicle's size, speed and events per pixel.
+
 Conventions. Histograms are [L, H, W, C] (NHWC per step), any dtype. Boxes
 are float32 (x, y, w, h) in continuous pixel coordinates: pixel (i, j) covers
 [j, j + 1) x [i, i + 1), a box covers [x, x + w) x [y, y + h). Every output
@@ -37,8 +43,8 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
-# Zoom modes in the sampled parameters.
-NONE, ZOOM_IN, ZOOM_OUT = 0, 1, 2
+# Modes in the sampled parameters.
+NONE, ZOOM_IN, ZOOM_OUT, SHIFT = 0, 1, 2, 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,9 +60,11 @@ class AugmentConfig:
   zoom_out_min: float = 1.0
   zoom_out_max: float = 1.2
   min_box_size: float = 1.0       # px; smaller boxes become invalid.
+  prob_shift: float = 0.0         # P(translation | no zoom drawn).
+  shift_max: float = 0.0          # Largest shift, fraction of H and of W.
 
   def __post_init__(self):
-    for name in ("prob_hflip", "prob_zoom"):
+    for name in ("prob_hflip", "prob_zoom", "prob_shift"):
       v = getattr(self, name)
       if not 0.0 <= v <= 1.0:
         raise ValueError(f"{name} must be in [0, 1], got {v}")
@@ -73,6 +81,8 @@ class AugmentConfig:
                          f"[{lo}, {hi}]")
     if self.min_box_size < 0:
       raise ValueError(f"min_box_size must be >= 0, got {self.min_box_size}")
+    if not 0.0 <= self.shift_max < 1.0:
+      raise ValueError(f"shift_max must be in [0, 1), got {self.shift_max}")
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "AugmentConfig":
@@ -125,9 +135,10 @@ def sample_params(key: jax.Array, boxes: jax.Array, valid: jax.Array,
     config: the probabilities and ranges.
 
   Returns:
-    dict of scalars: 'flip' bool; 'mode' int32 (NONE, ZOOM_IN, ZOOM_OUT);
-    'win_h', 'win_w' int32 window size (H, W when no zoom); 'y0', 'x0' int32
-    window top-left (the crop for zoom-in, the paste for zoom-out).
+    dict of scalars: 'flip' bool; 'mode' int32 (NONE, ZOOM_IN, ZOOM_OUT,
+    SHIFT); 'win_h', 'win_w' int32 window size (H, W when no zoom); 'y0',
+    'x0' int32 window top-left (the crop for zoom-in, the paste for
+    zoom-out, the signed shift for SHIFT).
   """
   boxes, valid = jnp.asarray(boxes, jnp.float32), jnp.asarray(valid, bool)
   k = jax.random.split(key, 8)
@@ -156,6 +167,16 @@ def sample_params(key: jax.Array, boxes: jax.Array, valid: jax.Array,
   out_x0 = jnp.minimum(out_x0, width - win_w.astype(jnp.int32))
   y0 = jnp.where(mode == ZOOM_IN, in_y0, jnp.where(mode == ZOOM_OUT, out_y0, 0))
   x0 = jnp.where(mode == ZOOM_IN, in_x0, jnp.where(mode == ZOOM_OUT, out_x0, 0))
+  if config.prob_shift > 0 and config.shift_max > 0:
+    # Its own key (k[7]), so the other draws stay those of RVT's recipe.
+    ks = jax.random.split(k[7], 3)
+    do_shift = (mode == NONE) & (jax.random.uniform(ks[0]) < config.prob_shift)
+    def offset(key, size):
+      most = round(config.shift_max * size)
+      return jax.random.randint(key, (), -most, most + 1, jnp.int32)
+    mode = jnp.where(do_shift, SHIFT, mode).astype(jnp.int32)
+    y0 = jnp.where(do_shift, offset(ks[1], height), y0)
+    x0 = jnp.where(do_shift, offset(ks[2], width), x0)
   return {"flip": flip, "mode": mode, "win_h": win_h.astype(jnp.int32),
           "win_w": win_w.astype(jnp.int32), "y0": y0.astype(jnp.int32),
           "x0": x0.astype(jnp.int32)}
@@ -179,13 +200,19 @@ def _axis_map(mode, start, win, size):
                         size - 1)
   inside_out = (rel >= 0) & (rel < win_f)
   ident = jnp.arange(size, dtype=jnp.int32)
+  # Shift: output i samples i - start (start signed), zeros outside.
+  src_shift = ident - start
+  inside_shift = (src_shift >= 0) & (src_shift < size)
   src = jnp.where(mode == ZOOM_IN, src_in,
-                  jnp.where(mode == ZOOM_OUT, src_out, ident))
-  inside = jnp.where(mode == ZOOM_OUT, inside_out, True)
+                  jnp.where(mode == ZOOM_OUT, src_out,
+                            jnp.where(mode == SHIFT, src_shift, ident)))
+  inside = jnp.where(mode == ZOOM_OUT, inside_out,
+                     jnp.where(mode == SHIFT, inside_shift, True))
   scale = jnp.where(mode == ZOOM_IN, size / win_f,
                     jnp.where(mode == ZOOM_OUT, win_f / size, 1.0))
   offset = jnp.where(mode == ZOOM_IN, -start_f * size / win_f,
-                     jnp.where(mode == ZOOM_OUT, start_f, 0.0))
+                     jnp.where((mode == ZOOM_OUT) | (mode == SHIFT), start_f,
+                               0.0))
   return jnp.clip(src, 0, size - 1), inside, scale, offset
 
 

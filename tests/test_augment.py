@@ -14,6 +14,7 @@ L, H, W, M = 3, 24, 40, 4
 FLIP_ONLY = augment.AugmentConfig(prob_hflip=1.0, prob_zoom=0.0)
 ZOOM_IN = augment.AugmentConfig(prob_zoom=1.0, zoom_out_weight=0.0)
 ZOOM_OUT = augment.AugmentConfig(prob_zoom=1.0, zoom_in_weight=0.0)
+SHIFT = augment.AugmentConfig(prob_zoom=0.0, prob_shift=1.0, shift_max=0.25)
 
 
 def _boxes(rng):
@@ -64,7 +65,8 @@ def _batched(config):
   return jax.jit(batch)
 
 
-@pytest.mark.parametrize("config", [augment.RANDOM_CONFIG, ZOOM_IN, ZOOM_OUT])
+@pytest.mark.parametrize("config", [augment.RANDOM_CONFIG, ZOOM_IN, ZOOM_OUT,
+                                    SHIFT])
 def test_boxes_follow_the_image(config):
   rng = np.random.default_rng(0)
   n = 16
@@ -189,6 +191,58 @@ def test_zoom_in_window_contains_a_latest_box():
   assert np.all(p["mode"] == augment.NONE)
 
 
+def test_shift_moves_whole_pixels_onto_zeros():
+  """A shift moves the frame by its signed (y0, x0) whole pixels, zeros
+  where nothing moves in, boxes by the same offsets (clipped); the offsets
+  stay within round(shift_max * size) and take both signs; with
+  prob_shift = 0 (the default) the draws are RVT's, key for key."""
+  rng = np.random.default_rng(11)
+  boxes, valid = _boxes(rng)
+  hist = rng.integers(1, 11, (L, H, W, 2)).astype(np.uint8)
+  cfg = augment.AugmentConfig(prob_hflip=0.0, prob_zoom=0.0, prob_shift=1.0,
+                              shift_max=0.25)
+  seen = set()
+  for seed in range(12):
+    key = jax.random.key(seed)
+    p = augment.sample_params(key, boxes, valid, H, W, cfg)
+    assert int(p["mode"]) == augment.SHIFT
+    dy, dx = int(p["y0"]), int(p["x0"])
+    assert abs(dy) <= round(0.25 * H) and abs(dx) <= round(0.25 * W)
+    seen.add((np.sign(dy), np.sign(dx)))
+    out, nb, nv = map(np.asarray, augment.augment_sequence(
+        key, hist, boxes, valid, cfg))
+    want = np.zeros_like(hist)
+    ys, yd = slice(max(0, -dy), min(H, H - dy)), slice(max(0, dy),
+                                                       min(H, H + dy))
+    xs, xd = slice(max(0, -dx), min(W, W - dx)), slice(max(0, dx),
+                                                       min(W, W + dx))
+    want[:, yd, xd] = hist[:, ys, xs]
+    np.testing.assert_array_equal(out, want)
+    x0 = np.clip(boxes[..., 0] + dx, 0, W)
+    x1 = np.clip(boxes[..., 0] + boxes[..., 2] + dx, 0, W)
+    y0 = np.clip(boxes[..., 1] + dy, 0, H)
+    y1 = np.clip(boxes[..., 1] + boxes[..., 3] + dy, 0, H)
+    keep = valid & (x1 - x0 >= 1) & (y1 - y0 >= 1)
+    np.testing.assert_array_equal(nv, keep)
+    np.testing.assert_allclose(
+        nb, np.where(keep[..., None],
+                     np.stack([x0, y0, x1 - x0, y1 - y0], -1), 0))
+  assert {1, -1} <= {s[1] for s in seen}
+  # Off by default, and then every other draw is unchanged.
+  for seed in range(4):
+    key = jax.random.key(seed)
+    a = augment.sample_params(key, boxes, valid, H, W, augment.RANDOM_CONFIG)
+    b = augment.sample_params(key, boxes, valid, H, W, augment.AugmentConfig(
+        prob_shift=0.0, shift_max=0.2))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+  # A zoom wins: shifts only replace "no zoom".
+  p = augment.sample_params(jax.random.key(0), boxes, valid, H, W,
+                            augment.AugmentConfig(prob_zoom=1.0,
+                                                  prob_shift=1.0,
+                                                  shift_max=0.2))
+  assert int(p["mode"]) in (augment.ZOOM_IN, augment.ZOOM_OUT)
+
+
 def test_disabled_is_identity():
   rng = np.random.default_rng(10)
   boxes, valid = _boxes(rng)
@@ -205,6 +259,10 @@ def test_bad_config():
     augment.AugmentConfig(zoom_in_min=0.5)
   with pytest.raises(ValueError, match="weight"):
     augment.AugmentConfig(zoom_in_weight=-1.0)
+  with pytest.raises(ValueError, match="prob_shift"):
+    augment.AugmentConfig(prob_shift=-0.1)
+  with pytest.raises(ValueError, match="shift_max"):
+    augment.AugmentConfig(shift_max=1.0)
   with pytest.raises(ValueError, match="unknown"):
     augment.AugmentConfig.from_dict({"prob_flip": 0.5})
   assert augment.AugmentConfig.from_dict({"prob_zoom": 0.5}).prob_zoom == 0.5
