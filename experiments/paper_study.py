@@ -443,6 +443,23 @@ def load_study(groups: dict[str, dict[int, str]]):
   return ap, records
 
 
+def verdict_counts(rows) -> str:
+  """The verdicts' summary line(s) of the findings table: the paper's
+  findings counted apart from the rows the paper has no figure for (the
+  randomized models), whose "agrees" only means that the interval clears 0
+  in the row's direction."""
+  def count(sel):
+    return ", ".join(f"{sum(r['verdict'] == v for r in sel)} {v}"
+                     for v in study_stats.VERDICTS)
+  paper = [r for r in rows if r["paper"] is not None]
+  other = [r for r in rows if r["paper"] is None]
+  out = f"\nVerdicts on the paper's findings: {count(paper)}.\n"
+  if other:
+    out += (f"Rows not in the paper (\"agrees\": the interval clears 0 in "
+            f"the row's direction): {count(other)}.\n")
+  return out
+
+
 def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
                tolerance: float = study_stats.FLAT_TOLERANCE, log=print
                ) -> tuple[str, dict[str, Any]]:
@@ -464,10 +481,7 @@ def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
         + (study_stats.findings_table(rows) if rows else
            "(no finding is testable with these models and configurations)")
         + "\n")
-  counts = {v: sum(r["verdict"] == v for r in rows)
-            for v in study_stats.VERDICTS}
-  md += ("\nVerdicts: " + ", ".join(f"{n} {v}" for v, n in counts.items())
-         + ".\n")
+  md += verdict_counts(rows)
   for key, vrows in versus.items():
     if vrows:
       a, b = key.split("_vs_")

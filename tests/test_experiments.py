@@ -500,3 +500,21 @@ def test_study_with_randomized_models_compares_them(tmp_path):
   meta = json.loads((tmp_path / "study.json").read_text())
   assert [r["a"] for r in meta["randomized_vs_joint"]] == ["rvt_randomized"] * 2
   assert "rvt_randomized" in meta["runs"]
+
+
+def test_verdict_counts_keep_rows_without_a_paper_figure_apart():
+  """The summary counts the paper's findings alone; the randomized rows
+  (no paper figure) get their own line, so their "agrees" never reads as
+  agreement with the paper."""
+  rows = ([{"paper": -21.9, "verdict": "agrees"}] * 3
+          + [{"paper": 2.8, "verdict": "inconclusive"}]
+          + [{"paper": None, "verdict": "agrees"},
+             {"paper": None, "verdict": "inconclusive"},
+             {"paper": None, "verdict": "inconclusive"}])
+  text = paper_study.verdict_counts(rows)
+  assert ("Verdicts on the paper's findings: 3 agrees, 0 disagrees, "
+          "1 inconclusive.") in text
+  assert "Rows not in the paper" in text
+  assert text.rstrip().endswith("1 agrees, 0 disagrees, 2 inconclusive.")
+  only_paper = paper_study.verdict_counts(rows[:4])
+  assert "not in the paper" not in only_paper
