@@ -108,7 +108,7 @@ BY_MODE = {
         size="tiny", batch_size=2, seq_len=2, steps=3, log_every=1,
         eval_every=3, checkpoint_every=2, lr=1e-3, warmup_steps=1,
         eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2,
-        zoom=True),
+        zoom=True, eval_score="obj_class"),
     "cpu": dict(
         # min_events: the busiest training window of `small` 1.7.0 holds
         # 125 755 events (E1), so a bucket of 2^17 from the start saves the
@@ -124,13 +124,13 @@ BY_MODE = {
         # Flips only: RVT's zoom augmentation held the 3 500-step run back
         # (validation AP 22.6 % without it against 19.6 / 18.5 % with it,
         # docs/benchmark.md).
-        zoom=False),
+        zoom=False, eval_score="obj_class"),
     "paper": dict(
         preset="paper", build_workers=2, max_boxes=32, min_events=1 << 20,
         size="b", batch_size=8, seq_len=5, steps=400_000, log_every=100,
         eval_every=10_000, checkpoint_every=5_000, lr=2e-4,
         warmup_steps=1999, eval_configs="all", eval_seq_len=10,
-        eval_batch_size=4, zoom=True),
+        eval_batch_size=4, zoom=True, eval_score="class"),
 }
 
 
@@ -318,6 +318,12 @@ def _eval(m: dict) -> ml_collections.ConfigDict:
   e.configs = m["eval_configs"]
   e.conf_threshold = 0.001  # the papers' evaluation setting
   e.nms_threshold = 0.45
+  # The score COCO ranks detections by: "class" (RVT's class confidence,
+  # what the papers report) or "obj_class" (YOLOX's objectness x class
+  # confidence). The CPU recipe ranks as YOLOX: on validation the default
+  # run's model scores 32.3 % AP / 60.9 % AP50 with it against 29.2 /
+  # 52.8 % as RVT ranks (docs/benchmark.md); `:paper` keeps RVT's.
+  e.score = m["eval_score"]
   # Every detection that survives NMS goes to COCO, which scores the
   # max_detections (its maxDets) with the highest class confidence per image.
   e.max_detections = 100

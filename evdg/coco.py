@@ -1,7 +1,8 @@
 """COCO box metrics through the pycocotools API.
 
 One COCO image per label frame; `category_id = class + 1`; GT `area = w*h`;
-detections scored by class confidence (RVT's `to_prophesee`). The same box
+detections scored by the score they carry (`eval.score`: RVT's class
+confidence or YOLOX's objectness x class confidence). The same box
 filter is applied to ground truth and predictions before matching, as the
 Prophesee/RVT evaluators do.
 

@@ -185,6 +185,8 @@ RULES: dict[str, Rule] = {
     "eval.configs": text,
     "eval.conf_threshold": real(0.0, 1.0),
     "eval.nms_threshold": real(0.0, 1.0),
+    # evdg.models.postprocess.SCORES (a test keeps the two equal).
+    "eval.score": one_of("class", "obj_class"),
     "eval.max_detections": integer(1),
     "eval.seq_len": integer(1),
     "eval.batch_size": integer(1),

@@ -2,6 +2,7 @@
 
   python -m evdg.evaluate --workdir=DIR [--checkpoint=best|last|STEP]
       [--configs=all|base,e3,...] [--split=test] [--window_ms=25]
+      [--score=class|obj_class]
   python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
 
 The first form restores the checkpoint (`evdg.checkpoint`), opens the run's
@@ -14,7 +15,11 @@ COCO match records `DIR/matches/<split>_<config>.npz` (`evdg.results`).
 With `--window_ms=W` the sequences are re-cut into windows of W ms and an
 S5 backbone's step is scaled by W / the trained window (`evdg.eval_windows`
 has the protocol); the results go to `results_windowWms.json/.md` and
-`matches/windowWms_<split>_<config>.npz`, beside the default ones.
+`matches/windowWms_<split>_<config>.npz`, beside the default ones. With
+`--score=S` other than the run's `eval.score` the detections are ranked by
+S (`class`: RVT's class confidence, the papers' protocol; `obj_class`:
+YOLOX's objectness x class confidence) and the results go to
+`results_score-S.json/.md` and `matches/score-S_<split>_<config>.npz`.
 The second prints the paper's Tables 2 and 3 with one column per workdir.
 
 This module is wiring only; the evaluation itself is `evdg.evaluation`.
@@ -31,11 +36,12 @@ from evdg import input_pipeline
 from evdg import results as results_lib
 from evdg import sensors
 from evdg import train_state
+from evdg.models import postprocess as post_lib
 
 
 def evaluate_workdir(workdir, checkpoint="best", configs="all",
                      split="test", log=print, window_ms=None,
-                     data=None) -> dict:
+                     data=None, score=None) -> dict:
   """Restores `checkpoint` of a training workdir and evaluates it on every
   configuration in `configs` (names or 'all'; for recordings, the run's
   sources); writes the results files and returns the results dict.
@@ -43,9 +49,22 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   `window_ms`: evaluate on windows of that many ms (`evdg.eval_windows`);
   None = the dataset's own windows. `data`: a dataset ready to use (an
   `input_pipeline.Dataset`); default the run's `config.data` source, its
-  missing configurations built first."""
+  missing configurations built first. `score`: rank the detections by this
+  score (`models.postprocess.SCORES`); None = the run's `eval.score`.
+
+  Raises:
+    ValueError: an unknown `score`.
+  """
   config, model, variables, step, (h, w) = sources.load_trained(
       workdir, checkpoint)
+  own = evaluation.score_of(config.eval)
+  rescore = None
+  if score is not None and score != own:
+    if score not in post_lib.SCORES:
+      raise ValueError(f"--score must be one of {', '.join(post_lib.SCORES)}"
+                       f", got {score!r}")
+    rescore = score
+    config.eval.score = score
   from_run = data is None
   if from_run:
     data = sources.from_config(config)
@@ -64,7 +83,8 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
         source, names, config.model, window_ms)
     model = train_state.build_model(model_cfg)  # same variables
   log(f"Evaluating {workdir} (step {step}, {checkpoint}) on the {split} "
-      f"split{f' in {window_ms} ms windows' if windowed else ''}:")
+      f"split{f' in {window_ms} ms windows' if windowed else ''}"
+      f"{f', ranked by {rescore}' if rescore else ''}:")
   per_config = evaluation.evaluate_configs(
       model, variables, source, names, eval_cfg=config.eval,
       data_cfg=config.data, height=h, width=w,
@@ -74,7 +94,9 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   return results_lib.write_results(workdir, per_config, {
       "name": config.name, "checkpoint": checkpoint, "step": int(step),
       "split": split, "preset": config.data.preset, "height": h, "width": w,
-      "train_mixture": list(mixture), **windowed})
+      "train_mixture": list(mixture),
+      "score": evaluation.score_of(config.eval), **windowed,
+      **({"rescore": rescore} if rescore else {})})
 
 
 _FLAGS = None
@@ -93,6 +115,11 @@ def _define_flags():
                        "results go to results_window<W>ms.json.")
   flags.DEFINE_bool("compare", False, "Render the tables of the evaluated "
                     "workdirs given as arguments side by side.")
+  flags.DEFINE_enum("score", None, list(post_lib.SCORES), "Rank the "
+                    "detections by this score instead of the run's "
+                    "eval.score (class: RVT's class confidence; obj_class: "
+                    "objectness x class confidence); the results go to "
+                    "results_score-<s>.json.")
   flags.DEFINE_string("out", None, "With --compare: also write the markdown "
                       "to this file.")
   return flags.FLAGS
@@ -120,7 +147,8 @@ def main(argv) -> None:
     if not flags.workdir:
       raise SystemExit("--workdir (or --compare DIR ...) is required")
     res = evaluate_workdir(flags.workdir, flags.checkpoint, flags.configs,
-                           flags.split, window_ms=flags.window_ms)
+                           flags.split, window_ms=flags.window_ms,
+                           score=flags.score)
   except errors.EvdgError as e:
     # A damaged checkpoint or data file: the one-line message names it and
     # the fix (as evdg.main reports them).

@@ -10,7 +10,9 @@ Detections as RVT evaluates them: the candidates above `eval.conf_threshold`
 (the top `PRE_NMS_TOPK` by objectness x class confidence, a static cap for
 XLA) go through class-aware NMS, and every survivor reaches COCO, which
 scores at most `eval.max_detections` (COCO's maxDets, 100) per image, the
-highest by class confidence, the score COCO ranks by.
+highest by the detection score it ranks by: `eval.score`, RVT's class
+confidence ("class", the papers' protocol) or YOLOX's objectness x class
+confidence ("obj_class"; `models.postprocess.detection_scores`).
 
 The tables and result files built from these numbers are `evdg.results`;
 the command line is `python -m evdg.evaluate`.
@@ -54,14 +56,18 @@ PRE_NMS_TOPK = 1000
 
 
 def make_eval_step(model, *, height, width, n_bins, clip, binning,
-                   conf_thre, nms_thre, pre_nms_topk=PRE_NMS_TOPK):
+                   conf_thre, nms_thre, pre_nms_topk=PRE_NMS_TOPK,
+                   score="class"):
   """The jitted streaming step `(variables, rnn, batch) -> (dets, valid,
   rnn)`: histograms, the detector over the chunk, decoding, NMS.
 
-  dets: float32 [L, B, K, 7] rows (x1, y1, x2, y2, obj, cls_conf, cls) in
+  dets: float32 [L, B, K, 7] rows (x1, y1, x2, y2, obj, score, cls) in
   input pixels, every NMS survivor of the K = min(pre_nms_topk, anchors)
-  candidates, by decreasing obj x cls_conf; valid bool [L, B, K].
+  candidates, by decreasing obj x cls_conf; column 5 is the detection
+  score COCO ranks by (`score`, see `postprocess.detection_scores`: the
+  class confidence for "class"); valid bool [L, B, K].
   """
+  post_lib.detection_scores(np.zeros((1, 7), np.float32), score)  # checks
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
                                                                width))
 
@@ -78,6 +84,7 @@ def make_eval_step(model, *, height, width, n_bins, clip, binning,
     # max_det = pre_nms_topk: no cap after NMS (COCO applies maxDets).
     dets, valid = post_lib.postprocess(dec, conf_thre, nms_thre,
                                        pre_nms_topk, pre_nms_topk)
+    dets = dets.at[..., 5].set(post_lib.detection_scores(dets, score))
     shape = (seq_len, b) + dets.shape[1:]
     return dets.reshape(shape), valid.reshape(shape[:3]), new_rnn
 
@@ -87,11 +94,18 @@ def make_eval_step(model, *, height, width, n_bins, clip, binning,
 def eval_step_from_config(model, *, eval_cfg, data_cfg, height: int,
                           width: int):
   """`make_eval_step` with the histogram settings of `config.data` and the
-  thresholds of `config.eval`."""
+  thresholds and score of `config.eval` (`score_of`)."""
   return make_eval_step(
       model, height=height, width=width, n_bins=data_cfg.n_bins,
       clip=data_cfg.clip, binning=data_cfg.binning,
-      conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold)
+      conf_thre=eval_cfg.conf_threshold, nms_thre=eval_cfg.nms_threshold,
+      score=score_of(eval_cfg))
+
+
+def score_of(eval_cfg) -> str:
+  """`eval.score` of a config: the detection score COCO ranks by; runs
+  configured before the option existed were scored as RVT ("class")."""
+  return str(eval_cfg.get("score", "class"))
 
 
 def initial_state(model, variables, batch: int, height: int, width: int):
@@ -128,8 +142,9 @@ def run_chunk(eval_step, variables, rnn, frames, *, reset: bool,
 
   Returns:
     (dets, rnn): dets[b][l] = (boxes float32 [K, 4] xywh in input pixels,
-    scores float32 [K] class confidence, labels int32 [K]), by decreasing
-    objectness x class confidence; rnn the state after the chunk.
+    scores float32 [K] the detection scores (the step's `score`), labels
+    int32 [K]), by decreasing objectness x class confidence; rnn the state
+    after the chunk.
   """
   batch = input_pipeline.collate(
       frames, max_boxes=1, config_index={r[0]["config"]: 0 for r in frames},
@@ -163,7 +178,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
   Returns:
     (frames, eval_step): frames is a list of dicts with `sequence_id`,
     `frame_index`, `t_end_us`, `gt_boxes` [M, 4] xywh, `gt_labels` [M],
-    `det_boxes` [K, 4] xywh, `det_scores` [K] (class confidence),
+    `det_boxes` [K, 4] xywh, `det_scores` [K] (the `eval.score`),
     `det_labels` [K]; with `with_events` also the frame's `events`
     (EVENT_DTYPE) and `t_start_us` (what a prediction video draws).
   """

@@ -12,7 +12,8 @@ box layout (`evdg.events.io.BBOX_DTYPE`: t = window end in us, x, y, w, h
 in pixels, class_id, class_confidence, track_id 0), readable with
 `evdg.events.read_boxes_npy`. Each window keeps the evaluation's
 detections (objectness x class confidence >= `config.eval.conf_threshold`
-or --conf_threshold, then NMS), then those with class confidence >=
+or --conf_threshold, then NMS), then those whose score (the run's
+`eval.score`: class confidence, or objectness x class confidence) is >=
 --score_threshold, at most --max_detections (the highest).
 Prints the throughput (windows/s, events/s, with and without the first,
 compiling, chunk).
@@ -53,8 +54,8 @@ flags.DEFINE_string("out", None, "Output .npy (default: FILE_pred.npy "
 flags.DEFINE_float("conf_threshold", None, "Objectness x class confidence "
                    "before NMS (default: config.eval.conf_threshold, "
                    "0.001).", flag_values=FLAGS)
-flags.DEFINE_float("score_threshold", 0.0, "Keep detections with class "
-                   "confidence >= this.", flag_values=FLAGS)
+flags.DEFINE_float("score_threshold", 0.0, "Keep detections whose score "
+                   "(the run's eval.score) is >= this.", flag_values=FLAGS)
 flags.DEFINE_integer("max_detections", None, "At most this many per "
                      "window (default: config.eval.max_detections).",
                      flag_values=FLAGS)

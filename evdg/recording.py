@@ -137,7 +137,7 @@ def predict_windows(model, variables,
   Yields:
     One dict per window, in order: `t_start_us`, `t_end_us`, `events`
     (the window's events as given), `det_boxes` float32 [K, 4] xywh,
-    `det_scores` float32 [K] (class confidence), `det_labels` int32 [K]:
+    `det_scores` float32 [K] (the `eval.score`), `det_labels` int32 [K]:
     every NMS survivor, as `evaluation.predict_split` reports them.
   """
   if eval_step is None:
@@ -174,11 +174,12 @@ def predict_windows(model, variables,
 
 def select(pred: dict, score_threshold: float = 0.0,
            max_detections: Optional[int] = None) -> dict:
-  """The detections of one window with class confidence >= the threshold,
-  the `max_detections` highest by it (COCO's maxDets rule) when given.
+  """The detections of one window with a score (`det_scores`, the run's
+  `eval.score`) >= the threshold, the `max_detections` highest by it
+  (COCO's maxDets rule) when given.
 
   Returns a copy of `pred` with `det_boxes`, `det_scores`, `det_labels`
-  filtered (the order by decreasing class confidence when capped).
+  filtered (the order by decreasing score when capped).
   """
   scores = pred["det_scores"]
   keep = np.flatnonzero(scores >= score_threshold)
@@ -193,7 +194,7 @@ def to_bbox_array(preds: Iterable[dict]) -> np.ndarray:
 
   Each box gets t = its window's end (us; the label time of a window
   [t - w, t)), x, y, w, h in pixels, class_id, class_confidence = the
-  class confidence and track_id 0 (no tracking).
+  detection score (the run's `eval.score`) and track_id 0 (no tracking).
   """
   rows = []
   for p in preds:

@@ -12,7 +12,10 @@ of each configuration in `matches/<split>_<config>.npz`
 study's bootstrap intervals). An evaluation at another window length
 (`meta['window_ms']`, `evdg.eval_windows`) writes beside them, never over
 them: `results_window25ms.json`, `results_validation_window25ms.json`,
-`matches/window25ms_<split>_<config>.npz`.
+`matches/window25ms_<split>_<config>.npz`. So does an evaluation that ranks
+detections by another score than the run's `eval.score` (`meta['rescore']`,
+`python -m evdg.evaluate --score=...`): `results_score-class.json`,
+`matches/score-class_<split>_<config>.npz`.
 """
 
 from __future__ import annotations
@@ -108,28 +111,35 @@ def results_markdown(columns: dict[str, dict], title: str) -> str:
           f"test set's configurations (Table 3 layout)\n\n{table3(columns)}\n")
 
 
-def results_stem(split: str = "test", window_ms: int | None = None) -> str:
+def results_stem(split: str = "test", window_ms: int | None = None,
+                 rescore: str | None = None) -> str:
   """File stem of a split's results: `results` for the test split (what
   `--compare` and the study read), `results_<split>` for the others, so that
   evaluating a training or validation split never replaces the test
   results; `_window<w>ms` appended for an evaluation at another window
-  length."""
+  length, `_score-<s>` for one ranked by another score than the run's."""
   stem = "results" if split == "test" else f"results_{split}"
-  return stem if window_ms is None else f"{stem}_window{int(window_ms)}ms"
+  if window_ms is not None:
+    stem += f"_window{int(window_ms)}ms"
+  return stem if rescore is None else f"{stem}_score-{rescore}"
 
 
-def _matches_prefix(split: str, window_ms: int | None) -> str:
-  # The window goes first: `test_*` must not match windowed records.
-  return split if window_ms is None else f"window{int(window_ms)}ms_{split}"
+def _matches_prefix(split: str, window_ms: int | None,
+                    rescore: str | None = None) -> str:
+  # The variants go first: `test_*` must not match windowed records.
+  p = split if window_ms is None else f"window{int(window_ms)}ms_{split}"
+  return p if rescore is None else f"score-{rescore}_{p}"
 
 
 def matches_path(workdir, split: str, config: str,
-                 window_ms: int | None = None) -> pathlib.Path:
+                 window_ms: int | None = None,
+                 rescore: str | None = None) -> pathlib.Path:
   """Where the match records of one evaluated configuration live:
   `<workdir>/matches/<split>_<config>.npz` (with `window_ms`:
-  `window<w>ms_<split>_<config>.npz`)."""
+  `window<w>ms_<split>_<config>.npz`; with `rescore`:
+  `score-<s>_<...>.npz`)."""
   return (pathlib.Path(workdir) / "matches" /
-          f"{_matches_prefix(split, window_ms)}_{config}.npz")
+          f"{_matches_prefix(split, window_ms, rescore)}_{config}.npz")
 
 
 def _same_step_results(path: pathlib.Path, meta: dict) -> dict:
@@ -146,6 +156,8 @@ def _same_step_results(path: pathlib.Path, meta: dict) -> dict:
   om = old.get("meta", {})
   same = all(om.get(k) == meta.get(k) for k in ("step", "name", "height",
                                                  "width", "window_ms"))
+  # Files from before `eval.score` existed were ranked by class confidence.
+  same = same and om.get("score", "class") == meta.get("score", "class")
   return dict(old.get("per_config", {})) if same else {}
 
 
@@ -169,12 +181,13 @@ def write_results(workdir, per_config: dict, meta: dict,
   """
   workdir = pathlib.Path(workdir)
   split, window_ms = meta.get("split", "test"), meta.get("window_ms")
-  stem = results_stem(split, window_ms)
+  rescore = meta.get("rescore")
+  stem = results_stem(split, window_ms, rescore)
   path = workdir / f"{stem}.json"
   kept = _same_step_results(path, meta)
   if matches is None:
     matches = getattr(per_config, "matches", None) or {}
-  prefix = _matches_prefix(split, window_ms)
+  prefix = _matches_prefix(split, window_ms, rescore)
   kept = {k: v for k, v in kept.items() if k not in per_config}
   for old in (workdir / "matches").glob(f"{prefix}_*.npz"):
     # Records of the configurations kept from the file stay with them.
@@ -182,8 +195,8 @@ def write_results(workdir, per_config: dict, meta: dict,
       old.unlink()
   for name, records in matches.items():
     if records is not None and name in per_config:
-      coco_matches.save(matches_path(workdir, split, name, window_ms),
-                        records)
+      coco_matches.save(matches_path(workdir, split, name, window_ms,
+                                     rescore), records)
   per_config = {**kept, **dict(per_config)}
   res = {"per_config": per_config, "test_sets": test_set_scores(per_config),
          "meta": meta}
@@ -195,13 +208,14 @@ def write_results(workdir, per_config: dict, meta: dict,
 
 
 def load_matches(workdir, configs: Sequence[str], split: str = "test",
-                 window_ms: int | None = None) -> dict[str, Any]:
+                 window_ms: int | None = None,
+                 rescore: str | None = None) -> dict[str, Any]:
   """The saved match records of `configs` ({configuration: MatchRecords});
   configurations without a record file (an evaluation with
   engine='faster', or one from before records were kept) are left out."""
   out = {}
   for name in configs:
-    path = matches_path(workdir, split, name, window_ms)
+    path = matches_path(workdir, split, name, window_ms, rescore)
     if path.exists():
       out[name] = coco_matches.load(path)
   return out

@@ -415,7 +415,7 @@ class _Run:
         "step": int(self.eval_step),
         "preset": c.data.preset, "height": self.height, "width": self.width,
         "train_mixture": list(self.names), "steps": c.train.steps,
-        "split": split},
+        "split": split, "score": evaluation.score_of(c.eval)},
         matches=per_config.matches)  # the study's bootstrap reads these
     self.log(results_lib.results_markdown({c.name: res}, c.name))
     return res

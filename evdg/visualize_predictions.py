@@ -7,7 +7,8 @@
 
 Each frame is one window: its events (white = ON, black = OFF, grey =
 none, as `data_pipeline.visualize`), the ground-truth boxes (green), the
-detections with class confidence >= --score_threshold (red, with the
+detections with a score (the run's `eval.score`) >= --score_threshold
+(red, with the
 score; after the evaluation's confidence threshold and NMS) and the
 window's end time (`evdg.video`). The first form streams one sequence of
 the run's dataset as the evaluation does (`evdg.evaluation`); the second a

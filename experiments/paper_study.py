@@ -111,9 +111,13 @@ positives."""
 PRESETS: dict[str, dict[str, Any]] = {
     # The study names its recipe, so that a change of the main job's
     # does not change the study's silently.
+    # The study scores detections as RVT (class confidence, the papers'
+    # protocol), as its runs of 2026-12-24 were scored, although the main
+    # job ranks by objectness x class confidence (configs/common.py).
     "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS,
                                      "train.seq_len": 3,
-                                     "train.eval_every": 2500}},
+                                     "train.eval_every": 2500,
+                                     "eval.score": "class"}},
     "smoke": {"arg": "smoke", "overrides": {}},
     "paper": {"arg": "paper", "overrides": {}},
 }

@@ -14,6 +14,7 @@ import subprocess
 import sys
 
 import jax
+import numpy as np
 import pytest
 
 from configs import static
@@ -246,6 +247,62 @@ def test_cli_evaluates_a_workdir_and_compares(smoke_workdir, tmp_path):
   assert out.startswith(f"# Comparison: {name}, other_model")
   row = re.search(r"^\| S_test\^1 \| E_base \| (.*) \|$", out, re.M)
   assert row.group(1).split(" | ")[1] == "**100.00**"
+
+
+def test_another_score_writes_beside_the_runs_own(smoke_workdir):
+  # The smoke recipe ranks by objectness x class confidence; RVT's class
+  # confidence alone goes to results_score-class.*, the run's own files
+  # stay as they are.
+  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  own = results.results_stem("test")
+  before = {p.name: p.stat().st_mtime_ns for p in smoke_workdir.glob(
+      f"{own}.*")}
+  logs = []
+  res = evaluate.evaluate_workdir(smoke_workdir, "last", "base",
+                                  log=logs.append, score="class")
+  assert res["meta"]["score"] == "class"
+  assert res["meta"]["rescore"] == "class"
+  assert "ranked by class" in logs[0]
+  assert (smoke_workdir / "results_score-class.json").exists()
+  assert (smoke_workdir / "results_score-class.md").exists()
+  assert before == {p.name: p.stat().st_mtime_ns for p in smoke_workdir.glob(
+      f"{own}.*")}
+  mine = evaluate.evaluate_workdir(smoke_workdir, "last", "base",
+                                   log=logs.append, score="obj_class")
+  assert mine["meta"]["score"] == "obj_class" and "rescore" not in mine[
+      "meta"]
+  # The same detections, their scores times the objectness (< 1).
+  config, model, variables, _, (h, w) = sources.load_trained(smoke_workdir,
+                                                             "last")
+  from evdg import evaluation  # pylint: disable=g-import-not-at-top
+  from evdg import input_pipeline  # pylint: disable=g-import-not-at-top
+  source = input_pipeline.open_split(sources.from_config(config), "test",
+                                     ["base"], "")
+  dets = {}
+  for score in ("class", "obj_class"):
+    ec = config.eval.copy_and_resolve_references()
+    ec.score = score
+    # A 2-step model keeps the prior's scores (~1e-4): let all through.
+    ec.conf_threshold = 0.0
+    dets[score] = evaluation.predict_split(
+        model, variables, source, "base", eval_cfg=ec, data_cfg=config.data,
+        height=h, width=w)[0]
+  n = 0
+  for a, b in zip(dets["class"], dets["obj_class"]):
+    np.testing.assert_array_equal(a["det_boxes"], b["det_boxes"])
+    assert np.all(b["det_scores"] < a["det_scores"])
+    n += a["det_scores"].size
+  assert n > 0
+  with pytest.raises(ValueError, match="--score"):
+    evaluate.evaluate_workdir(smoke_workdir, "last", "base", log=logs.append,
+                              score="objectness")
+
+
+def test_the_recipes_score_as_recorded():
+  from configs import joint  # pylint: disable=g-import-not-at-top
+  assert joint.get_config().eval.score == "obj_class"  # the CPU recipe
+  assert joint.get_config("smoke").eval.score == "obj_class"
+  assert joint.get_config("paper").eval.score == "class"  # RVT's protocol
 
 
 def test_cli_window_ms_writes_beside_the_default(smoke_workdir):

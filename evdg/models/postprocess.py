@@ -4,14 +4,49 @@ RVT's `postprocess`: threshold on sigma(obj) * class_conf, then class-aware
 greedy NMS (torchvision `batched_nms`) on that score. XLA needs static
 shapes, so the candidates are the top `pre_nms_topk` anchors by score (a cap
 RVT does not have) and the survivors are packed into `max_det` rows with a
-validity mask (the evaluation keeps them all: max_det = pre_nms_topk). For
-COCO the detection score is `class_conf` alone, column 5 of the rows.
+validity mask (the evaluation keeps them all: max_det = pre_nms_topk).
+
+The score COCO ranks the detections by is a choice (`detection_scores`):
+RVT writes `class_conf` alone (its `to_prophesee`; the papers' numbers),
+YOLOX's own evaluation `sigma(obj) * class_conf`. With one class and
+YOLOX's loss, which trains the class output on the assigned anchors only,
+the class confidence of a background anchor that passes the threshold is
+untrained, so RVT's score ranks such boxes by a number the loss never saw.
 """
 
 import jax
 import jax.numpy as jnp
 
 from evdg import boxes as boxes_lib
+
+# The detection scores COCO can rank by (`detection_scores`): "class" =
+# class_conf (RVT, the papers' protocol), "obj_class" = sigma(obj) x
+# class_conf (YOLOX).
+SCORES = ("class", "obj_class")
+
+
+def detection_scores(dets: jax.Array, score: str = "class") -> jax.Array:
+  """The score of each detection row that COCO ranks by.
+
+  Args:
+    dets: float [..., 7] rows (x1, y1, x2, y2, obj, class_conf, class), as
+      `postprocess` returns them (NumPy or JAX).
+    score: one of `SCORES`: "class" -> class_conf (RVT's `to_prophesee`),
+      "obj_class" -> obj * class_conf (YOLOX's COCO evaluator; the
+      quantity `postprocess` thresholds and orders by).
+
+  Returns:
+    float [...] scores in [0, 1].
+
+  Raises:
+    ValueError: an unknown `score`.
+  """
+  if score == "class":
+    return dets[..., 5]
+  if score == "obj_class":
+    return dets[..., 4] * dets[..., 5]
+  raise ValueError(f"unknown detection score {score!r}; known: "
+                   f"{', '.join(SCORES)}")
 
 
 def greedy_nms_mask(boxes: jax.Array, classes: jax.Array, valid: jax.Array,

@@ -216,6 +216,30 @@ def test_nms_is_class_aware_and_thresholds():
     pp.postprocess(jnp.asarray(dec[0]))
 
 
+
+def test_detection_scores_rank_as_rvt_or_as_yolox():
+  # Rows (x1, y1, x2, y2, obj, class_conf, class): a background-like box
+  # with a confident class output but low objectness, and a true-looking
+  # one. RVT's score ranks the first higher, YOLOX's the second.
+  rows = np.array([[0, 0, 4, 4, 0.05, 0.9, 0],
+                   [8, 8, 16, 16, 0.8, 0.6, 0]], np.float32)
+  np.testing.assert_allclose(pp.detection_scores(rows, "class"), [0.9, 0.6])
+  np.testing.assert_allclose(pp.detection_scores(rows, "obj_class"),
+                             [0.045, 0.48], rtol=1e-6)
+  # Leading axes pass through, JAX arrays too.
+  got = pp.detection_scores(jnp.asarray(rows)[None], "obj_class")
+  assert got.shape == (1, 2)
+  with pytest.raises(ValueError, match="obj_class"):
+    pp.detection_scores(rows, "objectness")
+
+
+def test_config_check_knows_exactly_the_scores():
+  from evdg import config_check  # pylint: disable=g-import-not-at-top
+  rule = config_check.RULES["eval.score"]
+  assert all(rule(n) is None for n in pp.SCORES)
+  assert rule("objectness").removeprefix("one of ").split(", ") == list(
+      pp.SCORES)
+
 @pytest.mark.parametrize("use_bias", [False, True])
 def test_pointwise_conv_is_nn_conv(use_bias):
   """PointwiseConv (a matrix product) has nn.Conv's parameters, initial
