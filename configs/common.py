@@ -115,10 +115,12 @@ BY_MODE = {
         # recompile at the first busy batch (~25 s; the losses are the same
         # to the bit, the padded events are masked).
         preset="small", build_workers=2, max_boxes=16, min_events=131072,
-        # L 3 x 8 000 steps: the frames of L 5 x 5 000 in more, cheaper
-        # steps (validation 29.2 / 28.9 % against 27.4 / 27.9, seeds 0 / 1;
-        # docs/benchmark.md).
-        size="cpu", batch_size=4, seq_len=3, steps=8000, log_every=50,
+        # L 3 steps: the frames of L 5 x 5 000 in more, cheaper steps
+        # (validation 29.2 / 28.9 % at 8 000 against 27.4 / 27.9, seeds 0 /
+        # 1). 7 000 of them score as 8 000 on validation (32.35 against
+        # 32.26 %, ranked by objectness x class, seed 0) and leave the 30
+        # minutes a margin for slow sittings (docs/benchmark.md).
+        size="cpu", batch_size=4, seq_len=3, steps=7000, log_every=50,
         eval_every=2000, checkpoint_every=500, lr=2e-3, warmup_steps=100,
         eval_configs="all", eval_seq_len=10, eval_batch_size=4,
         # Flips only: RVT's zoom augmentation held the 3 500-step run back
@@ -248,9 +250,10 @@ def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   # stretched from 3500 to 6000 steps reached validation AP 30.9 % against
   # 24.3 % (seed 0), and the frames of 5000 L 5 steps in 8000 L 3 steps
   # scored 29.2 / 28.9 % against 27.4 / 27.9 (seeds 0 / 1,
-  # docs/benchmark.md). 8000 steps (~17 min) fit the default run's 30
-  # minutes beside the environment, the dataset build (~5 min) and the
-  # evaluation; validation every 2000 steps (each costs ~18 s).
+  # docs/benchmark.md). 7000 steps (17-20 min, depending on the sitting)
+  # fit the default run's 30 minutes beside the environment, the dataset
+  # build (~5 min) and the evaluation; validation every 2000 steps and at
+  # the end (each costs ~18 s).
   # At most 13 boxes per training frame in `small` 1.7.0 (E7), hence
   # max_boxes 16.
   t.batch_size = m["batch_size"]

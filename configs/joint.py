@@ -6,7 +6,7 @@
   python -m evdg.main --config=configs/joint.py:paper,backbone=ssms ...
 
 Default: the CPU-sized run on the built-in `small` dataset (built first if
-missing), RVT with E = 16, batch 4 x L 3, 8000 steps, then evaluation on the
+missing), RVT with E = 16, batch 4 x L 3, 7000 steps, then evaluation on the
 test towns of all 14 configurations. `:paper` is the paper's recipe
 (RVT-B / SSMS-B, 720x1280, batch 8, L 5, lr 2e-4, 400k steps) for GPUs.
 """
