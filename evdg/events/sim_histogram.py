@@ -24,8 +24,8 @@ arithmetic in the same order as the event simulator, run under a scoped
 `jax.enable_x64` (only inside this computation; the rest of a traced step
 stays 32-bit). The schedule differs (one cheap test per changed pixel
 finds those whose next level is inside the frame pair's interval; only
-those are compacted inside jit, by blocks, with `jnp.nonzero(size=...)`,
-and advanced several crossings at a time until none is left), but a
+those are listed inside jit, in order, by `_compact`, and advanced a few
+crossings at a time in rounds of `TAIL_SIZE` until none is left), but a
 pixel's crossings and their timestamps do not
 depend on the schedule, so the histogram equals
 `histogram.stacked_histogram` of the events `simulator.DVSSimulator` gives
@@ -69,10 +69,13 @@ from evdg.events import simulator
 
 # Crossings per iteration of the loop over the compacted pixels with
 # crossings left (unrolled: one loop test per TAIL_K crossings).
-TAIL_K = 4
-# The compaction gathers pixels with crossings left by blocks of BLOCK
-# consecutive changed pixels (M, the padded change count, is a multiple).
+TAIL_K = 2
+# The compaction packs a frame's pending flags BLOCK to a uint32 word (M,
+# the padded change count, is padded to a multiple).
 BLOCK = 32
+# Pixels with a crossing advanced together by a round of the crossing
+# loop (`simulate_rows`' tail_size).
+TAIL_SIZE = 2048
 
 
 # `SimState.last` of a pixel that never fired.
@@ -105,8 +108,9 @@ class SimState(NamedTuple):
   """One row's simulator state between windows (a pytree, 32-bit leaves).
 
   Attributes:
-    prev: float32 [Hs * Ws] log intensity of the last frame fed (sensor
-      grid, flat).
+    prev: uint8 [Hs * Ws] gray level of the last frame fed (sensor grid,
+      flat; its log intensity is `log_table`'s entry: a quarter of the
+      bytes of a float32 copy to gather from and write to every frame).
     ref: uint32 [Hs * Ws, 2] the float64 reference levels (`f64_bits`).
     last: int32 [Hs * Ws] time of the last kept event, µs from the
       sequence's first frame (`NEVER`: never fired).
@@ -196,12 +200,12 @@ def init_state(first_frame: jax.Array, table: jax.Array, *, height: int,
     height, width: the stored grid (Hs = height * scale; static).
 
   Returns:
-    `SimState`: prev = ref = its log intensity, never fired, time 0, no
-    spill.
+    `SimState`: prev = the frame, ref = its log intensity, never fired,
+    time 0, no spill.
   """
   with jax.enable_x64(True):
-    prev = table[first_frame.reshape(-1)]
-    return SimState(prev, _to_bits(prev), jnp.full(prev.shape, NEVER,
+    prev = first_frame.reshape(-1).astype(jnp.uint8)
+    return SimState(prev, _to_bits(table[prev]), jnp.full(prev.shape, NEVER,
                                                    jnp.int32),
                     jnp.zeros((), jnp.int32),
                     jnp.zeros((2, height, width), jnp.uint8))
@@ -218,7 +222,7 @@ def blank_states(rows: int, *, sensor_height: int, sensor_width: int,
   """
   n = int(sensor_height) * int(sensor_width)
   h, w = int(sensor_height) // int(scale), int(sensor_width) // int(scale)
-  return SimState(jnp.zeros((rows, n), jnp.float32),
+  return SimState(jnp.zeros((rows, n), jnp.uint8),
                   jnp.zeros((rows, n, 2), jnp.uint32),
                   jnp.full((rows, n), NEVER, jnp.int32),
                   jnp.zeros((rows,), jnp.int32),
@@ -279,8 +283,47 @@ def _pending(c, valid, pix):
                            (nxt < l0) & (nxt >= l1))
 
 
+def _compact(flags, size):
+  """The positions of the set flags, in order, and how many rounds of
+  `size` they fill.
+
+  `jnp.nonzero` lowers to a prefix sum over all M flags, which XLA's CPU
+  backend runs as log2(M) passes (~2.7 ms for 2^18 flags). Here the flags
+  are packed BLOCK to a uint32 word; a flag's rank is the words' prefix
+  sum (M / BLOCK of them) plus a popcount inside its word, and one scatter
+  writes each set flag's position at its rank.
+
+  Args:
+    flags: bool [M], M a multiple of BLOCK.
+    size: the round length (static).
+
+  Returns:
+    (int32 [M'] the positions of the set flags, then M (M' = M rounded up
+    to a multiple of size); int32 scalar ceil(count / size)).
+  """
+  m = flags.shape[0]
+  lanes = flags.reshape(m // BLOCK, BLOCK)
+  bit = jnp.left_shift(jnp.uint32(1), jnp.arange(BLOCK, dtype=jnp.uint32))
+  word = jnp.sum(jnp.where(lanes, bit, jnp.uint32(0)), axis=1,
+                 dtype=jnp.uint32)
+  per_word = jax.lax.population_count(word).astype(jnp.int32)
+  base = jnp.cumsum(per_word) - per_word
+  below = jax.lax.population_count(word[:, None] & (bit - 1)).astype(
+      jnp.int32)
+  # The flags are read back from the words, not from `flags`: XLA would
+  # otherwise fuse (recompute) the flags' producer into this pass too.
+  lane_set = (word[:, None] & bit) != 0
+  listed = -(-m // size) * size
+  # Unset flags write past the end (dropped).
+  rank = jnp.where(lane_set, base[:, None] + below, listed).reshape(-1)
+  order = jnp.full((listed,), m, jnp.int32).at[rank].set(
+      jnp.arange(m, dtype=jnp.int32), mode="drop")
+  count = base[-1] + per_word[-1]
+  return order, -(-count // size)
+
+
 def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
-          n_bins, clip, scale, grid, width_s, n_pix, tail_blocks):
+          n_bins, clip, scale, grid, width_s, n_pix, tail):
   """One frame pair of every row: the changed pixels with a crossing are
   found with one cheap test, then advanced in compacted sets until none
   has a crossing left.
@@ -290,7 +333,7 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   the largest.
 
   Args:
-    state: (prev f32 [B*N], ref f64 [B*N], last f64 [B*N]).
+    state: (prev uint8 [B*N], ref f64 [B*N], last f64 [B*N]).
     idx: int32 [M] flat entries b * N + pixel whose gray level changes
       (B * N: padding).
     val: uint8 [M] their new gray levels.
@@ -309,39 +352,42 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   f64 = jnp.float64
   h, w = grid
   cp, cn, tr = setting
-  valid = idx < total
-  at = jnp.minimum(idx, total - 1)  # padding reads the last entry, never writes
-  row = at // n_pix
-  l0 = prev[at].astype(f64)
-  l1_32 = table[val]
-  l1 = l1_32.astype(f64)
-  d = l1 - l0
-  valid = valid & (jnp.abs(d) > simulator.CARLA_TOLERANCE)
-  # Direction from the frame pair, not from the reference (CARLA).
-  up = l1 >= l0
-  step = jnp.where(up, cp[row], -cn[row])
+  def levels(i, v):
+    # The frame pair's levels of entries i (new gray levels v): recomputed
+    # from the inputs in each round rather than gathered from M-long
+    # arrays written by the full pass (2.5x fewer bytes).
+    valid = i < total
+    at = jnp.minimum(i, total - 1)  # padding reads the last entry, never writes
+    row = at // n_pix
+    l0 = table[prev[at]].astype(f64)
+    l1 = table[v].astype(f64)
+    valid = valid & (jnp.abs(l1 - l0) > simulator.CARLA_TOLERANCE)
+    # Direction from the frame pair, not from the reference (CARLA).
+    up = l1 >= l0
+    step = jnp.where(up, cp[row], -cn[row])
+    return at, row, valid, (l0, l1, up, step)
+
   # Most changed pixels do not reach the next level: one test finds those
   # that do, and only they pay for timestamps, the refractory test and the
   # histogram.
-  pending = _pending(ref[at], valid, (l0, l1, up, step))
+  at, _, valid, lv = levels(idx, val)
+  pending = _pending(ref[at], valid, lv)
   cross = functools.partial(_crossing, span=span, n_bins=n_bins,
                             cells=total // n_pix * h * w, clip=clip)
 
-  def compacted(carry):
-    # The pixels with crossings, gathered by blocks of BLOCK consecutive
-    # entries (the compaction scans M / BLOCK flags; a prefix sum over all
-    # M costs as much as a crossing pass), advanced TAIL_K crossings per
-    # iteration until all are done; more than tail_blocks blocks take
-    # another round of this loop.
-    ref, last, counts, pending = carry
-    blocks = jnp.any(pending.reshape(-1, BLOCK), axis=1)
-    nb = blocks.shape[0]
-    jb = jnp.nonzero(blocks, size=tail_blocks, fill_value=nb)[0]
-    j = (jb[:, None] * BLOCK + jnp.arange(BLOCK)).reshape(-1)
+  # The entries with a crossing, listed in order (`_compact`), then
+  # advanced tail entries per round.
+  order, rounds = _compact(pending, tail)
+
+  def compacted(r, carry):
+    # Round r: listed entries [r * tail, (r + 1) * tail), advanced TAIL_K
+    # crossings per iteration until none has one left.
+    ref, last, counts = carry
+    j = jax.lax.dynamic_slice(order, (r * tail,), (tail,))
+    sel = j < m
     jj = jnp.minimum(j, m - 1)
-    sel = (j < m) & pending[jj]
-    a, r = at[jj], row[jj]
-    sl0, sl1, sup, sstep = l0[jj], l1[jj], up[jj], step[jj]
+    a, r, _, (sl0, sl1, sup, sstep) = levels(
+        jnp.where(sel, idx[jj], total), val[jj])
     # Array / array: correctly rounded (see `simulator.crossings`).
     rate = (t1 - t0)[r].astype(f64) / jnp.where(sel, sl1 - sl0, 1.0)
     px = a - r * n_pix
@@ -362,12 +408,11 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
                            k + (_pending(k[0], k[1], sub),))
     put = jnp.where(sel, a, total)  # unselected entries write nothing
     return (ref.at[put].set(k[3], mode="drop"),
-            last.at[put].set(k[2], mode="drop"), k[4],
-            pending.at[j].set(False, mode="drop"))
+            last.at[put].set(k[2], mode="drop"), k[4])
 
-  ref, last, counts, _ = jax.lax.while_loop(
-      lambda k: jnp.any(k[3]), compacted, (ref, last, counts, pending))
-  prev = prev.at[idx].set(l1_32, mode="drop")  # padding points past the end
+  ref, last, counts = jax.lax.fori_loop(0, rounds, compacted,
+                                        (ref, last, counts))
+  prev = prev.at[idx].set(val, mode="drop")  # padding points past the end
   return prev, ref, last, counts
 
 
@@ -526,10 +571,10 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
     scale: the preset's sensor_scale (static): the stored grid is
       (Hs / scale) x (Ws / scale).
     n_bins, clip: the stacked histogram's bins per polarity and clip.
-    tail_size: entries advanced together by a round of the loop over the
-      pixels with crossings, rounded up to blocks of BLOCK (static;
-      default M / 8, at least 256). Smaller is cheaper per round, larger
-      takes fewer rounds; the counts do not depend on it.
+    tail_size: pixels with a crossing advanced together by a round of the
+      crossing loop (static; default `TAIL_SIZE`, at most M). Smaller is
+      cheaper per round, larger takes fewer rounds; the counts do not
+      depend on it.
 
   Returns:
     (histograms uint8 [B, Wn, 2 * n_bins, H, W], channel `p * n_bins + bin`
@@ -553,11 +598,11 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
     val = jnp.pad(val, ((0, 0), (0, 0), (0, extra)))
     m += extra
   if tail_size is None:
-    tail_size = max(256, m // 8)
-  tail_blocks = int(max(1, min(-(-int(tail_size) // BLOCK), m // BLOCK)))
+    tail_size = TAIL_SIZE
+  tail = int(max(1, min(int(tail_size), m)))
   pair = functools.partial(_pair, n_bins=n_bins, clip=clip, scale=scale,
                            grid=(h, w), width_s=ws, n_pix=n_pix,
-                           tail_blocks=tail_blocks)
+                           tail=tail)
   with jax.enable_x64(True):
     span = jnp.int32(window_us)
     setting = tuple(_to_f64(a).reshape(b) for a in settings)  # float64 [B]

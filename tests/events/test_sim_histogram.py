@@ -106,10 +106,26 @@ def test_equals_the_event_simulator(sensor):
 
 @pytest.mark.parametrize("tail_size", [1, 32, 10_000])
 def test_the_compaction_size_changes_nothing(tail_size):
-  # tail_size 1 (one block) forces many rounds of the compacted loop.
+  # tail_size 1 (one pixel per round) forces many rounds of the crossing
+  # loop; 10 000 is above M (clamped to one round of every entry).
   frames = _frames(1 + 2 * P, 16, 24, seed=3)
   got, _ = _device(frames, "e1", 1, tail_size=tail_size)
   np.testing.assert_array_equal(got, _host(frames, "e1", 1))
+
+
+@pytest.mark.parametrize("density", [0.0, 0.03, 0.5, 1.0])
+def test_compact_lists_the_set_flags_in_order(density):
+  rng = np.random.default_rng(int(density * 100))
+  m, size = 32 * 37, 100
+  flags = rng.random(m) < density
+  with jax.enable_x64(True):
+    order, rounds = jax.jit(sh._compact, static_argnums=1)(  # pylint: disable=protected-access
+        jnp.asarray(flags), size)
+  want = np.flatnonzero(flags)
+  assert order.shape == (-(-m // size) * size,)
+  np.testing.assert_array_equal(np.asarray(order)[:want.size], want)
+  assert np.all(np.asarray(order)[want.size:] == m)  # the rest: past M
+  assert int(rounds) == -(-want.size // size)
 
 
 def test_other_bins_and_clip():
