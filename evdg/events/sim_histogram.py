@@ -76,6 +76,9 @@ BLOCK = 32
 # Pixels with a crossing advanced together by a round of the crossing
 # loop (`simulate_rows`' tail_size).
 TAIL_SIZE = 2048
+# The float32 pre-test's margin around a frame pair's interval (log
+# intensity units; its rounding is below 2e-6 for |levels| < 16).
+NEAR_MARGIN = np.float32(2.0 ** -14)
 
 
 # `SimState.last` of a pixel that never fired.
@@ -333,7 +336,8 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   the largest.
 
   Args:
-    state: (prev uint8 [B*N], ref f64 [B*N], last f64 [B*N]).
+    state: (prev uint8 [B*N], ref f64 [B*N], last f64 [B*N], near f32
+      [B*N] = ref rounded to float32, for the cheap test).
     idx: int32 [M] flat entries b * N + pixel whose gray level changes
       (B * N: padding).
     val: uint8 [M] their new gray levels.
@@ -344,18 +348,17 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
       `simulate_windows` (n_pix = N, one row's sensor pixels).
 
   Returns:
-    (prev, ref, last, counts) after the pair.
+    ((prev, ref, last, near), counts) after the pair.
   """
-  prev, ref, last = state
+  prev, ref, last, near = state
   total = prev.shape[0]
   m = idx.shape[0]
   f64 = jnp.float64
   h, w = grid
   cp, cn, tr = setting
   def levels(i, v):
-    # The frame pair's levels of entries i (new gray levels v): recomputed
-    # from the inputs in each round rather than gathered from M-long
-    # arrays written by the full pass (2.5x fewer bytes).
+    # The frame pair's float64 levels of entries i (new gray levels v),
+    # computed in each round for its entries only.
     valid = i < total
     at = jnp.minimum(i, total - 1)  # padding reads the last entry, never writes
     row = at // n_pix
@@ -368,10 +371,22 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
     return at, row, valid, (l0, l1, up, step)
 
   # Most changed pixels do not reach the next level: one test finds those
-  # that do, and only they pay for timestamps, the refractory test and the
-  # histogram.
-  at, _, valid, lv = levels(idx, val)
-  pending = _pending(ref[at], valid, lv)
+  # that may, and only they pay for the exact float64 test, timestamps,
+  # the refractory test and the histogram. The test runs in float32 on
+  # `near` (half the bytes of the reference levels to gather, twice the
+  # lanes per instruction) with a margin NEAR_MARGIN far above its
+  # rounding (~1e-6), so it keeps every pixel the float64 test would; the
+  # few extra ones fail the exact test of their first crossing.
+  valid = idx < total
+  at = jnp.minimum(idx, total - 1)
+  row = at // n_pix
+  l0_32, l1_32 = table[prev[at]], table[val]
+  up = l1_32 >= l0_32
+  nxt = near[at] + jnp.where(up, cp.astype(jnp.float32)[row],
+                             -cn.astype(jnp.float32)[row])
+  lo = jnp.minimum(l0_32, l1_32) - NEAR_MARGIN
+  hi = jnp.maximum(l0_32, l1_32) + NEAR_MARGIN
+  pending = valid & (l0_32 != l1_32) & (nxt >= lo) & (nxt <= hi)
   cross = functools.partial(_crossing, span=span, n_bins=n_bins,
                             cells=total // n_pix * h * w, clip=clip)
 
@@ -382,12 +397,13 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   def compacted(r, carry):
     # Round r: listed entries [r * tail, (r + 1) * tail), advanced TAIL_K
     # crossings per iteration until none has one left.
-    ref, last, counts = carry
+    ref, last, near, counts = carry
     j = jax.lax.dynamic_slice(order, (r * tail,), (tail,))
     sel = j < m
     jj = jnp.minimum(j, m - 1)
-    a, r, _, (sl0, sl1, sup, sstep) = levels(
+    a, r, ok, (sl0, sl1, sup, sstep) = levels(
         jnp.where(sel, idx[jj], total), val[jj])
+    sel = sel & ok
     # Array / array: correctly rounded (see `simulator.crossings`).
     rate = (t1 - t0)[r].astype(f64) / jnp.where(sel, sl1 - sl0, 1.0)
     px = a - r * n_pix
@@ -408,12 +424,13 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
                            k + (_pending(k[0], k[1], sub),))
     put = jnp.where(sel, a, total)  # unselected entries write nothing
     return (ref.at[put].set(k[3], mode="drop"),
-            last.at[put].set(k[2], mode="drop"), k[4])
+            last.at[put].set(k[2], mode="drop"),
+            near.at[put].set(k[3].astype(jnp.float32), mode="drop"), k[4])
 
-  ref, last, counts = jax.lax.fori_loop(0, rounds, compacted,
-                                        (ref, last, counts))
+  ref, last, near, counts = jax.lax.fori_loop(0, rounds, compacted,
+                                              (ref, last, near, counts))
   prev = prev.at[idx].set(val, mode="drop")  # padding points past the end
-  return prev, ref, last, counts
+  return (prev, ref, last, near), counts
 
 
 def frame_deltas(gray, size: int | None = None):
@@ -581,6 +598,9 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
     as `histogram.stacked_histogram`; the new states).
   """
   b, n_pix = states.prev.shape
+  if states.prev.dtype != jnp.uint8:
+    raise ValueError(f"SimState.prev must hold uint8 gray levels (from "
+                     f"init_state / blank_states), got {states.prev.dtype}")
   ws = int(sensor_width)
   if n_pix % ws or (n_pix // ws) % scale or ws % scale:
     raise ValueError(f"a {n_pix}-pixel state is not Hs x {ws} with both "
@@ -608,7 +628,7 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
     setting = tuple(_to_f64(a).reshape(b) for a in settings)  # float64 [B]
 
     def window(carry, inputs):
-      prev, ref, last, t, spill = carry
+      sim, t, spill = carry  # sim: (prev, ref, last, near)
       ix, vl, ts = inputs  # [P, M], [P, M], [P, B]
       t_win = ts[-1] - window_us
       counts = jnp.zeros((2 * n_bins + 2, b * h * w), jnp.uint8)
@@ -619,24 +639,23 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
       counts = counts.at[n_bins].set(spill[:, 1].reshape(-1))
 
       def one(c, xs):
-        prev, ref, last, t0, counts = c
+        sim, t0, counts = c
         i, v, t1 = xs
-        prev, ref, last, counts = pair((prev, ref, last), i, v, t0, t1,
-                                       setting, table, counts, t_win, span)
-        return (prev, ref, last, t1, counts), None
+        sim, counts = pair(sim, i, v, t0, t1, setting, table, counts, t_win,
+                           span)
+        return (sim, t1, counts), None
 
-      (prev, ref, last, t, counts), _ = jax.lax.scan(
-          one, (prev, ref, last, t, counts), (ix, vl, ts))
+      (sim, t, counts), _ = jax.lax.scan(one, (sim, t, counts), (ix, vl, ts))
       hist = counts[:2 * n_bins].reshape(2 * n_bins, b, h, w)
       spill = counts[2 * n_bins:].reshape(2, b, h, w)
-      return ((prev, ref, last, t, jnp.swapaxes(spill, 0, 1)),
-              jnp.swapaxes(hist, 0, 1))
+      return (sim, t, jnp.swapaxes(spill, 0, 1)), jnp.swapaxes(hist, 0, 1)
 
     last = jnp.where(states.last == NEVER, -jnp.inf,
                      states.last.astype(jnp.float64)).reshape(-1)
-    carry = (states.prev.reshape(-1), _to_f64(states.ref).reshape(-1), last,
+    ref = _to_f64(states.ref).reshape(-1)
+    carry = ((states.prev.reshape(-1), ref, last, ref.astype(jnp.float32)),
              states.time, states.spill)
-    (prev, ref, last, t, spill), hists = jax.lax.scan(
+    ((prev, ref, last, _), t, spill), hists = jax.lax.scan(
         window, carry, (idx, val, jnp.transpose(times, (1, 2, 0))))
     last = jnp.where(jnp.isinf(last), NEVER, last.astype(jnp.int32))
     out = SimState(prev.reshape(b, n_pix), _to_bits(ref).reshape(b, n_pix, 2),
