@@ -67,7 +67,7 @@ def make_eval_step(model, *, height, width, n_bins, clip, binning,
   score COCO ranks by (`score`, see `postprocess.detection_scores`: the
   class confidence for "class"); valid bool [L, B, K].
   """
-  post_lib.detection_scores(np.zeros((1, 7), np.float32), score)  # checks
+  post_lib.check_score(score)  # before tracing
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
                                                                width))
 

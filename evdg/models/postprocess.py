@@ -41,12 +41,17 @@ def detection_scores(dets: jax.Array, score: str = "class") -> jax.Array:
   Raises:
     ValueError: an unknown `score`.
   """
+  check_score(score)
   if score == "class":
     return dets[..., 5]
-  if score == "obj_class":
-    return dets[..., 4] * dets[..., 5]
-  raise ValueError(f"unknown detection score {score!r}; known: "
-                   f"{', '.join(SCORES)}")
+  return dets[..., 4] * dets[..., 5]
+
+
+def check_score(score: str) -> None:
+  """Raises ValueError unless `score` is one of `SCORES`."""
+  if score not in SCORES:
+    raise ValueError(f"unknown detection score {score!r}; known: "
+                     f"{', '.join(SCORES)}")
 
 
 def greedy_nms_mask(boxes: jax.Array, classes: jax.Array, valid: jax.Array,
