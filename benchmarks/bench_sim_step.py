@@ -11,8 +11,8 @@ Input: --sequences training sequences of the preset rendered by the world
 add read noise, so about half their pixels change every frame, against
 0.1-10 % in daylight). Each of --batches batches draws B distinct
 sequences and a start window; its frames are given as per-frame changes
-(`frame_deltas`, padded to the batch's largest change count rounded up to
-a power of two, as a training batch would be bucketed).
+of all rows together (`batch_deltas`, padded as a training batch is:
+`change_bucket` of the largest count, at least 2^16).
 
 Rows printed (medians of --repeats after a compiling call per shape; wall
 time and process CPU time, which other jobs on the machine inflate less):
@@ -46,6 +46,7 @@ from configs import joint
 from data_pipeline import generate
 from data_pipeline import presets
 from evdg import cli
+from evdg import input_pipeline
 from evdg import runtime
 from evdg import sensors
 from evdg.events import histogram
@@ -192,10 +193,10 @@ def main(argv=None):
                       jnp.asarray(_pad(v0, m0, 0)), jnp.asarray(t0_),
                       jax.tree.map(lambda x, r=r: x[r], settings), table)
       states.append(st)
-    # All rows' changes in one list per frame (`batch_deltas`), padded to
-    # a power of two as a training batch would be bucketed.
+    # All rows' changes in one list per frame (`batch_deltas`), padded as
+    # a training batch is (`change_bucket`, at least 2^16).
     _, _, n = sh.batch_deltas([row[2] for row in rows])
-    size = 1 << max(12, (int(n.max()) - 1).bit_length())
+    size = sh.change_bucket(int(n.max()), input_pipeline.MIN_CHANGES)
     idx, val, _ = sh.batch_deltas([row[2] for row in rows], size)
     i_b = jnp.asarray(idx.reshape(wn, p, size))
     v_b = jnp.asarray(val.reshape(wn, p, size))

@@ -192,7 +192,7 @@ def _sim_block(frames: Sequence[Sequence[dict]],
   its chunk to its last window's label frame, as one list of changes per
   frame (`sim_histogram.batch_deltas`)."""
   from evdg.events import sim_histogram  # pylint: disable=g-import-not-at-top
-  bucket = lambda most: padding.bucket_size(most, min_changes)
+  bucket = lambda most: sim_histogram.change_bucket(most, min_changes)
   if all(_consecutive(row) and all("frame_changes" in f for f in row)
          for row in frames):
     # The loader's kept changes: each window's are against the frame

@@ -433,6 +433,32 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   return (prev, ref, last, near), counts
 
 
+def change_bucket(n: int, minimum: int = 1 << 16) -> int:
+  """The padded length of a batch's per-frame change list (`batch_deltas`'
+  `size`): n rounded up to a quarter-octave step (4, 5, 6 or 7 x 2^k),
+  at least `minimum` (a multiple of BLOCK).
+
+  Every full pass of `simulate_rows` scales with the padded length: a
+  power of two pads up to 2x the changes, these steps at most 1.25x. Each
+  length compiles the simulation once (seconds; in training it is a
+  function of its own, `train.make_sim_fn`), ~4 lengths per doubling of
+  the count.
+
+  Raises:
+    ValueError: a minimum that is not a positive multiple of BLOCK.
+  """
+  minimum = int(minimum)
+  if minimum <= 0 or minimum % BLOCK:
+    raise ValueError(f"minimum={minimum} must be a positive multiple of "
+                     f"{BLOCK}")
+  n = int(n)
+  if n <= minimum:
+    return minimum
+  # n in (2^(b-1), 2^b]: steps of 2^(b-3), a quarter of that octave.
+  unit = max(1 << ((n - 1).bit_length() - 3), BLOCK)
+  return -(-n // unit) * unit
+
+
 def frame_deltas(gray, size: int | None = None):
   """Sparse frame-to-frame changes: what `simulate_windows` reads.
 

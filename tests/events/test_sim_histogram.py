@@ -128,6 +128,19 @@ def test_compact_lists_the_set_flags_in_order(density):
   assert int(rounds) == -(-want.size // size)
 
 
+def test_change_bucket_steps_a_quarter_octave():
+  assert sh.change_bucket(1) == sh.change_bucket(65_536) == 65_536
+  assert sh.change_bucket(65_537) == 81_920  # 5 x 2^14
+  assert sh.change_bucket(140_432) == 163_840  # 5 x 2^15
+  assert sh.change_bucket(160_001) == 163_840
+  assert sh.change_bucket(262_145) == 327_680
+  for n in range(1, 300_000, 977):
+    b = sh.change_bucket(n, 32)
+    assert b >= n and b % sh.BLOCK == 0 and (b <= 1.25 * n or b == 32 or n <= 256)
+  with pytest.raises(ValueError, match="multiple of 32"):
+    sh.change_bucket(10, 100)
+
+
 def test_other_bins_and_clip():
   frames = _frames(1 + 2 * P, 16, 24, seed=4)
   got, _ = _device(frames, "e2", 2, n_bins=3, clip=255)
