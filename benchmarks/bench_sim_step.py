@@ -14,15 +14,17 @@ sequences and a start window; its frames are given as per-frame changes
 of all rows together (`batch_deltas`, padded as a training batch is:
 `change_bucket` of the largest count, at least 2^16).
 
-Rows printed (medians of --repeats after a compiling call per shape; wall
-time and process CPU time, which other jobs on the machine inflate less):
-  batches    `simulate_batch` over the drawn batches: per batch its
+Rows printed (medians of --repeats rounds after a compiling call per
+shape; each round times every batch, the per-row layout and one training
+step in turn, so that the machine's drift reaches them alike; wall time
+and process CPU time, which other jobs on the machine inflate less):
+  batches    `simulate_rows` over the drawn batches: per batch its
              padding and time, then the mean (what a run pays on average)
   per row    the first batch with each row's changes padded to the
              largest row's (`simulate_batch`) instead of one list
   step       the default training step on synthetic events
-             (`bench_train.time_row`), measured in the same run, and the
-             ratio mean simulation / step (the issue's budget: <= 0.25).
+             (`bench_train.build_row`: the batch fetch and the step), and
+             the ratio mean simulation / step (the budget: <= 0.25).
 Every batch's histograms are checked against the host simulator
 (`DVSSimulator` + `stacked_histogram`) before timing.
 
@@ -48,6 +50,7 @@ from data_pipeline import presets
 from evdg import cli
 from evdg import input_pipeline
 from evdg import runtime
+from evdg import sharding
 from evdg import sensors
 from evdg.events import histogram
 from evdg.events import sim_histogram as sh
@@ -59,7 +62,8 @@ SETTINGS = ("base", "e1", "e3",
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_bool("quick", False, "smoke preset, 2 repeats", flag_values=FLAGS)
-flags.DEFINE_integer("repeats", 3, "timed calls per batch", flag_values=FLAGS)
+flags.DEFINE_integer("repeats", 7, "timed rounds (each: every batch and one "
+                     "training step)", flag_values=FLAGS)
 flags.DEFINE_integer("batch", 4, "rows B", flag_values=FLAGS)
 flags.DEFINE_integer("windows", 0, "windows per row L (0: the default "
                      "training config's seq_len)", flag_values=FLAGS)
@@ -68,8 +72,6 @@ flags.DEFINE_integer("sequences", 12, "training sequences rendered, spread "
 flags.DEFINE_integer("batches", 6, "batches drawn from them",
                      flag_values=FLAGS)
 flags.DEFINE_integer("seed", 0, "seed of the batch draws", flag_values=FLAGS)
-flags.DEFINE_integer("step_repeats", 4, "timed training steps",
-                     flag_values=FLAGS)
 
 
 def render(preset: presets.Preset, position: int = 0
@@ -111,15 +113,28 @@ def host_histograms(gray, times, sensor, preset, windows, first=0):
   return np.stack(out[first:])
 
 
-def _timed(fn, repeats):
+def _time_once(fn):
+  """(wall, process CPU) seconds of one call of fn, until its result is
+  ready."""
+  t0, c0 = time.perf_counter(), time.process_time()
   jax.block_until_ready(fn())
-  wall, cpu = [], []
-  for _ in range(repeats):
-    t0, c0 = time.perf_counter(), time.process_time()
-    jax.block_until_ready(fn())
-    wall.append(time.perf_counter() - t0)
-    cpu.append(time.process_time() - c0)
-  return statistics.median(wall), statistics.median(cpu)
+  return time.perf_counter() - t0, time.process_time() - c0
+
+
+class _Step:
+  """The default training step on synthetic events (`bench_train.
+  build_row`), one call at a time: the batch fetch and the step, as
+  `bench_train.time_row` times them."""
+
+  def __init__(self):
+    self.step, self.state, self.batches, self.mesh, _ = bench_train.build_row(
+        "", 90, 160)
+    jax.block_until_ready(self())  # compiles and runs once
+
+  def __call__(self):
+    _, b = next(self.batches)
+    self.state, m = self.step(self.state, sharding.shard_batch(b, self.mesh))
+    return m["train/total_loss"]
 
 
 def _inputs(gray, times, first, wn, p):
@@ -171,7 +186,7 @@ def main(argv=None):
   settings = sh.stack_settings([SETTINGS[r % len(SETTINGS)]
                                 for r in range(b)])
   rng = np.random.default_rng(a.seed)
-  times_map, first_batch = [], None
+  cases, first_batch = [], None
   for k in range(a.batches):
     pick = rng.choice(positions, b, replace=False)
     rows, states = [], []
@@ -210,20 +225,14 @@ def main(argv=None):
       if not np.array_equal(np.asarray(hist[r]), want):
         raise AssertionError(f"batch {k} row {r}: histograms differ from "
                              "the host path")
-    wall, cpu = _timed(lambda: run_map(states, i_b, v_b, t_b, settings,
-                                       table), repeats)
-    times_map.append(wall)
+    label = (f"batch {k}: sequences {[row[0] for row in rows]}, padded to "
+             f"{size} changes per frame (the rows together, largest "
+             f"{int(n.max())}), events per window "
+             f"{int(np.asarray(hist, np.int64).sum()) // (b * wn)}")
+    cases.append((label, functools.partial(run_map, states, i_b, v_b, t_b,
+                                           settings, table)))
     if first_batch is None:
       first_batch = (states, rows, t_b)
-    print(f"  batch {k}: sequences {[row[0] for row in rows]}, padded to "
-          f"{size} changes per frame (the rows together, largest "
-          f"{int(n.max())}),"
-          f" events per window {int(np.asarray(hist, np.int64).sum()) // (b * wn)}:"
-          f" {wall * 1e3:7.1f} ms wall, {cpu * 1e3:7.1f} ms CPU", flush=True)
-  mean = statistics.mean(times_map)
-  print(f" batches: mean {mean * 1e3:.1f} ms, median "
-        f"{statistics.median(times_map) * 1e3:.1f} ms over {a.batches} "
-        "(histograms equal the host simulator's in every batch)", flush=True)
   # The first batch with each row's changes padded to the largest row's
   # (`simulate_batch`): what one list per row would cost.
   states, rows, t_b = first_batch
@@ -236,16 +245,38 @@ def main(argv=None):
   v_r = jnp.asarray(np.stack([_pad(d[1], m_row, 0).reshape(wn, p, m_row)
                               for d in per_row]))
   per = jax.jit(functools.partial(sh.simulate_batch, **static))
-  wall, cpu = _timed(lambda: per(states, i_r, v_r, t_b, settings, table),
-                     repeats)
+  per_call = functools.partial(per, states, i_r, v_r, t_b, settings, table)
+  jax.block_until_ready(per_call())  # compiles
+  step = _Step()
+  # Rounds of every batch, the per-row layout and one training step, so
+  # that the machine's drift (its speed moves by +-30 % over minutes)
+  # reaches the simulation and the step alike.
+  calls = [fn for _, fn in cases] + [per_call, step]
+  samples = [[] for _ in calls]
+  for fn in calls:  # one untimed round: every buffer allocated once
+    jax.block_until_ready(fn())
+  for _ in range(repeats):
+    for fn, got in zip(calls, samples):
+      got.append(_time_once(fn))
+  med = [tuple(statistics.median(x[i] for x in got) for i in range(2))
+         for got in samples]
+  for (label, _), (wall, cpu) in zip(cases, med):
+    print(f"  {label}: {wall * 1e3:7.1f} ms wall, {cpu * 1e3:7.1f} ms CPU")
+  batch_walls = [wall for wall, _ in med[:len(cases)]]
+  mean = statistics.mean(batch_walls)
+  print(f" batches: mean {mean * 1e3:.1f} ms, median "
+        f"{statistics.median(batch_walls) * 1e3:.1f} ms over {a.batches} "
+        "(histograms equal the host simulator's in every batch)")
+  wall, cpu = med[-2]
   print(f" per row: {wall * 1e3:7.1f} ms wall, {cpu * 1e3:7.1f} ms CPU "
         f"(batch 0 with each row padded to {m_row}: {b * m_row} entries per "
-        f"frame; {times_map[0] * 1e3:.1f} ms as one list)", flush=True)
-  step = bench_train.time_row("", 90, 160, 2 if a.quick else a.step_repeats)
-  print(f"    step: {step['step_s'] * 1e3:8.1f} ms (default training step, "
-        f"B x L {step['batch']}, 90x160)")
-  print(f"simulation / step: {mean / step['step_s']:.2f} (mean over the "
-        "batches; budget 0.25)")
+        f"frame; {batch_walls[0] * 1e3:.1f} ms as one list)")
+  step_s = med[-1][0]
+  print(f"    step: {step_s * 1e3:8.1f} ms (default training step, B x L "
+        f"{a.batch}x{wn}, 90x160, synthetic events; timed in the same "
+        "rounds)")
+  print(f"simulation / step: {mean / step_s:.3f} (mean over the batches; "
+        "budget 0.25)")
 
 
 if __name__ == "__main__":
