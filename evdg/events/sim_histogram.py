@@ -77,7 +77,10 @@ BLOCK = 32
 # loop (`simulate_rows`' tail_size).
 TAIL_SIZE = 2048
 # The float32 pre-test's margin around a frame pair's interval (log
-# intensity units; its rounding is below 2e-6 for |levels| < 16).
+# intensity units). Levels and reference levels are logs of gray levels
+# (|x| < 14 for log_eps >= 1e-6), so a next level that can fall inside an
+# interval has |threshold| < 28 and its float32 value is off by < 3e-6,
+# far below 2^-14 = 6.1e-5.
 NEAR_MARGIN = np.float32(2.0 ** -14)
 
 
@@ -401,16 +404,17 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
     j = jax.lax.dynamic_slice(order, (r * tail,), (tail,))
     sel = j < m
     jj = jnp.minimum(j, m - 1)
-    a, r, ok, (sl0, sl1, sup, sstep) = levels(
+    a, rw, ok, (sl0, sl1, sup, sstep) = levels(
         jnp.where(sel, idx[jj], total), val[jj])
     sel = sel & ok
     # Array / array: correctly rounded (see `simulator.crossings`).
-    rate = (t1 - t0)[r].astype(f64) / jnp.where(sel, sl1 - sl0, 1.0)
-    px = a - r * n_pix
-    cell = r * (h * w) + (px // width_s // scale) * w + (px % width_s) // scale
-    sub = (sl0, sl1, sup, sstep, rate, t0[r].astype(f64), tr[r], cell,
+    rate = (t1 - t0)[rw].astype(f64) / jnp.where(sel, sl1 - sl0, 1.0)
+    px = a - rw * n_pix
+    cell = (rw * (h * w) + (px // width_s // scale) * w
+            + (px % width_s) // scale)
+    sub = (sl0, sl1, sup, sstep, rate, t0[rw].astype(f64), tr[rw], cell,
            sup.astype(jnp.int32))
-    tw = t_win[r]
+    tw = t_win[rw]
 
     def body(k):
       k = k[:5]

@@ -104,6 +104,36 @@ def test_equals_the_event_simulator(sensor):
   np.testing.assert_array_equal(got, want)
 
 
+def test_a_crossing_exactly_at_the_new_level_is_kept():
+  # The float32 pre-test rounds. With the threshold the exact float64 gap
+  # between gray levels g1 and g2, ref + threshold lands exactly on the new
+  # level (the interval's closed end) in float64, up and down; for these
+  # levels it misses it in float32. Its margin must keep those pixels.
+  t32 = sh.log_table()
+  t64 = t32.astype(np.float64)
+
+  def misses(g1, g2):
+    gap = t64[g2] - t64[g1]
+    c = np.float32(gap)
+    return (t64[g1] + gap == t64[g2] and t64[g2] - gap == t64[g1]
+            and (np.float32(t32[g1] + c) > t32[g2]
+                 or np.float32(t32[g2] - c) < t32[g1]))
+
+  g1, g2 = next((a, b) for a in range(0, 256, 7) for b in range(a + 1, 256)
+                if misses(a, b))
+  gap = float(t64[g2] - t64[g1])
+  frames = np.full((1 + P, 8, 12), g1, np.uint8)
+  frames[1::2] = g2  # up, down, up, ...: one crossing per frame pair
+  sensor = {"name": "edge", "pos_threshold": gap, "neg_threshold": gap,
+            "refractory_us": 0.0, "fov_deg": 90.0}
+  got, _ = _device(frames, sensor, 1)
+  want = _host(frames, sensor, 1)
+  # Every pixel at every frame pair; the last pair's events, at the
+  # window's end, open the next window.
+  assert want.sum() == 8 * 12 * (P - 1)
+  np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize("tail_size", [1, 32, 10_000])
 def test_the_compaction_size_changes_nothing(tail_size):
   # tail_size 1 (one pixel per round) forces many rounds of the crossing
