@@ -359,19 +359,16 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   f64 = jnp.float64
   h, w = grid
   cp, cn, tr = setting
-  def levels(i, v):
-    # The frame pair's float64 levels of entries i (new gray levels v),
-    # computed in each round for its entries only.
-    valid = i < total
+  def levels(i, v, dtype):
+    # The frame pair's levels of entries i (new gray levels v) in dtype:
+    # float32 for the full pass's pre-test, float64 for a round's pixels.
     at = jnp.minimum(i, total - 1)  # padding reads the last entry, never writes
     row = at // n_pix
-    l0 = table[prev[at]].astype(f64)
-    l1 = table[v].astype(f64)
-    valid = valid & (jnp.abs(l1 - l0) > simulator.CARLA_TOLERANCE)
+    l0, l1 = table[prev[at]].astype(dtype), table[v].astype(dtype)
     # Direction from the frame pair, not from the reference (CARLA).
     up = l1 >= l0
-    step = jnp.where(up, cp[row], -cn[row])
-    return at, row, valid, (l0, l1, up, step)
+    step = jnp.where(up, cp.astype(dtype)[row], -cn.astype(dtype)[row])
+    return at, row, (l0, l1, up, step)
 
   # Most changed pixels do not reach the next level: one test finds those
   # that may, and only they pay for the exact float64 test, timestamps,
@@ -380,16 +377,11 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   # lanes per instruction) with a margin NEAR_MARGIN far above its
   # rounding (~1e-6), so it keeps every pixel the float64 test would; the
   # few extra ones fail the exact test of their first crossing.
-  valid = idx < total
-  at = jnp.minimum(idx, total - 1)
-  row = at // n_pix
-  l0_32, l1_32 = table[prev[at]], table[val]
-  up = l1_32 >= l0_32
-  nxt = near[at] + jnp.where(up, cp.astype(jnp.float32)[row],
-                             -cn.astype(jnp.float32)[row])
-  lo = jnp.minimum(l0_32, l1_32) - NEAR_MARGIN
-  hi = jnp.maximum(l0_32, l1_32) + NEAR_MARGIN
-  pending = valid & (l0_32 != l1_32) & (nxt >= lo) & (nxt <= hi)
+  at, _, (l0, l1, _, step) = levels(idx, val, jnp.float32)
+  nxt = near[at] + step
+  pending = ((idx < total) & (l0 != l1)
+             & (nxt >= jnp.minimum(l0, l1) - NEAR_MARGIN)
+             & (nxt <= jnp.maximum(l0, l1) + NEAR_MARGIN))
   cross = functools.partial(_crossing, span=span, n_bins=n_bins,
                             cells=total // n_pix * h * w, clip=clip)
 
@@ -404,9 +396,9 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
     j = jax.lax.dynamic_slice(order, (r * tail,), (tail,))
     sel = j < m
     jj = jnp.minimum(j, m - 1)
-    a, rw, ok, (sl0, sl1, sup, sstep) = levels(
-        jnp.where(sel, idx[jj], total), val[jj])
-    sel = sel & ok
+    a, rw, (sl0, sl1, sup, sstep) = levels(
+        jnp.where(sel, idx[jj], total), val[jj], f64)
+    sel = sel & (jnp.abs(sl1 - sl0) > simulator.CARLA_TOLERANCE)
     # Array / array: correctly rounded (see `simulator.crossings`).
     rate = (t1 - t0)[rw].astype(f64) / jnp.where(sel, sl1 - sl0, 1.0)
     px = a - rw * n_pix
