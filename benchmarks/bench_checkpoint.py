@@ -1,8 +1,8 @@
-"""Benchmark: saving and restoring a train state (evdg.checkpoint).
+"""Benchmark: saving and restoring a train state (evdg.training.checkpoint).
 
 The train states of the default CPU model (`configs/joint.py`) and of
 RVT-B (`:paper`'s model) at the default input size, saved and restored
-by `evdg.checkpoint.Checkpointer` (packed: one array per dtype) and, in
+by `evdg.training.checkpoint.Checkpointer` (packed: one array per dtype) and, in
 the same run, as orbax's own tree of one array per leaf (what evdg wrote
 before the packing). Medians over repeats, seconds; the restored states
 are checked to equal the saved ones. Files go to a temporary folder that
@@ -25,10 +25,11 @@ import orbax.checkpoint as ocp
 
 from configs import joint
 from data_pipeline import presets
-from evdg import checkpoint as ckpt_lib
-from evdg import cli
-from evdg import optim
-from evdg import train_state
+from evdg.core import command_line as cli
+from evdg.models import detector
+from evdg.training import checkpoint as ckpt_lib
+from evdg.training import optim
+from evdg.training import state as train_state
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_integer("repeats", 3, "saves and restores per row",
@@ -37,7 +38,7 @@ flags.DEFINE_integer("repeats", 3, "saves and restores per row",
 
 def _state(arg: str):
   config = joint.get_config(arg)
-  model = train_state.build_model(config.model)
+  model = detector.from_config(config.model)
   tx, _ = optim.make_optimizer(config.optim, 1000)
   p = presets.get(config.data.preset)  # its stream states: [B, H, W] maps
   return train_state.create_train_state(

@@ -27,8 +27,8 @@ import numpy as np  # pylint: disable=g-import-not-at-top
 
 from data_pipeline import generate  # pylint: disable=g-import-not-at-top
 from data_pipeline import presets  # pylint: disable=g-import-not-at-top
-from evdg import cli
-from evdg import sensors  # pylint: disable=g-import-not-at-top
+from evdg.core import command_line as cli
+from evdg.core import sensors  # pylint: disable=g-import-not-at-top
 
 
 def build(preset: str, configs: str, progress: bool, workers: int) -> dict:

@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evdg import cli
-from evdg.events import histogram
 from benchmarks import timing
+from evdg.core import command_line as cli
+from evdg.events import histogram
 
 N_BINS, CLIP, SPAN_US = 10, 10, 50_000
 

@@ -30,11 +30,11 @@ import tempfile
 from absl import flags
 import numpy as np
 
+from benchmarks import timing
 from data_pipeline import prophesee
-from evdg import cli
+from evdg.core import command_line as cli
 from evdg.events import io as evio
 from evdg.events.types import EVENT_DTYPE
-from benchmarks import timing
 
 W, H = 304, 240
 

@@ -1,6 +1,6 @@
 """A/B: the whole training step with and without materialised loss targets.
 
-`evdg.losses.yolox_loss` computes its [N, M] targets (boxes after the
+`evdg.training.losses.yolox_loss` computes its [N, M] targets (boxes after the
 augmentation, validity, labels) once before the SimOTA assignment
 (`MATERIALIZE_TARGETS`). Without it XLA:CPU fuses the augmentation's box
 arithmetic into every [N, M, A] cost fusion and recomputes it per anchor.
@@ -21,10 +21,10 @@ import jax
 import numpy as np
 
 from benchmarks import bench_profile_step
-from evdg import cli
-from evdg import losses
-from evdg import runtime
-from evdg import sharding
+from evdg.core import command_line as cli
+from evdg.training import losses
+from evdg.training import runtime
+from evdg.training import sharding
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_enum("row", "default", sorted(bench_profile_step.ROWS),

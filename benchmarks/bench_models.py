@@ -32,11 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from evdg import boxes as boxes_lib
-from evdg import cli
-from evdg import losses
-from evdg import runtime
+from evdg.core import boxes as boxes_lib
+from evdg.core import command_line as cli
 from evdg.models import presets
+from evdg.training import losses
+from evdg.training import runtime
 
 # The PyTorch reference (uzh-rpg/RVT's YoloXDetector, torch 2.13 CPU,
 # oneDNN, 2 threads, same shapes), measured on REF_DATE on the 2-core CPU
@@ -147,7 +147,7 @@ def bench_train(name: str, height: int, width: int, repeats: int,
             "state": jax.lax.stop_gradient(new_state)}, loss
 
   t0 = time.perf_counter()
-  # The trainer's XLA options (evdg.train.jit_train_step).
+  # The trainer's XLA options (evdg.training.loop.jit_train_step).
   options = runtime.train_compiler_options(jax.default_backend())
   compiled = jax.jit(train_step, donate_argnums=(0,),
                      compiler_options=options or None).lower(

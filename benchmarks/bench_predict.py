@@ -3,7 +3,7 @@
 A trained workdir streams (1) a synthetic recording of --seconds at the
 trained frame size, --rate events per second (uniform positions, random
 polarity), written with `evdg.events.write_dat`, and (2) every `--dat`
-file given, through `evdg.recording.predict_recording` with 50 ms windows
+file given, through `evdg.applications.recording.predict_recording` with 50 ms windows
 (the state carried, `config.eval.seq_len` windows per call). Reported per
 recording: windows/s and events/s over the whole run and after the first,
 compiling, chunk (only the first recording compiles: the step is shared),
@@ -26,9 +26,9 @@ from absl import flags
 import numpy as np
 
 from data_pipeline import sources
-from evdg import cli
-from evdg import evaluation
-from evdg import recording
+from evdg.applications import recording
+from evdg.core import command_line as cli
+from evdg.evaluation import streaming as evaluation
 from evdg.events import io as evio
 from evdg.events.types import make_events
 

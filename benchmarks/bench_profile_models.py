@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks import timing
-from evdg import cli
+from evdg.core import command_line as cli
 from evdg.models import attention
 from evdg.models import backbone as backbone_lib
 from evdg.models import presets

@@ -1,6 +1,6 @@
 """Profile: where the whole jitted training step spends its time (XLA:CPU).
 
-Compiles the real `evdg.train` step (histograms, augmentation, detector
+Compiles the real `evdg.training.loop` step (histograms, augmentation, detector
 over L steps, YOLOX/SimOTA loss, gradients, clip, Adam) for one of
 `bench_train`'s rows, runs it under `jax.profiler` and reads the per-thunk
 events of XLA's CPU runtime from the trace. Each executed HLO instruction
@@ -44,9 +44,9 @@ from absl import flags
 import jax
 
 from benchmarks import bench_train
-from evdg import cli
-from evdg import runtime
-from evdg import sharding
+from evdg.core import command_line as cli
+from evdg.training import runtime
+from evdg.training import sharding
 
 ROWS = {name.split()[0]: (arg, h, w) for name, arg, h, w in bench_train.ROWS}
 

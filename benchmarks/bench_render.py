@@ -18,9 +18,9 @@ import time
 from absl import flags
 import numpy as np
 
-from data_pipeline import world
-from evdg import cli
 from benchmarks import timing
+from data_pipeline import world
+from evdg.core import command_line as cli
 
 RESOLUTIONS = ((180, 320), (360, 640), (720, 1280))
 RENDER_HZ = 200.0

@@ -34,8 +34,8 @@ import jax
 import numpy as np
 from scipy import ndimage
 
-from evdg import cli
-from evdg import sensors
+from evdg.core import command_line as cli
+from evdg.core import sensors
 from evdg.events import simulator
 from evdg.events.types import EVENT_DTYPE
 

@@ -47,14 +47,14 @@ from benchmarks import bench_train
 from configs import joint
 from data_pipeline import generate
 from data_pipeline import presets
-from evdg import cli
-from evdg import input_pipeline
-from evdg import runtime
-from evdg import sharding
-from evdg import sensors
+from evdg.core import command_line as cli
+from evdg.core import sensors
+from evdg.data import input_pipeline
 from evdg.events import histogram
 from evdg.events import sim_histogram as sh
 from evdg.events import simulator
+from evdg.training import runtime
+from evdg.training import sharding
 
 SETTINGS = ("base", "e1", "e3",
             {"name": "asym", "pos_threshold": 0.3, "neg_threshold": 0.6,

@@ -12,7 +12,7 @@ its ratio to the first variant, the CPU time per step (all threads: cores
 used = CPU / wall) and what other processes used of the machine meanwhile
 (read from /proc/stat: the load to report).
 
-Rows: `bench_train`'s (the real `evdg.train` step, data loading excluded:
+Rows: `bench_train`'s (the real `evdg.training.loop` step, data loading excluded:
 the batch is fixed), `models:NAME:H:W`, `bench_models`' train step
 (e.g. `models:rvt_t:256:320`, its RVT-T 256x320 B2 L5 row), or
 `infer:NAME`, its batch-1 inference step at 256x320.
@@ -34,7 +34,7 @@ import time
 
 from absl import flags
 
-from evdg import cli
+from evdg.core import command_line as cli
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_string("row", "default", "a bench_train row (default | rvt | "
@@ -70,7 +70,7 @@ def _worker(row: str) -> None:
     loss = float(jax.numpy.sum(step()))
   else:
     from benchmarks import bench_train  # pylint: disable=g-import-not-at-top
-    from evdg import sharding  # pylint: disable=g-import-not-at-top
+    from evdg.training import sharding  # pylint: disable=g-import-not-at-top
     rows = {n.split()[0]: (a, h, w) for n, a, h, w in bench_train.ROWS}
     jstep, state, batches, mesh, _ = bench_train.build_row(*rows[row])
     _, b = next(batches)

@@ -1,6 +1,6 @@
 """Benchmark: training throughput (frames/s) and the data-loading share.
 
-Runs the real jitted train step of `evdg.train` (histograms + augmentation
+Runs the real jitted train step of `evdg.training.loop` (histograms + augmentation
 + detector + SimOTA loss (+ H2) + clip + Adam) with the real sampler and
 collate, on an in-memory source of random events and boxes at the given
 resolution (so any resolution can be timed without building a dataset).
@@ -25,14 +25,15 @@ import numpy as np
 
 from configs import joint
 from data_pipeline import schema
-from evdg import cli
-from evdg import input_pipeline
-from evdg import optim
-from evdg import runtime
-from evdg import sharding
-from evdg import train
-from evdg import train_state
+from evdg.core import command_line as cli
+from evdg.data import input_pipeline
 from evdg.events.types import make_events
+from evdg.models import detector
+from evdg.training import optim
+from evdg.training import runtime
+from evdg.training import sharding
+from evdg.training import state as train_state
+from evdg.training import step as step_lib
 
 ROWS = (("default (rvt cpu)", "", 90, 160),
         ("rvt cpu 180x320", "", 180, 320),
@@ -75,16 +76,16 @@ def build_row(arg, height, width):
                                           tc.batch_size, tc.seq_len, "mixed")
   batches = input_pipeline.BatchIterator(src, sampler, config.data.max_boxes,
                                          config.data.min_events)
-  model = train_state.build_model(config.model)
+  model = detector.from_config(config.model)
   tx, schedule = optim.make_optimizer(config.optim, 1000)
   mesh = sharding.make_mesh()
   state = train_state.create_train_state(
       config, model, tx, jax.random.key_data(jax.random.key(0)), height,
       width)
-  shardings = train.state_shardings(state, mesh)
+  shardings = step_lib.state_shardings(state, mesh)
   state = jax.device_put(state, shardings)
-  step = train.jit_train_step(
-      train.make_train_step(config, model, tx, schedule, height, width),
+  step = step_lib.jit_train_step(
+      step_lib.make_train_step(config, model, tx, schedule, height, width),
       mesh, shardings)
   return step, state, batches, mesh, config
 

@@ -12,7 +12,7 @@ import math
 
 import ml_collections
 
-from evdg import sensors
+from evdg.core import sensors
 
 
 def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:

@@ -25,12 +25,12 @@ Own arguments (beside those of configs/joint.py):
              state carried along a stream (evdg.events.sim_histogram;
              one device)
 
-Ranges: --config.randomize.th_p_min=0.2 etc. (`evdg.sensor_distribution`).
+Ranges: --config.randomize.th_p_min=0.2 etc. (`evdg.core.sensor_distribution`).
 """
 
 from configs import common
-from evdg import sensor_distribution
-from evdg import sensors
+from evdg.core import sensor_distribution
+from evdg.core import sensors
 
 
 def get_config(arg=None):

@@ -5,7 +5,7 @@ Two steps, so that only the first needs a simulator:
 1. `collect(...)` drives CARLA (the optional `carla` client package, imported
    lazily): an ego vehicle on autopilot in synchronous mode with one
    `sensor.camera.dvs` per sensor configuration (attributes from
-   `evdg.sensors.PAPER_CONFIGS` under the DVS blueprint's names) and, per
+   `evdg.core.sensors.PAPER_CONFIGS` under the DVS blueprint's names) and, per
    distinct field of view, RGB + depth + instance-segmentation cameras at the
    label rate (20 Hz) from which the boxes are taken. It writes a raw
    recording folder:
@@ -47,9 +47,9 @@ import zipfile
 import numpy as np
 
 from data_pipeline import schema
-from evdg import errors
-from evdg import boxes as boxes_lib
-from evdg import sensors
+from evdg.core import boxes as boxes_lib
+from evdg.core import errors
+from evdg.core import sensors
 from evdg.events import io as evio
 
 WINDOW_US = 50_000
@@ -190,7 +190,7 @@ def records_to_examples(dvs_raw, label_times_ns: np.ndarray,
     window_us: window length; the window of label time t is
       [t - window_us, t).
     merge_classes: car/bus/truck -> one 'vehicle' class (the paper).
-    filter_boxes: apply the paper's size filter (`evdg.boxes.paper_mask`).
+    filter_boxes: apply the paper's size filter (`evdg.core.boxes.paper_mask`).
     sequence_id: default "carla/town{town}/route{route}/{config}".
     source: what error messages call the records (the `.bin` file); default
       "DVS records of {config}".

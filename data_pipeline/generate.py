@@ -90,8 +90,8 @@ from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
 from data_pipeline import workers as workers_lib
-from evdg import cli
-from evdg import sensors as sensors_lib
+from evdg.core import command_line as cli
+from evdg.core import sensors as sensors_lib
 from evdg.events.types import empty_events
 
 # Bump when the world renders differently (textures, shading, traffic): raw

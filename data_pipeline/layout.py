@@ -42,8 +42,8 @@ import numpy as np
 
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
-from evdg import errors
-from evdg import sensors as sensors_lib
+from evdg.core import errors
+from evdg.core import sensors as sensors_lib
 from evdg.events.types import EVENT_DTYPE, empty_events
 
 RAW_DIRNAME = "evdg_raw"

@@ -61,8 +61,8 @@ from absl import flags
 import numpy as np
 
 from data_pipeline import schema
-from evdg import cli
-from evdg import errors
+from evdg.core import command_line as cli
+from evdg.core import errors
 from evdg.events import io as evio
 from evdg.events.types import EVENT_DTYPE
 

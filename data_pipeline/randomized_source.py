@@ -6,7 +6,7 @@
   src.frame("randomized", "t00r02#3", 0)       # a schema example
 
 The mixture name `sensors.RANDOMIZED` ("randomized") stands for "a setting
-drawn from `evdg.sensor_distribution.SettingDistribution`". Each training
+drawn from `evdg.core.sensor_distribution.SettingDistribution`". Each training
 sequence "tTTrRR" appears as `draws_per_sequence` sequences "tTTrRR#k",
 each with its own setting (`sensor_distribution.draw`: fixed by the run's
 seed, the town, the route and k), whose events are simulated from the
@@ -40,12 +40,12 @@ import numpy as np
 
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
+from data_pipeline import reader
 from data_pipeline import resimulated_source
 from data_pipeline import resimulation
-from data_pipeline import reader
-from evdg import errors
-from evdg import sensor_distribution as dist_lib
-from evdg import sensors
+from evdg.core import errors
+from evdg.core import sensor_distribution as dist_lib
+from evdg.core import sensors
 
 RANDOMIZED = sensors.RANDOMIZED
 

@@ -7,7 +7,7 @@
   ds.windows(5)                       # [(sid, first record)] of 5-frame runs
 
   src = reader.FrameSource("small", "train", ["base", "e3"])  # for
-  src.frame("e3", sid, 4)             # evdg.input_pipeline's sampler
+  src.frame("e3", sid, 4)             # evdg.data.input_pipeline's sampler
 
 Records are read through `tfds.data_source`-style array_record random access
 (`builder.as_data_source()`); no TensorFlow is imported. The sequence index
@@ -34,8 +34,8 @@ import numpy as np
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
-from evdg import errors
-from evdg import sensors as sensors_lib
+from evdg.core import errors
+from evdg.core import sensors as sensors_lib
 
 
 class DatasetNotBuiltError(errors.EvdgError, FileNotFoundError):
@@ -252,7 +252,7 @@ def open_split(preset: str, config: str, split: str,
 
 
 class FrameSource:
-  """One split over several configurations, as `evdg.input_pipeline` wants.
+  """One split over several configurations, as `evdg.data.input_pipeline` wants.
 
   Implements `configs()`, `sequences(config)`, `num_frames(config, sid)` and
   `frame(config, sid, index)`.

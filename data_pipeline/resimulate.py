@@ -31,8 +31,8 @@ from absl import flags
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import resimulation
-from evdg import cli
-from evdg import errors
+from evdg.core import command_line as cli
+from evdg.core import errors
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_string("preset", presets_lib.DEFAULT_PRESET,

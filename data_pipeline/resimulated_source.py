@@ -36,8 +36,8 @@ from data_pipeline import reader
 from data_pipeline import resimulation
 from data_pipeline import schema
 from data_pipeline import workers as workers_lib
-from evdg import errors
-from evdg import sensors as sensors_lib
+from evdg.core import errors
+from evdg.core import sensors as sensors_lib
 
 
 def _fovs_text(fovs) -> str:
@@ -339,7 +339,7 @@ class ScheduledDataset:
     """Args:
       data: the resimulated dataset (frames, boxes, simulator).
       parse_schedule: text -> [(t_us, SensorConfig)] (validated against
-        the preset; `evdg.switch_eval.parse_schedule` bound to it).
+        the preset; `evdg.applications.switch.parse_schedule` bound to it).
     """
     self.data, self.preset = data, data.preset
     self.data_dir = data.data_dir
@@ -438,7 +438,7 @@ class ClosedLoopSplit:
         `SensorConfig`; its FoV's frames and boxes are used throughout).
       next_setting: (SensorConfig, number of events, window seconds) ->
         the next window's SensorConfig (same FoV and log_eps), e.g.
-        `evdg.adaptive_eval.RateController.next_setting`.
+        `evdg.applications.adaptive.RateController.next_setting`.
     """
     self._data, self._split = data, split
     self.initial, self._next = initial, next_setting

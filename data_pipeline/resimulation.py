@@ -39,8 +39,8 @@ import numpy as np
 from data_pipeline import generate
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
-from evdg import errors
-from evdg import sensors as sensors_lib
+from evdg.core import errors
+from evdg.core import sensors as sensors_lib
 from evdg.events.types import EVENT_DTYPE, empty_events
 
 _TOWN_ROUTE = re.compile(r"t(\d+)r(\d+)")

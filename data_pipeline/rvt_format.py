@@ -43,7 +43,7 @@ import zipfile
 import h5py
 import numpy as np
 
-from evdg import errors
+from evdg.core import errors
 from evdg.events import io as evio
 
 try:

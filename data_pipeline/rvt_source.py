@@ -8,8 +8,8 @@ the label frames with the histogram ending at each. `RVTSplit` serves them
 as a `FrameSource` of schema-like examples, one per label frame (as the
 converted Prophesee recordings, `data_pipeline.prophesee`), carrying the
 `histogram` [2 n_bins, H, W] as stored in place of `events`: the input
-pipeline stacks it unchanged (`evdg.input_pipeline.collate`,
-`evdg.model_input`), so `data.clip` and `data.binning` do not apply.
+pipeline stacks it unchanged (`evdg.data.input_pipeline.collate`,
+`evdg.data.model_input`), so `data.clip` and `data.binning` do not apply.
 
 Example fields: `histogram`, `boxes` float32 [M, 4] (x, y, w, h px, clamped
 to the frame as RVT's loader does; boxes left with no area are dropped),
@@ -36,7 +36,7 @@ import re
 from typing import Any, Optional, Sequence
 
 from data_pipeline import rvt_format
-from evdg import errors
+from evdg.core import errors
 
 DATASETS = ("gen1", "1mpx")
 SPLIT_DIRS = {"train": ("train",), "validation": ("val", "validation"),
@@ -160,7 +160,7 @@ def frame_size(root, repr_name: str = rvt_format.DEFAULT_REPR
 
 def problems(config) -> list[str]:
   """What `data.source=rvt` needs of the config (no file is opened)."""
-  from evdg import sensors  # pylint: disable=g-import-not-at-top
+  from evdg.core import sensors  # pylint: disable=g-import-not-at-top
   out = []
   d = config.data
   if not d.get("rvt_dir", ""):

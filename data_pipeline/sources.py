@@ -34,10 +34,10 @@ import numpy as np
 
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
-from evdg import config_check
-from evdg import errors
+from evdg.core import errors
+from evdg.training import config_check
 
-# JAX-side modules (evdg.input_pipeline, evdg.checkpoint) are imported where
+# JAX-side modules (evdg.data.input_pipeline, evdg.training.checkpoint) are imported where
 # they are used: validating a command line stays a fraction of a second.
 
 # What a caller needs built: configuration names (every split) or
@@ -126,7 +126,7 @@ class SyntheticDataset:
 
 def _randomized(config) -> bool:
   """Whether the run's mixture names `sensors.RANDOMIZED`."""
-  from evdg import sensors  # pylint: disable=g-import-not-at-top
+  from evdg.core import sensors  # pylint: disable=g-import-not-at-top
   names = str(config.get("mixture", {}).get("names", ""))
   return sensors.RANDOMIZED in (n.strip() for n in names.split(","))
 
@@ -193,7 +193,7 @@ class NpzDataset:
 
   def split(self, split: str, names: Sequence[str]):
     from data_pipeline import prophesee  # pylint: disable=g-import-not-at-top
-    from evdg import input_pipeline  # pylint: disable=g-import-not-at-top
+    from evdg.data import input_pipeline  # pylint: disable=g-import-not-at-top
     examples = [ex for f in self._files(split)
                 for ex in prophesee.read_sequence_npz(f)[0]]
     return input_pipeline.InMemorySource(
@@ -362,7 +362,7 @@ def run_needs(config, mixture: Sequence[str],
 def trained_input_size(workdir) -> tuple[int, int]:
   """(height, width) a run trained at: its `config.json`'s, or for runs
   that did not save it their data source's. Reads no checkpoint."""
-  from evdg import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  from evdg.training import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
   config = ckpt_lib.load_config(workdir)
   size = ckpt_lib.input_size(config)
   return tuple(size) if size is not None else from_config(config).frame_size()
@@ -371,7 +371,7 @@ def trained_input_size(workdir) -> tuple[int, int]:
 def load_trained(workdir, which: str | int = "best"):
   """`checkpoint.load_trained`, with the input size of runs that did not
   save it taken from their data source. Returns the same tuple."""
-  from evdg import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  from evdg.training import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
   return ckpt_lib.load_trained(workdir, which,
                                frame_size=trained_input_size(workdir))
 
@@ -381,13 +381,13 @@ def load_for_window(workdir, which: str | int, window_us: int):
 
   The trained window is the run's data source's (`window_us()`: the
   preset's, or the converted recordings'); an S5 backbone gets
-  `step_scale` x window_us / trained window (`evdg.recording`), an LSTM
+  `step_scale` x window_us / trained window (`evdg.applications.recording`), an LSTM
   one is unchanged.
 
   Returns:
     (config, model, variables, step, (height, width), trained_window_us).
   """
-  from evdg import recording  # pylint: disable=g-import-not-at-top
+  from evdg.applications import recording  # pylint: disable=g-import-not-at-top
   config, _, variables, step, size = load_trained(workdir, which)
   trained_us = int(from_config(config).window_us())
   model = recording.step_scaled_model(config.model,

@@ -25,11 +25,11 @@ import numpy as np
 
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
-from data_pipeline import schema
 from data_pipeline import reader as reader_lib
-from evdg import cli
-from evdg import diagnostics
-from evdg import sensors as sensors_lib
+from data_pipeline import schema
+from evdg.core import command_line as cli
+from evdg.core import sensors as sensors_lib
+from evdg.evaluation import diagnostics
 
 _QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9)
 

@@ -23,9 +23,9 @@ import numpy as np
 
 from data_pipeline import presets as presets_lib
 from data_pipeline import reader as reader_lib
-from evdg import cli
-from evdg import sensors as sensors_lib
-from evdg import video
+from evdg.applications import video
+from evdg.core import command_line as cli
+from evdg.core import sensors as sensors_lib
 
 
 # The event rendering is the library's (the prediction videos use it too).

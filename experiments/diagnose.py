@@ -24,12 +24,12 @@ from absl import flags
 from absl import logging
 
 from data_pipeline import sources
-from evdg import diagnostics
-from evdg import eval_protocol
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import metrics_log
-from evdg import sensors
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import diagnostics
+from evdg.evaluation import protocol as eval_protocol
+from evdg.evaluation import streaming as evaluation
+from evdg.training import metrics_log
 from experiments import figures
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir.")

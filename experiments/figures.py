@@ -27,10 +27,10 @@ from typing import Any, Sequence
 from absl import flags
 import numpy as np
 
-from evdg import cli
-from evdg import evaluation
-from evdg import results as results_lib
-from evdg import sensors
+from evdg.core import command_line as cli
+from evdg.core import sensors
+from evdg.evaluation import results as results_lib
+from evdg.evaluation import streaming as evaluation
 
 # The three swept parameters: which SensorConfig fields each one is, the
 # x-axis value of a configuration and its label.
@@ -99,7 +99,7 @@ def describe(name: str, res: dict[str, Any],
   """
   backbone = None
   if workdir is not None and (pathlib.Path(workdir) / "config.json").exists():
-    from evdg import checkpoint  # pylint: disable=g-import-not-at-top
+    from evdg.training import checkpoint  # pylint: disable=g-import-not-at-top
     backbone = str(checkpoint.load_config(workdir).model.name).split("_")[0]
   if backbone is None:
     head = str(res.get("meta", {}).get("name", name)).split("_")[0].lower()
@@ -284,7 +284,7 @@ def predictions_figure(workdirs: Sequence[str], out_path,
     configs: configuration names; those whose data is not built are
       skipped (with a log line).
     frames_per_config: frames shown per configuration.
-    checkpoint: "best" | "last" | a step, as `evdg.checkpoint.load_trained`.
+    checkpoint: "best" | "last" | a step, as `evdg.training.checkpoint.load_trained`.
     split: dataset split.
     min_score: detections below this class confidence are not drawn (the
       evaluation keeps everything down to conf 0.001).

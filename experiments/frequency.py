@@ -7,8 +7,8 @@
 A detector trained on windows of P ms (50 ms, 20 Hz, on the synthetic
 presets) is streamed again over the test split (or --split=validation, on
 which a recipe such as the H2 weight is chosen) in windows of w ms for each
-w of --window_ms (`evdg.evaluate.evaluate_workdir(window_ms=w)`, protocol in
-`evdg.eval_windows`): the stream then advances w per model step, i.e. the
+w of --window_ms (`evdg.cli.evaluate.evaluate_workdir(window_ms=w)`, protocol in
+`evdg.evaluation.window_length`): the stream then advances w per model step, i.e. the
 detector runs at 1000 / w Hz. S5 backbones get the step scale w / P; an
 LSTM has no time step and runs as trained. w = P is the default evaluation.
 
@@ -39,12 +39,12 @@ from absl import flags
 from absl import logging
 
 from data_pipeline import sources
-from evdg import checkpoint as ckpt_lib
-from evdg import eval_windows
-from evdg import evaluate
-from evdg import input_pipeline
-from evdg import results as results_lib
-from evdg import sensors
+from evdg.cli import evaluate
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import results as results_lib
+from evdg.evaluation import window_length as eval_windows
+from evdg.training import checkpoint as ckpt_lib
 
 _WORKDIRS = flags.DEFINE_list("workdirs", None, "Training workdirs.")
 _WINDOWS = flags.DEFINE_list("window_ms", ["10", "25", "50", "100"],

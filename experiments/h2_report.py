@@ -33,12 +33,13 @@ from absl import logging
 import jax
 import numpy as np
 
-from evdg import checkpoint as ckpt_lib
-from evdg import cli
-from evdg import metrics_log
-from evdg import optim
-from evdg import train_state as train_state_lib
+from evdg.core import command_line as cli
+from evdg.models import detector
 from evdg.models import h2 as h2_lib
+from evdg.training import checkpoint as ckpt_lib
+from evdg.training import metrics_log
+from evdg.training import optim
+from evdg.training import state as train_state_lib
 
 # The module's own flags: it is imported beside other experiments (tests,
 # notebooks) whose global flags share these names.
@@ -66,7 +67,7 @@ def _energies(params, config) -> dict[str, dict[str, float]]:
 
 def initial_params(config, height: int, width: int):
   """The parameters the run started from (its config and seed)."""
-  model = train_state_lib.build_model(config.model)
+  model = detector.from_config(config.model)
   tx, _ = optim.make_optimizer(config.optim, config.train.steps)
   state = train_state_lib.create_train_state(
       config, model, tx, jax.random.key_data(jax.random.key(config.seed)),

@@ -434,7 +434,7 @@ def load_study(groups: dict[str, dict[int, str]]):
   """(ap, records) of grouped runs: ap {model: {seed: {config: AP}}} from
   results.json, records {model: {seed: {config: MatchRecords}}} from
   <workdir>/matches/ (a configuration without a record file is absent)."""
-  from evdg import results as results_lib  # pylint: disable=g-import-not-at-top
+  from evdg.evaluation import results as results_lib  # pylint: disable=g-import-not-at-top
   ap, records = {}, {}
   for model, by_seed in groups.items():
     ap[model], records[model] = {}, {}
@@ -528,7 +528,7 @@ def write_study(workdirs: Sequence[str], base, preset: str,
   Returns:
     The markdown written.
   """
-  from evdg import results as results_lib  # pylint: disable=g-import-not-at-top
+  from evdg.evaluation import results as results_lib  # pylint: disable=g-import-not-at-top
   base = pathlib.Path(base)
   groups = group_runs(workdirs)
   n_seeds = max(len(v) for v in groups.values())

@@ -1,7 +1,7 @@
 """Error bars for the paper's study: seeds, bootstrap intervals, verdicts.
 
 Pure functions over loaded results (AP per model, seed and configuration)
-and, where saved, the per-image COCO match records (`evdg.coco_matches`);
+and, where saved, the per-image COCO match records (`evdg.evaluation.matches`);
 experiments.paper_study loads the runs and renders what these return.
 
 Units: every number these functions return is in AP points (COCO AP x 100,
@@ -34,7 +34,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from evdg import sensors
+from evdg.core import sensors
 
 # The paper's four models, under the study's run names.
 MODELS = ("rvt_static", "rvt_joint", "ssms_static", "ssms_joint")

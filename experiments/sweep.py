@@ -80,7 +80,7 @@ def main(argv):
       subprocess.run(cmd, check=True)
     done.append(str(wd))
   if done:
-    from evdg import results as results_lib  # pylint: disable=g-import-not-at-top
+    from evdg.evaluation import results as results_lib  # pylint: disable=g-import-not-at-top
     md = results_lib.compare(done)
     (base / "summary.md").write_text(md)
     print(md)

@@ -47,7 +47,7 @@ def trained_workdir(tmp_path_factory) -> pathlib.Path:
   in-memory dataset (90x160, 50 ms windows), made once per session for
   the tests that restore a trained model (predictions, videos)."""
   from configs import static  # pylint: disable=g-import-not-at-top
-  from evdg import train  # pylint: disable=g-import-not-at-top
+  from evdg.training import loop as train  # pylint: disable=g-import-not-at-top
   from tests import in_memory_data  # pylint: disable=g-import-not-at-top
   jax.config.update("jax_disable_most_optimizations", True)
   try:
@@ -119,7 +119,7 @@ def _build_kept_run(d: pathlib.Path) -> None:
   from configs import static  # pylint: disable=g-import-not-at-top
   from data_pipeline import generate  # pylint: disable=g-import-not-at-top
   from data_pipeline import sources  # pylint: disable=g-import-not-at-top
-  from evdg import train  # pylint: disable=g-import-not-at-top
+  from evdg.training import loop as train  # pylint: disable=g-import-not-at-top
   data = d / "data"
   generate.run("smoke", ["base", "e9"], str(data), progress=False,
                keep_frames=True)

@@ -9,7 +9,7 @@ test of the trainer needs neither the world nor the simulator.
 import numpy as np
 
 from data_pipeline import schema
-from evdg import input_pipeline
+from evdg.data import input_pipeline
 from evdg.events.types import make_events
 
 HEIGHT, WIDTH = 90, 160

@@ -2,7 +2,7 @@
 
   python tests/multiprocess_worker.py ADDRESS NUM_PROCESSES PROCESS_ID WORKDIR
 
-Joins the job through `evdg.sharding.initialize_distributed` (gloo on CPU,
+Joins the job through `evdg.training.sharding.initialize_distributed` (gloo on CPU,
 one CPU device per process), exercises the multi-process helpers and a
 checkpoint round trip through the shared WORKDIR, and prints one JSON line
 of what it saw. Not collected by pytest (no test_ prefix).
@@ -19,14 +19,14 @@ import jax  # pylint: disable=g-import-not-at-top
 import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
 import numpy as np  # pylint: disable=g-import-not-at-top
 
-from evdg import sharding  # pylint: disable=g-import-not-at-top
+from evdg.training import sharding  # pylint: disable=g-import-not-at-top
 
 
 def main(address, num_processes, process_id, workdir):
   jax.config.update("jax_platforms", "cpu")
   assert sharding.initialize_distributed(
       "", address, int(num_processes), int(process_id))
-  from evdg import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  from evdg.training import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
   n, me = jax.process_count(), jax.process_index()
   mesh = sharding.make_mesh()
   batch_size = 2 * len(jax.devices())

@@ -10,7 +10,7 @@ import os
 import pathlib
 import socket
 
-from evdg import sharding
+from evdg.training import sharding
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""The closed-loop adaptive sensor (evdg.adaptive, evdg.adaptive_eval) on
+"""The closed-loop adaptive sensor (evdg.adaptive, evdg.applications.adaptive) on
 the smoke preset's kept frames and a 2-step model (conftest `kept_run`)."""
 
 import dataclasses
@@ -9,10 +9,10 @@ import pytest
 
 from data_pipeline import presets
 from data_pipeline import resimulation
-from evdg import adaptive
-from evdg import adaptive_eval
-from evdg import evaluate
-from evdg import sensors
+from evdg.applications import adaptive as adaptive_eval
+from evdg.cli import adaptive
+from evdg.cli import evaluate
+from evdg.core import sensors
 
 pytestmark = pytest.mark.usefixtures("fast_compiles")
 

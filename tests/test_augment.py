@@ -1,4 +1,4 @@
-"""Tests for evdg.augment: the transform, the boxes, RNG and jit."""
+"""Tests for evdg.data.augment: the transform, the boxes, RNG and jit."""
 
 import functools
 
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evdg import augment
+from evdg.data import augment
 
 L, H, W, M = 3, 24, 40, 4
 FLIP_ONLY = augment.AugmentConfig(prob_hflip=1.0, prob_zoom=0.0)

@@ -1,11 +1,11 @@
-"""Tests of evdg.boxes: formats, the two IoU rules, the paper's filter."""
+"""Tests of evdg.core.boxes: formats, the two IoU rules, the paper's filter."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evdg import boxes
+from evdg.core import boxes
 
 
 def test_conversions_round_trip_numpy_and_jax():

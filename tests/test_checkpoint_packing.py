@@ -7,8 +7,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from evdg import checkpoint as ckpt_lib
-from evdg import checkpoint_packing as packing
+from evdg.training import checkpoint as ckpt_lib
+from evdg.training import checkpoint_packing as packing
 
 
 def _state(seed=0):

@@ -1,10 +1,10 @@
-"""Tests for evdg.coco: perfect/empty predictions, filters, engine parity."""
+"""Tests for evdg.evaluation.coco: perfect/empty predictions, filters, engine parity."""
 
 import numpy as np
 import pytest
 
-from evdg import boxes
-from evdg import coco
+from evdg.core import boxes
+from evdg.evaluation import coco
 
 
 def _random_frames(rng, n=30, height=180, width=320):

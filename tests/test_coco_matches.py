@@ -1,4 +1,4 @@
-"""evdg.coco_matches: AP from per-image match records equals pycocotools.
+"""evdg.evaluation.matches: AP from per-image match records equals pycocotools.
 
 Random synthetic GT and detections (1-2 classes, empty images, an image past
 maxDets, tied scores): the records' AP / AP50 over all images, over subsets
@@ -9,8 +9,8 @@ on the same images (copies for repeats) to 1e-12.
 import numpy as np
 import pytest
 
-from evdg import coco
-from evdg import coco_matches
+from evdg.evaluation import coco
+from evdg.evaluation import matches as coco_matches
 
 H, W = 180, 320
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from evdg import coco
-from evdg import diagnostics
+from evdg.evaluation import coco
+from evdg.evaluation import diagnostics
 
 
 def test_events_in_boxes_matches_a_direct_count():

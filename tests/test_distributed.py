@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from data_pipeline import generate
-from evdg import metrics_log
-from evdg import sharding
+from evdg.training import metrics_log
+from evdg.training import sharding
 from tests import processes
 
 REPO = processes.REPO

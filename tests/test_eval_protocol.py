@@ -1,9 +1,9 @@
-"""Tests of evdg.eval_protocol (Prophesee / RVT filter and time matching)."""
+"""Tests of evdg.evaluation.protocol (Prophesee / RVT filter and time matching)."""
 
 import numpy as np
 import pytest
 
-from evdg import eval_protocol as ep
+from evdg.evaluation import protocol as ep
 
 
 def test_presets():
@@ -71,7 +71,7 @@ def test_match_detections_inclusive_tolerance():
 
 
 def test_config_check_accepts_exactly_the_presets():
-  from evdg import config_check  # pylint: disable=g-import-not-at-top
+  from evdg.training import config_check  # pylint: disable=g-import-not-at-top
   rule = config_check.RULES["eval.protocol"]
   assert all(rule(n) is None for n in ep.NAMES)
   assert rule("gen4_ds4") is not None

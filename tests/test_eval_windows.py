@@ -1,4 +1,4 @@
-"""Evaluation at another window length: `evdg.eval_windows` and
+"""Evaluation at another window length: `evdg.evaluation.window_length` and
 `python -m evdg.evaluate --window_ms` (`evaluate.evaluate_workdir`).
 
 The workdir is an untrained smoke model saved as a checkpoint (no train
@@ -13,16 +13,17 @@ import numpy as np
 import pytest
 
 from configs import joint, static
-from evdg import checkpoint as ckpt_lib
-from evdg import errors
-from evdg import eval_windows
-from evdg import evaluate
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import metrics_log
-from evdg import optim
-from evdg import results
-from evdg import train_state
+from evdg.cli import evaluate
+from evdg.core import errors
+from evdg.data import input_pipeline
+from evdg.evaluation import results
+from evdg.evaluation import streaming as evaluation
+from evdg.evaluation import window_length as eval_windows
+from evdg.models import detector
+from evdg.training import checkpoint as ckpt_lib
+from evdg.training import metrics_log
+from evdg.training import optim
+from evdg.training import state as train_state
 from tests import in_memory_data
 
 H, W = in_memory_data.HEIGHT, in_memory_data.WIDTH
@@ -112,7 +113,7 @@ def test_s5_step_scale_follows_the_window():
 def _untrained_workdir(path, config):
   """A workdir with config.json and an initialised (untrained) checkpoint:
   what `evaluate_workdir` restores, without compiling a train step."""
-  model = train_state.build_model(config.model)
+  model = detector.from_config(config.model)
   tx, _ = optim.make_optimizer(config.optim, config.train.steps)
   state = train_state.create_train_state(
       config, model, tx, jax.random.key_data(jax.random.key(0)), H, W)

@@ -20,9 +20,9 @@ import pytest
 from configs import static
 from data_pipeline import generate
 from data_pipeline import sources
-from evdg import results
-from evdg import sensors
-from evdg import train
+from evdg.core import sensors
+from evdg.evaluation import results
+from evdg.training import loop as train
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 METRICS = {"AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L"}
@@ -253,7 +253,7 @@ def test_another_score_writes_beside_the_runs_own(smoke_workdir):
   # The smoke recipe ranks by objectness x class confidence; RVT's class
   # confidence alone goes to results_score-class.*, the run's own files
   # stay as they are.
-  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  from evdg.cli import evaluate  # pylint: disable=g-import-not-at-top
   own = results.results_stem("test")
   before = {p.name: p.stat().st_mtime_ns for p in smoke_workdir.glob(
       f"{own}.*")}
@@ -274,8 +274,8 @@ def test_another_score_writes_beside_the_runs_own(smoke_workdir):
   # The same detections, their scores times the objectness (< 1).
   config, model, variables, _, (h, w) = sources.load_trained(smoke_workdir,
                                                              "last")
-  from evdg import evaluation  # pylint: disable=g-import-not-at-top
-  from evdg import input_pipeline  # pylint: disable=g-import-not-at-top
+  from evdg.data import input_pipeline  # pylint: disable=g-import-not-at-top
+  from evdg.evaluation import streaming as evaluation  # pylint: disable=g-import-not-at-top
   source = input_pipeline.open_split(sources.from_config(config), "test",
                                      ["base"], "")
   dets = {}
@@ -330,7 +330,7 @@ def test_evaluating_a_split_not_built_builds_it_or_names_the_command(
   evaluation itself is stopped there, the CLI tests above cover it)."""
   from data_pipeline import layout  # pylint: disable=g-import-not-at-top
   from data_pipeline import reader  # pylint: disable=g-import-not-at-top
-  from evdg import evaluate  # pylint: disable=g-import-not-at-top
+  from evdg.cli import evaluate  # pylint: disable=g-import-not-at-top
   from tests.data_pipeline import fakes  # pylint: disable=g-import-not-at-top
   monkeypatch.setattr(generate, "_default_world", fakes.World)
   monkeypatch.setattr(generate, "_default_simulator",

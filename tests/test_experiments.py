@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from data_pipeline import generate
-from evdg import coco
-from evdg import results
-from evdg import sensors
+from evdg.core import sensors
+from evdg.evaluation import coco
+from evdg.evaluation import results
 from experiments import figures
 from experiments import paper_study
 

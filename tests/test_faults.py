@@ -14,7 +14,7 @@ is gone. Numbers refer to the faults of issue #15:
 Everything here is small: checkpoints of a toy train state, a dataset built
 with the fake world of tests/data_pipeline/fakes.py, and command lines that
 fail before JAX is imported. Faults are caught as the builtin type they
-derive from and then checked to be `evdg.errors` types, so that against code
+derive from and then checked to be `evdg.core.errors` types, so that against code
 without these checks each test fails on the behaviour (no error, a wrong
 message), not on an import.
 """
@@ -40,13 +40,13 @@ from data_pipeline import layout
 from data_pipeline import prophesee
 from data_pipeline import reader
 from data_pipeline import rvt_format
-from evdg import checkpoint as ckpt_lib
-from evdg import sensors
-from evdg import train
-from evdg import train_state
+from evdg.core import sensors
 from evdg.events import histogram
 from evdg.events import io as evio
 from evdg.events.types import make_events
+from evdg.training import checkpoint as ckpt_lib
+from evdg.training import loop as train
+from evdg.training import state as train_state
 from tests.data_pipeline import fakes
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -58,9 +58,9 @@ def _one_line(message: str) -> str:
 
 
 def _user_error(e: BaseException, kind: str = "EvdgError") -> None:
-  """Asserts `e` is the evdg.errors type `kind` (printed as one line by the
+  """Asserts `e` is the evdg.core.errors type `kind` (printed as one line by the
   entry points)."""
-  from evdg import errors  # pylint: disable=g-import-not-at-top
+  from evdg.core import errors  # pylint: disable=g-import-not-at-top
   assert isinstance(e, getattr(errors, kind)), type(e)
   _one_line(str(e))
 
@@ -324,7 +324,7 @@ def test_3_bad_config_is_one_line_and_writes_nothing(tmp_path, args,
 
 def test_3_validate_reports_every_bad_field():
   from configs import joint  # pylint: disable=g-import-not-at-top
-  from evdg import config_check  # pylint: disable=g-import-not-at-top
+  from evdg.training import config_check  # pylint: disable=g-import-not-at-top
   for arg in ("smoke", None, "paper,backbone=ssms"):
     config_check.validate(joint.get_config(arg))  # the shipped configs pass
   c = joint.get_config("smoke")
@@ -544,8 +544,8 @@ def test_carla_and_rvt_and_converted_files_name_themselves(tmp_path):
 def test_new_data_and_eval_fields_are_validated():
   """train_sequences, build_workers and eval.split are checked up front."""
   from configs import joint
-  from evdg import config_check
-  from evdg import errors as errors_lib
+  from evdg.core import errors as errors_lib
+  from evdg.training import config_check
   c = joint.get_config("smoke")
   config_check.validate(c)
   for field, value in (("data.train_sequences", "2-1"),

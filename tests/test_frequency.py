@@ -5,7 +5,7 @@ import shutil
 
 import pytest
 
-from evdg import evaluate
+from evdg.cli import evaluate
 from experiments import frequency
 from tests import in_memory_data
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import schema
-from evdg import input_pipeline as ip
+from evdg.data import input_pipeline as ip
 from evdg.events.types import make_events
 
 

@@ -1,40 +1,43 @@
-"""The repository's structure, read from its import statements and files.
+"""The repository's structure, read from its folders and import statements.
 
-Layers, bottom up (docs/architecture.md):
+A module's folder says its layer. Bottom up (the README's layer diagram
+draws the same order):
 
-  0 foundation      evdg.errors, evdg.sensors, evdg.boxes
-  1 events          evdg.events.*
-  2 models          evdg.models.*
-  3 library         the rest of evdg: input, training, evaluation, results
-  4 data, configs   data_pipeline.*, configs.*
-  5 entry points    evdg.main, evdg.evaluate, evdg.predict,
-                    evdg.visualize_predictions, evdg.sensitivity,
-                    evdg.switch, evdg.adaptive (thin wiring)
-  6 studies         experiments.*, benchmarks.*
+  core -> events -> models -> data -> evaluation -> training ->
+  applications -> data_pipeline, configs -> cli (and evdg.main) ->
+  experiments, benchmarks
 
 A module imports only from its own layer or below (imports inside
 functions count too), no two modules import each other even indirectly,
-and every command line parses its flags with absl.
+and every command line parses its flags with one helper,
+`evdg.core.command_line.parse`.
 """
 
 import ast
 import pathlib
+import re
 import subprocess
 
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("evdg", "data_pipeline", "configs", "experiments", "benchmarks")
-FOUNDATION = {"evdg", "evdg.errors", "evdg.sensors", "evdg.boxes"}
-# evdg.sensitivity: flags and wiring; its maps are evdg.sensitivity_maps
-# and its resimulated events data_pipeline.resimulated_source. evdg.switch
-# likewise: its bins are evdg.switch_eval, its scheduled events
-# data_pipeline.resimulated_source.ScheduledDataset; evdg.adaptive: its
-# controller is evdg.adaptive_eval, its events ClosedLoopSplit.
-ENTRY_POINTS = {"evdg.main", "evdg.evaluate", "evdg.predict",
-                "evdg.visualize_predictions", "evdg.sensitivity",
-                "evdg.switch", "evdg.adaptive"}
-# "A couple of hundred lines at most": entry points only wire.
+# Folders bottom up; a module's layer is the index of its folder.
+LAYERS = (
+    ("evdg.core",),
+    ("evdg.events",),
+    ("evdg.models",),
+    ("evdg.data",),
+    ("evdg.evaluation",),
+    ("evdg.training",),
+    ("evdg.applications",),
+    ("data_pipeline", "configs"),
+    ("evdg.cli", "evdg.main"),
+    ("experiments", "benchmarks"),
+)
+# evdg's own top-level modules: the package and the training command.
+TOP_LEVEL = {"evdg": 0, "evdg.main": 8}
+# "A couple of hundred lines at most": commands only wire.
 ENTRY_POINT_MAX_LINES = 250
 
 
@@ -50,6 +53,8 @@ def _modules() -> dict[str, pathlib.Path]:
 
 
 MODULES = _modules()
+ENTRY_POINTS = {m for m in MODULES
+                if m == "evdg.main" or m.startswith("evdg.cli.")}
 
 
 def _imports(name: str, path: pathlib.Path) -> set[str]:
@@ -79,30 +84,48 @@ GRAPH = {name: _imports(name, path) for name, path in MODULES.items()}
 
 
 def layer(name: str) -> int:
-  top = name.split(".")[0]
-  if name in FOUNDATION:
-    return 0
-  if name == "evdg.events" or name.startswith("evdg.events."):
-    return 1
-  if name == "evdg.models" or name.startswith("evdg.models."):
-    return 2
-  if name in ENTRY_POINTS:
-    return 5
-  if top == "evdg":
-    return 3
-  if top in ("data_pipeline", "configs"):
-    return 4
-  return 6
+  """The index in LAYERS of the folder that holds module `name`."""
+  if name in TOP_LEVEL:
+    return TOP_LEVEL[name]
+  for i, folders in enumerate(LAYERS):
+    if any(name == f or name.startswith(f + ".") for f in folders):
+      return i
+  raise AssertionError(f"{name} is in no layer's folder")
+
+
+def test_every_module_is_in_a_layer_folder():
+  """evdg holds subpackages and at most three modules of its own."""
+  for name in MODULES:
+    layer(name)
+  top = sorted(p.name for p in (REPO / "evdg").glob("*.py"))
+  assert len(top) <= 3, top
+  assert {f"evdg.{t[:-3]}" for t in top} - {"evdg.__init__"} <= set(TOP_LEVEL)
 
 
 def test_the_layers_are_the_ones_named():
-  assert layer("evdg.sensors") < layer("evdg.events.simulator")
+  assert layer("evdg.core.sensors") < layer("evdg.events.simulator")
   assert layer("evdg.events.histogram") < layer("evdg.models.detector")
-  assert layer("evdg.models.detector") < layer("evdg.train")
-  assert layer("evdg.train") < layer("data_pipeline.sources")
+  assert layer("evdg.models.detector") < layer("evdg.data.input_pipeline")
+  assert layer("evdg.evaluation.streaming") < layer("evdg.training.loop")
+  assert layer("evdg.training.loop") < layer("data_pipeline.sources")
   assert layer("data_pipeline.sources") < layer("evdg.main")
   assert layer("evdg.main") < layer("experiments.paper_study")
-  assert ENTRY_POINTS <= set(MODULES)
+  assert {"evdg.main", "evdg.cli.evaluate", "evdg.cli.predict"} <= (
+      ENTRY_POINTS)
+
+
+def test_the_readme_draws_the_layers_in_this_order():
+  """The README's layer diagram (top down) names every folder of LAYERS in
+  their order: one order, kept here, that the diagram may not drift from."""
+  text = (REPO / "README.md").read_text()
+  block = re.search(r"## Layers.*?```\n(.*?)```", text, re.S)
+  assert block, "README.md has no '## Layers' diagram"
+  drawn = re.findall(r"(evdg/[a-z_]+|data_pipeline|configs|experiments|"
+                     r"benchmarks)/", block.group(1))
+  levels = [layer(d.replace("/", ".")) for d in drawn]
+  assert levels == sorted(levels, reverse=True), drawn
+  want = {f for folders in LAYERS for f in folders if f != "evdg.main"}
+  assert {d.replace("/", ".") for d in drawn} == want, drawn
 
 
 def test_imports_only_point_down():
@@ -156,12 +179,38 @@ def test_no_import_cycles():
   assert not cycles, cycles
 
 
-def test_every_command_line_uses_absl():
-  users = sorted(m for m, path in MODULES.items()
-                 if any(isinstance(n, (ast.Import, ast.ImportFrom))
-                        and "argparse" in ast.dump(n)
-                        for n in ast.walk(ast.parse(path.read_text()))))
-  assert not users, users
+def test_every_command_line_parses_flags_one_way():
+  """No argparse, no absl `app.run` or global FLAGS: each command keeps
+  its flags in its own FlagValues and parses them with
+  `command_line.parse` (so commands import together, in tests too)."""
+  bad = []
+  for m, path in MODULES.items():
+    text = path.read_text()
+    for n in ast.walk(ast.parse(text)):
+      if isinstance(n, (ast.Import, ast.ImportFrom)) and (
+          "argparse" in ast.dump(n)):
+        bad.append(f"{m}: argparse")
+      if (isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
+          and (n.value.id, n.attr) in (("app", "run"), ("flags", "FLAGS"))):
+        bad.append(f"{m}: {n.value.id}.{n.attr}")
+  assert not bad, "\n".join(sorted(set(bad)))
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+  """`other._name` of an imported module is that module's business."""
+  bad = []
+  for m, path in MODULES.items():
+    tree = ast.parse(path.read_text())
+    local = {a.asname or a.name for n in ast.walk(tree)
+             if isinstance(n, ast.ImportFrom) and n.module and (
+                 n.module.split(".")[0] in PACKAGES)
+             for a in n.names}
+    for n in ast.walk(tree):
+      if (isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
+          and n.value.id in local and n.attr.startswith("_")
+          and not n.attr.startswith("__")):
+        bad.append(f"{m}: {n.value.id}.{n.attr}")
+  assert not bad, "\n".join(sorted(set(bad)))
 
 
 def _repo_files() -> list[pathlib.Path]:
@@ -199,7 +248,8 @@ def test_checking_a_config_does_not_load_jax():
   the data sources and the input pipeline import without JAX."""
   import sys  # pylint: disable=g-import-not-at-top
   code = ("import sys\n"
-          "from evdg import config_check, input_pipeline\n"
+          "from evdg.training import config_check\n"
+          "from evdg.data import input_pipeline\n"
           "from data_pipeline import sources\n"
           "from configs import joint\n"
           "sources.validate(joint.get_config('smoke'))\n"

@@ -1,4 +1,4 @@
-"""Tests of SimOTA assignment and the YOLOX loss (evdg.losses)."""
+"""Tests of SimOTA assignment and the YOLOX loss (evdg.training.losses)."""
 
 import functools
 import chex
@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evdg import boxes as boxes_lib
-from evdg import losses
+from evdg.core import boxes as boxes_lib
 from evdg.models import yolox_head as yh
+from evdg.training import losses
 
 # A 64x64 input: 8x8 + 4x4 + 2x2 = 84 anchors.
 _HW = ((8, 8), (4, 4), (2, 2))

@@ -1,4 +1,4 @@
-"""Mixed precision (evdg.precision): what is cast, what stays float32."""
+"""Mixed precision (evdg.training.precision): what is cast, what stays float32."""
 
 import collections
 
@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evdg import precision
 from evdg.models import presets
+from evdg.training import precision
 
 
 def test_cast_params_keeps_s5_and_non_float32_leaves():

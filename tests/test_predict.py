@@ -12,14 +12,14 @@ import pytest
 from configs import static
 from data_pipeline import schema
 from data_pipeline import sources
-from evdg import errors
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import predict
-from evdg import recording
+from evdg.applications import recording
+from evdg.cli import predict
+from evdg.core import errors
+from evdg.data import input_pipeline
+from evdg.evaluation import streaming as evaluation
 from evdg.events import io as evio
-from evdg.events import windows as windows_lib
 from evdg.events.types import make_events
+from evdg.events import windows as windows_lib
 
 H, W = 90, 160
 

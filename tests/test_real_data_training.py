@@ -10,9 +10,9 @@ import pytest
 
 from data_pipeline import prophesee
 from data_pipeline import sources
-from evdg import train
-from tests import real_data
+from evdg.training import loop as train
 from tests.data_pipeline.test_prophesee import _gen1_pair
+from tests import real_data
 
 
 @pytest.fixture(autouse=True)

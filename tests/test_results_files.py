@@ -3,7 +3,7 @@ adds to a run's results; another step replaces them."""
 
 import json
 
-from evdg import results
+from evdg.evaluation import results
 
 
 def _m(ap):

@@ -6,7 +6,7 @@ import re
 import jax
 import jax.numpy as jnp
 
-from evdg import runtime
+from evdg.training import runtime
 
 
 def test_names_the_preloaded_allocator(tmp_path):

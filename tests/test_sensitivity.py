@@ -20,12 +20,12 @@ from data_pipeline import reader
 from data_pipeline import resimulated_source
 from data_pipeline import resimulation as resimulation_lib
 from data_pipeline import sources
-from evdg import errors
-from evdg import evaluate
-from evdg import evaluation
-from evdg import sensitivity
-from evdg import sensitivity_maps as maps_lib
-from evdg import sensors
+from evdg.applications import sensitivity as maps_lib
+from evdg.cli import evaluate
+from evdg.cli import sensitivity
+from evdg.core import errors
+from evdg.core import sensors
+from evdg.evaluation import streaming as evaluation
 
 pytestmark = pytest.mark.usefixtures("fast_compiles")
 
@@ -241,7 +241,7 @@ def test_frames_of_another_build_are_refused(built, monkeypatch):
   """Resimulated windows that end elsewhere than the dataset's records
   (frames of another build) stop with the command that renders them
   again, for one setting and for a schedule."""
-  from evdg import switch_eval  # pylint: disable=g-import-not-at-top
+  from evdg.applications import switch as switch_eval  # pylint: disable=g-import-not-at-top
   data, _ = built
 
   def shifted(windows):

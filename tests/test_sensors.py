@@ -1,8 +1,8 @@
-"""Tests for evdg.sensors: the paper's table, the sets, validation."""
+"""Tests for evdg.core.sensors: the paper's table, the sets, validation."""
 
 import pytest
 
-from evdg import sensors
+from evdg.core import sensors
 
 
 def test_paper_table_values():

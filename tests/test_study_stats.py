@@ -2,7 +2,7 @@
 
 Seed-only bootstraps use hand-made AP values whose resampling distribution
 is known; sequence bootstraps use match records built from synthetic frames
-(`evdg.coco`), where a detector is perfect on some sequences and blind on
+(`evdg.evaluation.coco`), where a detector is perfect on some sequences and blind on
 others, so every resample's AP is known in closed form.
 """
 
@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from evdg import coco
+from evdg.evaluation import coco
 from experiments import study_stats as st
 
 H, W = 90, 160

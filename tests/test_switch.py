@@ -14,10 +14,10 @@ from data_pipeline import generate
 from data_pipeline import layout
 from data_pipeline import presets
 from data_pipeline import resimulation
-from evdg import evaluate
-from evdg import sensors
-from evdg import switch
-from evdg import switch_eval
+from evdg.applications import switch as switch_eval
+from evdg.cli import evaluate
+from evdg.cli import switch
+from evdg.core import sensors
 from evdg.events import simulator as sim_lib
 from evdg.events.types import empty_events
 

@@ -20,9 +20,11 @@ import numpy as np
 import pytest
 
 from configs import joint, static
-from evdg import checkpoint
-from evdg import metrics_log
-from evdg import train
+from evdg.models import detector
+from evdg.training import checkpoint
+from evdg.training import loop as train
+from evdg.training import metrics_log
+from evdg.training import step as step_lib
 from tests import in_memory_data
 from tests import processes
 
@@ -124,8 +126,8 @@ def test_smoke_ssms_static_with_h2(smoke_data, tmp_path):
   _check_run(tmp_path, out, TRAIN_KEYS | {"train/h2"})
   # The H2 report of the run: every S5 layer, trained and initial energies
   # from the same closed form the loss uses, the term's share of the loss.
-  from experiments import h2_report  # pylint: disable=g-import-not-at-top
   from evdg.models import h2 as h2_lib  # pylint: disable=g-import-not-at-top
+  from experiments import h2_report  # pylint: disable=g-import-not-at-top
   rec = h2_report.report(tmp_path, "last")
   assert sorted(rec["per_layer"]) == [f"backbone/stage{i}/temporal/s5"
                                       for i in range(1, 5)]
@@ -182,7 +184,7 @@ def test_killed_run_resumes_to_the_same_numbers(smoke_data, joint_run,
 
 def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
                                                    monkeypatch):
-  orig = train.jit_train_step
+  orig = step_lib.jit_train_step
 
   def poisoned(*a, **k):
     # The compiled step is the joint run's (no new program to compile);
@@ -197,7 +199,7 @@ def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
       return new, m
     return fn
 
-  monkeypatch.setattr(train, "jit_train_step", poisoned)
+  monkeypatch.setattr(step_lib, "jit_train_step", poisoned)
   cfg = _config(joint, "smoke", smoke_data, **{"train.eval_every": 0})
   with pytest.raises(train.NonFiniteLossError, match="step 2"):
     train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
@@ -216,9 +218,9 @@ import jax
 jax.config.update("jax_platforms", "cpu")
 jax.config.update("jax_disable_most_optimizations", True)
 from configs import joint
-from evdg import metrics_log
-from evdg import sharding
-from evdg import train
+from evdg.training import loop as train
+from evdg.training import metrics_log
+from evdg.training import sharding
 from tests import in_memory_data
 from tests.test_train import SMOKE_CONFIGS
 if len(sys.argv) > 2:
@@ -275,7 +277,7 @@ def test_two_devices_and_two_processes_give_the_same_loss(joint_run,
 
 def test_bfloat16_and_ema_options_train(smoke_data, joint_run, tmp_path):
   """Two options in one run (one compile). train.compute_dtype=bfloat16
-  (evdg.precision): the step trains, its first loss is the float32 run's
+  (evdg.training.precision): the step trains, its first loss is the float32 run's
   to bfloat16 rounding, and what it saves (parameters, optimizer state,
   batch statistics, the average) stays float32. optim.ema_decay: the
   saved average follows ema <- d ema + (1 - d) params with the warm-up
@@ -296,7 +298,7 @@ def test_bfloat16_and_ema_options_train(smoke_data, joint_run, tmp_path):
 
   ck = checkpoint.Checkpointer(wd, keep=3)
   try:
-    model = train.train_state_lib.build_model(c.model)
+    model = detector.from_config(c.model)
     tx, _ = train.optim.make_optimizer(c.optim, c.train.steps)
     abstract = jax.eval_shape(lambda: train.train_state_lib.create_train_state(
         c, model, tx, jax.random.key_data(jax.random.key(0)),

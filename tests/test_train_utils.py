@@ -9,7 +9,9 @@ import optax
 import pytest
 
 from configs import common
-from evdg import checkpoint, metrics_log, optim
+from evdg.training import checkpoint
+from evdg.training import metrics_log
+from evdg.training import optim
 
 
 def test_onecycle_matches_rvt():

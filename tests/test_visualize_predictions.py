@@ -8,8 +8,8 @@ import pytest
 from PIL import Image
 
 from data_pipeline import sources
-from evdg import video
-from evdg import visualize_predictions as vp
+from evdg.applications import video
+from evdg.cli import visualize_predictions as vp
 from evdg.events import io as evio
 from evdg.events.types import empty_events, make_events
 from tests import in_memory_data

@@ -42,8 +42,8 @@ import tensorflow_datasets as tfds
 from data_pipeline import layout
 from data_pipeline import presets as presets_lib
 from data_pipeline import schema
-from evdg import errors
-from evdg import sensors as sensors_lib
+from evdg.core import errors
+from evdg.core import sensors as sensors_lib
 
 BUILDER_NAME = layout.BUILDER_NAME
 builder_config_name = layout.builder_config_name

@@ -12,8 +12,8 @@ Public API (used by the dataset builder):
 Fine classes: FINE_CLASSES = ("car", "bus", "truck") -> ids 0, 1, 2.
 """
 
-from data_pipeline.world import labels as ground_truth_lib
 from data_pipeline.world.camera import Camera
+from data_pipeline.world import labels as ground_truth_lib
 from data_pipeline.world.labels import filter_boxes
 from data_pipeline.world.labels import ground_truth
 from data_pipeline.world.labels import MIN_VISIBLE_FRACTION

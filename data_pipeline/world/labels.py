@@ -22,7 +22,7 @@ import numpy as np
 
 from data_pipeline.world import parts as parts_lib
 from data_pipeline.world import renderer as render_lib
-from evdg import boxes as boxes_lib
+from evdg.core import boxes as boxes_lib
 
 MIN_VISIBLE_FRACTION = 0.1
 MIN_VISIBLE_PX = 4
@@ -155,7 +155,7 @@ def ground_truth(scene, camera, t_s: float, instance=None) -> dict:
 
 
 def filter_boxes(boxes, height: int, width: int) -> np.ndarray:
-  """The paper's box filter at the image resolution (`evdg.boxes`).
+  """The paper's box filter at the image resolution (`evdg.core.boxes`).
 
   Keeps a box iff both sides are >= 20 s px and the diagonal is >= 60 s px,
   with s = H / 720 (for the presets' 16:9 images, the same as

@@ -40,7 +40,7 @@ from typing import Optional, Union
 
 import numpy as np
 
-from evdg import errors
+from evdg.core import errors
 from evdg.events.types import EVENT_DTYPE
 
 DataFileError = errors.DataFileError

@@ -4,7 +4,7 @@ Inside jit every window of a batch has the same number of event slots, a
 power of two (`bucket_size`), with a validity mask; `pad_events` fills one
 window's slots with int32 microseconds from the window start, so no event
 time passes through floats. The training and evaluation batches
-(`evdg.input_pipeline.collate`) and the host histogram
+(`evdg.data.input_pipeline.collate`) and the host histogram
 (`evdg.events.histogram.stacked_histogram`) both pad this way. No JAX here:
 data loaders and config checks import it cheaply.
 """

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events import simulator
 from evdg.events.types import make_events
 

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events import histogram
 from evdg.events import simulator
 
@@ -437,7 +437,7 @@ def change_bucket(n: int, minimum: int = 1 << 16) -> int:
   Every full pass of `simulate_rows` scales with the padded length: a
   power of two pads up to 2x the changes, these steps at most 1.25x. Each
   length compiles the simulation once (seconds; in training it is a
-  function of its own, `train.make_sim_fn`), ~4 lengths per doubling of
+  function of its own, `evdg.training.step.make_sim_fn`), ~4 lengths per doubling of
   the count.
 
   Raises:

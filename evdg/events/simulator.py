@@ -79,7 +79,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events.types import EVENT_DTYPE, empty_events
 
 # CARLA's skip tolerance on |L1 - L0| of a frame pair.

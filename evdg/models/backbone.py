@@ -174,7 +174,7 @@ class RecurrentStage(nn.Module):
     """Runs the stage over a chunk.
 
     Args:
-      x: float32 (or the compute dtype of evdg.precision) [L, B, H, W,
+      x: float32 (or the compute dtype of evdg.training.precision) [L, B, H, W,
         C_in].
       state: this stage's temporal state (leaves [B, H/s, W/s, ...]).
       reset: bool [L, B].
@@ -195,7 +195,7 @@ class RecurrentStage(nn.Module):
     layer = make_temporal(self.temporal, self.dim, lstm_scan=self.lstm_scan,
                           s5_kwargs=self.s5_kwargs, name="temporal")
     out, new_state = layer(y, state, reset)
-    # Under mixed precision (evdg.precision) the temporal layer computes in
+    # Under mixed precision (evdg.training.precision) the temporal layer computes in
     # float32 (its state is float32); the next stage goes on in y's dtype.
     return out.astype(y.dtype), new_state
 

@@ -248,3 +248,9 @@ def abstract_variables(model: RecurrentDetector, height: int, width: int,
   return jax.eval_shape(
       lambda k, x, s, r: model.init(k, x, s, r, train=False),
       jax.random.key(0), x, state, reset)
+
+
+def uses_s5(config: ml_collections.ConfigDict) -> bool:
+  """Whether a model config's backbone recurs through S5 layers (SSMS),
+  which the H2 regulariser and the window-length step scale apply to."""
+  return config.backbone.temporal == "s5"

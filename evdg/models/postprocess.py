@@ -17,7 +17,7 @@ untrained, so RVT's score ranks such boxes by a number the loss never saw.
 import jax
 import jax.numpy as jnp
 
-from evdg import boxes as boxes_lib
+from evdg.core import boxes as boxes_lib
 
 # The detection scores COCO can rank by (`detection_scores`): "class" =
 # class_conf (RVT, the papers' protocol), "obj_class" = sigma(obj) x

@@ -397,7 +397,7 @@ class S5Block(nn.Module):
         carry_bug=self.carry_bug, dt_min=self.dt_min, dt_max=self.dt_max,
         name="s5")(z.reshape(l, n, c), state.reshape(n, self.state_dim), r)
     # ys is float32 (the S5 parameters stay float32 under mixed precision,
-    # evdg.precision); the block goes on in z's dtype.
+    # evdg.training.precision); the block goes on in z's dtype.
     a = nn.gelu(ys.reshape(x.shape).astype(z.dtype), approximate=False) + z
     w = nn.LayerNorm(epsilon=LN_EPS, name="ff_norm")(a)
     f = nn.Dense(2 * c, use_bias=False, kernel_init=init_lib.torch_kernel_init,

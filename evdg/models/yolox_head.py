@@ -5,7 +5,7 @@ See docs/models.md, "Neck and head".
 Raw head outputs are [N, A, 5 + C] in the channel order of YOLOX,
 [t_x, t_y, t_w, t_h, obj_logit, cls_logit_0..C-1], with the A anchors ordered
 level by level (strides 8, 16, 32) and row-major (y, then x) within a level.
-The loss (`evdg.losses`) takes them undecoded; inference decodes them with
+The loss (`evdg.training.losses`) takes them undecoded; inference decodes them with
 `decode_outputs` and post-processes with `evdg.models.postprocess`.
 """
 
@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import linen as nn
 
-from evdg.models import pafpn
 from evdg.models.init import torch_bias_init, torch_kernel_init
+from evdg.models import pafpn
 from evdg.models.pafpn import BaseConv
 
 # YOLOX initialises the obj/cls biases to a prior probability of 0.01 so the

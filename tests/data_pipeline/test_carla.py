@@ -8,7 +8,7 @@ import pytest
 
 from data_pipeline import carla_collect as cc
 from data_pipeline import schema
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events import io as evio
 from evdg.events.types import make_events
 

@@ -16,7 +16,7 @@ from data_pipeline import reader
 from data_pipeline import schema
 from data_pipeline import stats
 from data_pipeline import visualize
-from evdg import sensors
+from evdg.core import sensors
 
 SMOKE = presets.get("smoke")
 

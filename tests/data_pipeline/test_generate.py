@@ -16,7 +16,7 @@ from data_pipeline import layout
 from data_pipeline import presets
 from data_pipeline import reader
 from data_pipeline import schema
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events.types import EVENT_DTYPE
 from tests.data_pipeline import fakes
 

@@ -22,11 +22,11 @@ from data_pipeline import generate
 from data_pipeline import randomized_source
 from data_pipeline import reader
 from data_pipeline import sources
-from evdg import errors
-from evdg import input_pipeline
-from evdg import model_input
-from evdg import sensor_distribution as dist_lib
-from evdg import sensors
+from evdg.core import errors
+from evdg.core import sensor_distribution as dist_lib
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.data import model_input
 from evdg.events import histogram
 from evdg.events import sim_histogram as sh
 from evdg.events import simulator
@@ -154,7 +154,7 @@ def test_training_in_the_step_equals_training_on_simulated_events(
   the step give the losses of the run whose events were simulated ahead
   (the same histograms); a run killed after its step-2 checkpoint resumes
   with the simulator state it saved and ends with the same loss."""
-  from evdg import train  # pylint: disable=g-import-not-at-top
+  from evdg.training import step as step_lib  # pylint: disable=g-import-not-at-top
   import shutil  # pylint: disable=g-import-not-at-top
   out = {}
   # Compiled without most optimisations (both runs alike): a third of the
@@ -243,11 +243,11 @@ def test_in_step_needs_the_randomized_mixture_alone_and_one_device(kept):
   with pytest.raises(ValueError, match="one log_eps"):
     frames.geometry([sensors.get("e1"), sensors.get("e1").replace(
         log_eps=1e-2)])
-  from evdg import train  # pylint: disable=g-import-not-at-top
+  from evdg.training import step as step_lib  # pylint: disable=g-import-not-at-top
   g = _split(kept, settings=("e1",)).sim_geometry
-  train.check_in_step_devices(g, 1, 1)
-  train.check_in_step_devices(None, 4, 2)  # events: any mesh
+  step_lib.check_in_step_devices(g, 1, 1)
+  step_lib.check_in_step_devices(None, 4, 2)  # events: any mesh
   with pytest.raises(errors.ConfigError, match="one device"):
-    train.check_in_step_devices(g, 2, 1)
+    step_lib.check_in_step_devices(g, 2, 1)
   with pytest.raises(errors.ConfigError, match="one device"):
-    train.check_in_step_devices(g, 1, 2)
+    step_lib.check_in_step_devices(g, 1, 2)

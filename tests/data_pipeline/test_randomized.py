@@ -12,9 +12,9 @@ from configs import randomized as randomized_config
 from data_pipeline import randomized_source
 from data_pipeline import reader
 from data_pipeline import sources
-from evdg import errors
-from evdg import sensor_distribution as dist_lib
-from evdg import sensors
+from evdg.core import errors
+from evdg.core import sensor_distribution as dist_lib
+from evdg.core import sensors
 
 RANDOMIZED = sensors.RANDOMIZED
 
@@ -239,7 +239,7 @@ def test_training_over_drawn_settings(kept, tmp_path):
   """Two steps of the smoke config over drawn settings, validated on a
   fixed one, then evaluated; the drawn settings reach the batches
   (from_config)."""
-  from evdg import train  # pylint: disable=g-import-not-at-top
+  from evdg.training import loop as train  # pylint: disable=g-import-not-at-top
   import jax  # pylint: disable=g-import-not-at-top
   c = randomized_config.get_config("smoke")
   c.data.data_dir = kept

@@ -21,8 +21,8 @@ from data_pipeline import resimulate as resimulate_cli
 from data_pipeline import resimulation
 from data_pipeline import schema
 from data_pipeline import stats
-from evdg import errors
-from evdg import sensors
+from evdg.core import errors
+from evdg.core import sensors
 from evdg.events.types import EVENT_DTYPE
 from tests.data_pipeline import fakes
 

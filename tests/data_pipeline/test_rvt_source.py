@@ -9,9 +9,9 @@ import pytest
 from data_pipeline import rvt_format
 from data_pipeline import rvt_source
 from data_pipeline import sources
-from evdg import errors
-from evdg import input_pipeline
-from evdg import model_input
+from evdg.core import errors
+from evdg.data import input_pipeline
+from evdg.data import model_input
 from evdg.events import io as evio
 from tests import real_data
 from tests.real_data import HEIGHT, WIDTH, rvt_config

@@ -16,7 +16,7 @@ from data_pipeline import presets
 from data_pipeline import reader
 from data_pipeline import sources
 from data_pipeline import stats
-from evdg import sensors
+from evdg.core import sensors
 from tests.data_pipeline import fakes
 
 SMOKE = presets.get("smoke")
@@ -258,7 +258,7 @@ def test_run_needs_of_the_default_run():
   """The default run (configs/joint.py): train + validation of S_train for
   training, test of all 14 for the final evaluation."""
   from configs import joint  # pylint: disable=g-import-not-at-top
-  from evdg import evaluation  # pylint: disable=g-import-not-at-top
+  from evdg.evaluation import streaming as evaluation  # pylint: disable=g-import-not-at-top
   c = joint.get_config()
   mixture, _ = sensors.parse_mixture(c.mixture)
   needs = sources.run_needs(c, mixture, evaluation.config_names(c))

@@ -18,7 +18,7 @@ from data_pipeline import generate
 from data_pipeline import layout
 from data_pipeline import presets
 from data_pipeline import reader
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events import histogram
 from evdg.events import sim_histogram as sh
 from evdg.events import simulator

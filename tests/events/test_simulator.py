@@ -10,7 +10,7 @@ invariance; the cap never drops events; streaming == one shot.
 import numpy as np
 import pytest
 
-from evdg import sensors
+from evdg.core import sensors
 from evdg.events import reference
 from evdg.events import simulator
 from evdg.events.types import EVENT_DTYPE

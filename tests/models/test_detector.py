@@ -295,10 +295,10 @@ def test_fast_formulations_keep_the_first_step_numbers(monkeypatch):
   64 x 96 input, L = 2 (RVT runs the head on every training step), the
   YOLOX loss against a few boxes."""
   from configs import joint  # pylint: disable=g-import-not-at-top
-  from evdg import losses  # pylint: disable=g-import-not-at-top
-  from evdg import runtime  # pylint: disable=g-import-not-at-top
   from evdg.models import lstm  # pylint: disable=g-import-not-at-top
   from evdg.models import pafpn  # pylint: disable=g-import-not-at-top
+  from evdg.training import losses  # pylint: disable=g-import-not-at-top
+  from evdg.training import runtime  # pylint: disable=g-import-not-at-top
 
   h, w, b, steps = 64, 96, 2, 2
   model = det.from_config(joint.get_config("").model)  # the default run's

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from flax import linen as nn
 
+from evdg.models.init import torch_bias_init, torch_kernel_init
 from evdg.models import pafpn
 from evdg.models import postprocess as pp
 from evdg.models import yolox_head as yh
-from evdg.models.init import torch_bias_init, torch_kernel_init
 
 
 def _count(tree) -> int:
@@ -234,7 +234,7 @@ def test_detection_scores_rank_as_rvt_or_as_yolox():
 
 
 def test_config_check_knows_exactly_the_scores():
-  from evdg import config_check  # pylint: disable=g-import-not-at-top
+  from evdg.training import config_check  # pylint: disable=g-import-not-at-top
   rule = config_check.RULES["eval.score"]
   assert all(rule(n) is None for n in pp.SCORES)
   assert rule("objectness").removeprefix("one of ").split(", ") == list(

@@ -7,7 +7,7 @@
 Restores the run (`data_pipeline.sources.load_for_window`: the input size
 from its `config.json`, S5 steps scaled to the window), streams the
 Prophesee DAT recording through it window by window with the recurrent
-state carried (`evdg.recording`), and writes the detections in Prophesee's
+state carried (`evdg.applications.recording`), and writes the detections in Prophesee's
 box layout (`evdg.events.io.BBOX_DTYPE`: t = window end in us, x, y, w, h
 in pixels, class_id, class_confidence, track_id 0), readable with
 `evdg.events.read_boxes_npy`. Each window keeps the evaluation's
@@ -22,7 +22,7 @@ A sensor larger than the trained frame is refused unless --crop keeps
 the top-left part; a damaged file ends with one line naming it and the
 byte offset. Only DAT recordings are read (no EVT 2/3 `.raw` reader).
 
-This module is wiring only; the work is `evdg.recording`.
+This module is wiring only; the work is `evdg.applications.recording`.
 """
 
 from __future__ import annotations
@@ -37,9 +37,9 @@ import numpy as np
 
 from data_pipeline import prophesee
 from data_pipeline import sources
-from evdg import cli
-from evdg import errors
-from evdg import recording
+from evdg.applications import recording
+from evdg.core import command_line as cli
+from evdg.core import errors
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)

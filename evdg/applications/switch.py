@@ -31,10 +31,10 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import sensitivity_maps as maps_lib
-from evdg import sensors
+from evdg.applications import sensitivity as maps_lib
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import streaming as evaluation
 
 
 class Entry(NamedTuple):

@@ -21,7 +21,7 @@ import dataclasses
 
 import numpy as np
 
-from evdg import boxes as boxes_lib
+from evdg.core import boxes as boxes_lib
 
 TIME_TOL_US = 50_000
 
@@ -110,7 +110,7 @@ def get_protocol(name: str, *, half_resolution: bool = False,
     h = p.height if height is None else int(height)
     w = p.width if width is None else int(width)
     if name == "paper":
-      # The paper's limits at h rows (evdg.boxes.paper_limits).
+      # The paper's limits at h rows (evdg.core.boxes.paper_limits).
       min_side, min_diag = boxes_lib.paper_limits(h)
       p = p.replace(min_diag=min_diag, min_side=min_side)
     p = p.replace(height=h, width=w)

@@ -36,10 +36,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import sensitivity_maps as maps_lib
-from evdg import sensors
+from evdg.applications import sensitivity as maps_lib
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import streaming as evaluation
 
 # What an empty window counts as, relative to the target rate: the
 # thresholds come down by (1/4) ** gain.

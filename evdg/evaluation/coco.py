@@ -19,7 +19,7 @@ identical numbers (tested) and is several times faster. pycocotools stays
 the reference.
 
 `coco_metrics_and_matches` also returns the evaluation's per-image match
-records (`evdg.coco_matches`), from which the AP of any subset or bootstrap
+records (`evdg.evaluation.matches`), from which the AP of any subset or bootstrap
 multiset of the frames is recomputed without pycocotools (pycocotools
 engine only).
 """
@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from evdg import boxes as boxes_lib
+from evdg.core import boxes as boxes_lib
 
 METRIC_NAMES = ("AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L")
 # Detections per image COCO scores (its maxDets for AP): the highest by
@@ -98,11 +98,11 @@ def coco_metrics_and_matches(
 
   Returns:
     (metrics, records): metrics as `coco_metrics`; records an
-    `evdg.coco_matches.MatchRecords` over the frames (from which the AP of
+    `evdg.evaluation.matches.MatchRecords` over the frames (from which the AP of
     any multiset of the frames can be recomputed), or None with
     engine='faster' (its C++ evaluator keeps no per-image results).
   """
-  from evdg import coco_matches  # pylint: disable=g-import-not-at-top
+  from evdg.evaluation import matches as coco_matches  # pylint: disable=g-import-not-at-top
   if len(gt) != len(det):
     raise ValueError(f"{len(gt)} GT frames but {len(det)} detection frames")
   if sequence_ids is not None and len(sequence_ids) != len(gt):

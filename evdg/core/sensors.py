@@ -160,7 +160,7 @@ TEST_SETS: dict[int, tuple[str, ...]] = {
 ALL_CONFIGS: tuple[str, ...] = tuple(PAPER_CONFIGS)
 
 # The mixture name of continuous randomisation: a training sequence under a
-# setting drawn from a distribution (`evdg.sensor_distribution`,
+# setting drawn from a distribution (`evdg.core.sensor_distribution`,
 # configs/randomized.py), not one of the paper's configurations. A mixture
 # may name it beside paper configurations; evaluations never do.
 RANDOMIZED = "randomized"

@@ -1,10 +1,4 @@
-"""Joint-distribution training: the jitted step and the loop.
-
-One example's path (docs/architecture.md): padded events [B, L, N] ->
-stacked histograms (in jit) -> augmentation (in jit, one transform per
-sequence) -> recurrent detector over the L steps with the carried per-row
-state -> YOLOX loss (SimOTA) on every labelled step (+ the H2 regulariser
-for SSMS) -> gradients -> clip by value -> Adam.
+"""Joint-distribution training: the loop around the step.
 
 Data. The trainer is handed a dataset (`input_pipeline.Dataset`: its frame
 size and a `FrameSource` per split) and knows nothing of where it comes
@@ -12,20 +6,15 @@ from; `python -m evdg.main` picks it from `config.data.source`
 (`data_pipeline.sources`) and builds it first if needed. Tests train on an
 in-memory dataset.
 
-Data parallelism: a 1-D `Mesh` over `jax.devices()`; the batch axis (and
-the per-row recurrent state) is sharded, parameters and optimiser state are
-replicated; XLA inserts the gradient all-reduce. BatchNorm statistics are
-computed over the global batch (SyncBN, as RVT trains with DDP).
-
 The host never waits for a step to finish except when it logs, validates
 or saves: the loss of each step is kept on the device and checked for
-non-finite values at those points (before anything is written).
+non-finite values at those points (before anything is written). The step
+itself is `evdg.training.step`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import pathlib
 import time
@@ -33,182 +22,23 @@ from typing import Any, Callable
 
 from absl import logging
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
-import optax
 import tqdm
 
-from evdg import augment as augment_lib
-from evdg import boxes as boxes_lib
-from evdg import checkpoint as ckpt_lib
-from evdg import config_check
-from evdg import errors
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import losses
-from evdg import metrics_log
-from evdg import model_input
-from evdg import optim
-from evdg import precision
-from evdg import results as results_lib
-from evdg import runtime
-from evdg import sensors
-from evdg import sharding
-from evdg import train_state as train_state_lib
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import results as results_lib
+from evdg.evaluation import streaming as evaluation
 from evdg.events import sim_histogram
-from evdg.models import h2 as h2_lib
-
-
-def make_train_step(config, model, tx, schedule, height, width):
-  """Builds the pure train step `(state, batch) -> (state, metrics)`."""
-  dc, lc = config.data, config.loss
-  grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
-                                                               width))
-  aug_random = augment_lib.AugmentConfig.from_dict(
-      config.augment.random.to_dict())
-  aug_stream = augment_lib.AugmentConfig.from_dict(
-      config.augment.stream.to_dict())
-  use_h2 = lc.h2_weight > 0 and train_state_lib.uses_s5(config.model)
-  # Mixed precision (evdg.precision): float32 masters, the detector run on
-  # a copy of the parameters and input in the compute dtype.
-  compute = precision.compute_dtype(config.train.get("compute_dtype",
-                                                     "float32"))
-  decay = train_state_lib.ema_decay(config)
-
-  def step_fn(state: train_state_lib.TrainState, batch):
-    seq_len = batch["window_us"].shape[1]
-    # The counts stay uint8 through the augmentation (a gather and a mask,
-    # exact in any dtype): a quarter of the bytes to move.
-    x = model_input.event_histograms(batch, height=height, width=width,
-                                     n_bins=dc.n_bins, clip=dc.clip,
-                                     binning=dc.binning, dtype=None)
-    boxes, box_valid = batch["boxes"], batch["box_valid"]
-    if aug_random.enabled:
-      # One transform per row, drawn from the row's sequence seed: stream
-      # rows keep theirs for the whole sequence (the seed is fixed when the
-      # sequence starts), random rows get a fresh one. Stream rows use RVT's
-      # stream recipe (zoom-out only), random rows the random-access one.
-      def augment_row(seed, is_stream, h, b, v):
-        k = jax.random.fold_in(state.rng, seed)
-        p_rand = augment_lib.sample_params(k, b, v, height, width, aug_random)
-        p_strm = augment_lib.sample_params(k, b, v, height, width, aug_stream)
-        params = jax.tree.map(lambda a, c: jnp.where(is_stream, c, a),
-                              p_rand, p_strm)
-        return augment_lib.apply_params(h, b, v, params,
-                                        aug_random.min_box_size)
-      x, boxes, box_valid = jax.vmap(augment_row)(
-          batch["aug_seed"], batch["stream_row"], x, boxes, box_valid)
-    x = jnp.swapaxes(x, 0, 1).astype(compute)  # [L, B, H, W, C]
-    reset = model_input.reset_mask(batch["reset"], seq_len)
-    # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
-    gt = boxes_lib.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
-        (-1,) + boxes.shape[2:])
-    gt_labels = jnp.swapaxes(batch["labels"], 0, 1).reshape(
-        (-1, boxes.shape[2]))
-    gt_valid = jnp.swapaxes(box_valid, 0, 1).reshape((-1, boxes.shape[2]))
-
-    def loss_fn(params):
-      (out, new_rnn), mutated = model.apply(
-          {"params": precision.cast_params(params, compute),
-           "batch_stats": state.batch_stats}, x, state.rnn,
-          reset, train=True, mutable=["batch_stats"])
-      raw = out.reshape((-1,) + out.shape[2:]).astype(jnp.float32)
-      terms = losses.yolox_loss(raw, grids, strides, gt, gt_labels, gt_valid,
-                                l1_weight=lc.get("l1_weight", 0.0))
-      total = terms["loss"]
-      if use_h2:
-        s5c = config.model.backbone.s5
-        terms["h2"] = h2_lib.h2_regularizer(
-            params, band=tuple(lc.h2_band), step_scale=s5c.step_scale,
-            discretization=s5c.discretization)
-        total = total + lc.h2_weight * terms["h2"]
-      terms["total_loss"] = total
-      return total, (terms, new_rnn, mutated.get("batch_stats", {}))
-
-    grads, (terms, new_rnn, new_bs) = jax.grad(loss_fn, has_aux=True)(
-        state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = jax.tree.map(lambda p, u: p + u, state.params, updates)
-    ema = state.ema
-    if ema is not None:
-      # Warm-up as TF's ExponentialMovingAverage(num_updates): the early
-      # steps weigh the new parameters more, so the average does not stay
-      # near the initial ones for the first 1 / (1 - decay) steps.
-      t = state.step.astype(jnp.float32)
-      d = jnp.minimum(decay, (1.0 + t) / (10.0 + t))
-      ema = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)
-    metrics = {f"train/{k}": v for k, v in terms.items()}
-    metrics["train/lr"] = schedule(state.step)
-    metrics["train/l2_grads"] = optax.tree.norm(grads)
-    metrics["train/l2_params"] = optax.tree.norm(params)
-    new_state = state.replace(
-        step=state.step + 1, params=params, batch_stats=new_bs,
-        opt_state=opt_state, ema=ema,
-        # Truncated backprop: the carried state enters the next step as data
-        # (in the dtype it is kept in, whatever the compute dtype).
-        rnn=jax.tree.map(lambda n, o: jax.lax.stop_gradient(n).astype(o.dtype),
-                         new_rnn, state.rnn))
-    return new_state, metrics
-
-  return step_fn
-
-
-def jit_train_step(step_fn, mesh, state_sharding):
-  """jit with donated state, batch sharded over the mesh, compiled with
-  the platform's `runtime.train_compiler_options`."""
-  platform = mesh.devices.flat[0].platform
-  return jax.jit(step_fn, in_shardings=(state_sharding,
-                                        sharding.batch_sharded(mesh)),
-                 out_shardings=(state_sharding, sharding.replicated(mesh)),
-                 donate_argnums=(0,),
-                 compiler_options=runtime.train_compiler_options(platform)
-                 or None)
-
-
-def state_shardings(state: train_state_lib.TrainState, mesh):
-  """Replicated everything, except the per-row recurrent state (batch)."""
-  rep, bat = sharding.replicated(mesh), sharding.batch_sharded(mesh)
-  s = jax.tree.map(lambda _: rep, state)
-  return s.replace(rnn=jax.tree.map(lambda _: bat, state.rnn))
-
-
-def make_sim_fn(sim_geometry, data_config):
-  """The jitted in-step simulation `(sim states, batch) -> (sim states,
-  batch with histograms)` for a source of frames (`randomize.in_step`).
-
-  It runs on the device before each training step: the `sim` block of a
-  batch (the rows' frame changes, times and settings) becomes its
-  `histograms` (uint8 [B, L, 2 n_bins, H, W]), as if the source had given
-  them, and the rows' simulator states advance. A function of its own
-  rather than a part of the training step: each padded change count
-  (powers of two) then compiles this small computation (seconds), not
-  the whole step (a minute on 2 cores), and the histograms never leave
-  the device.
-  """
-  sim = jax.jit(functools.partial(
-      model_input.simulated_histograms, geometry=sim_geometry,
-      n_bins=data_config.n_bins, clip=data_config.clip), donate_argnums=0)
-
-  def run(states, batch):
-    hist, states = sim(states, batch["sim"], batch["reset"])
-    batch = {k: v for k, v in batch.items() if k != "sim"}
-    batch["histograms"] = hist
-    return states, batch
-
-  return run
-
-
-def check_in_step_devices(sim_geometry, devices: int, processes: int):
-  """Raises `errors.ConfigError` when a source of frames (in-step
-  simulation; `sim_geometry` not None) would train on several devices or
-  processes: a batch is simulated as one list of changes for all its rows
-  (`sim_histogram.batch_deltas`), which has no batch axis to shard."""
-  if sim_geometry is not None and (devices > 1 or processes > 1):
-    raise errors.ConfigError(
-        f"randomize.in_step simulates a batch as one flat sensor and runs "
-        f"on one device; this run has {devices} devices in {processes} "
-        "processes: set num_devices=1 (or train with in_step=False)")
+from evdg.models import detector
+from evdg.training import checkpoint as ckpt_lib
+from evdg.training import config_check
+from evdg.training import metrics_log
+from evdg.training import optim
+from evdg.training import sharding
+from evdg.training import state as train_state_lib
+from evdg.training import step as step_lib
 
 
 class NonFiniteLossError(RuntimeError):
@@ -219,7 +49,7 @@ def mixture_of(config, sensor_names: bool = True
                ) -> tuple[tuple[str, ...], tuple[float, ...]]:
   """(names, normalised weights) of the training mixture; with
   `sensor_names=False` (recordings) the names are not sensor
-  configurations and are not checked against `evdg.sensors`."""
+  configurations and are not checked against `evdg.core.sensors`."""
   return sensors.parse_mixture(config.mixture, validate_names=sensor_names)
 
 
@@ -242,9 +72,9 @@ def restore_or_init(config, model, tx, height, width, ckpt, sampler,
         config.train.batch_size, sensor_height=g.sensor_height,
         sensor_width=g.sensor_width, scale=g.scale))
   if mesh is not None:
-    state = sharding.put_global(state, state_shardings(state, mesh))
+    state = sharding.put_global(state, step_lib.state_shardings(state, mesh))
   # The newest readable step; damaged newer ones are set aside with a
-  # warning (evdg.checkpoint), none readable raises CheckpointError.
+  # warning (evdg.training.checkpoint), none readable raises CheckpointError.
   found = ckpt.restore_latest(state)
   if found is None:
     return state, 0
@@ -448,7 +278,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
 
   Returns:
     {"final_step": int, "train": last logged metrics, "results": the
-    evaluation results dict (see evdg.results.write_results)}.
+    evaluation results dict (see evdg.evaluation.results.write_results)}.
   """
   # The CLI validates too; callers from Python get the same one-line error
   # before anything is written.
@@ -467,7 +297,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   sharding.check_batch_divisible(config.train.batch_size, mesh)
   # A source of frames (in-step simulation) says what its sensor is.
   sim_geometry = getattr(train_src, "sim_geometry", None)
-  check_in_step_devices(sim_geometry, mesh.size, jax.process_count())
+  step_lib.check_in_step_devices(sim_geometry, mesh.size, jax.process_count())
   tc = config.train
   sampler = input_pipeline.MixtureSampler(
       train_src, names, weights, tc.batch_size, tc.seq_len, tc.sampling,
@@ -478,7 +308,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
       train_src, sampler, config.data.max_boxes, config.data.min_events,
       rows=sharding.process_rows(tc.batch_size, mesh),
       agree=sharding.process_max if jax.process_count() > 1 else None)
-  model = train_state_lib.build_model(config.model)
+  model = detector.from_config(config.model)
   tx, schedule = optim.make_optimizer(config.optim, tc.steps)
   ckpt = ckpt_lib.Checkpointer(workdir, keep=tc.keep_checkpoints)
   run = _Run(config=config, workdir=workdir, data=data, names=names,
@@ -486,15 +316,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
              sampler=sampler, batches=batches,
              writer=metrics_log.MetricsWriter(workdir),
              log=logging.info if not config.progress else print,
-             sim_fn=(make_sim_fn(sim_geometry, config.data)
+             sim_fn=(step_lib.make_sim_fn(sim_geometry, config.data)
                      if sim_geometry is not None else None))
   try:
     state, start = restore_or_init(config, model, tx, height, width, ckpt,
                                    sampler, mesh, sim_geometry)
     run.writer.truncate_after(start)
-    step_fn = jit_train_step(
-        make_train_step(config, model, tx, schedule, height, width), mesh,
-        state_shardings(state, mesh))
+    step_fn = step_lib.jit_train_step(
+        step_lib.make_train_step(config, model, tx, schedule, height, width), mesh,
+        step_lib.state_shardings(state, mesh))
     state, last = run.loop(state, start, step_fn)
     res = run.evaluate_at_end(state) if config.eval.at_end else None
   finally:

@@ -1,6 +1,6 @@
 """The training state: what a checkpoint holds, and how a fresh one starts.
 
-Training (`evdg.train`) steps it; `evdg.checkpoint` saves it and restores a
+Training (`evdg.training.loop`) steps it; `evdg.training.checkpoint` saves it and restores a
 trained model from it. Both build it through `create_train_state`, so a
 restore knows the exact tree structure to read into.
 """
@@ -13,9 +13,7 @@ from typing import Any
 import flax
 import jax
 import jax.numpy as jnp
-import ml_collections
 
-from evdg.models import detector
 
 
 @flax.struct.dataclass
@@ -58,21 +56,12 @@ def ema_decay(config) -> float:
   return float(config.optim.get("ema_decay", 0.0))
 
 
-def build_model(model_config: ml_collections.ConfigDict):
-  """The recurrent detector of a model config block (see evdg.models)."""
-  return detector.from_config(model_config)
-
-
-def uses_s5(model_config) -> bool:
-  return model_config.backbone.temporal == "s5"
-
-
 def create_train_state(config, model, tx, rng, height, width) -> TrainState:
   """Initialises parameters (one L=1 step), optimiser and row states.
 
   Args:
     config: the run config (`train.batch_size`, `data.n_bins`).
-    model: the detector (`build_model(config.model)`).
+    model: the detector (`detector.from_config(config.model)`).
     tx: the optax optimiser.
     rng: raw PRNG key data (uint32 [2]).
     height, width: the input size in pixels.

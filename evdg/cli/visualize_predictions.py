@@ -10,9 +10,9 @@ none, as `data_pipeline.visualize`), the ground-truth boxes (green), the
 detections with a score (the run's `eval.score`) >= --score_threshold
 (red, with the
 score; after the evaluation's confidence threshold and NMS) and the
-window's end time (`evdg.video`). The first form streams one sequence of
-the run's dataset as the evaluation does (`evdg.evaluation`); the second a
-recording (`evdg.recording`, as `python -m evdg.predict`), with the boxes
+window's end time (`evdg.applications.video`). The first form streams one sequence of
+the run's dataset as the evaluation does (`evdg.evaluation.streaming`); the second a
+recording (`evdg.applications.recording`, as `python -m evdg.predict`), with the boxes
 of a `*_bbox.npy` as ground truth when given.
 
 --out: `.mp4` needs an `ffmpeg` on PATH; without one (or when it fails)
@@ -34,12 +34,12 @@ from absl import flags
 from absl import logging
 
 from data_pipeline import sources
-from evdg import cli
-from evdg import errors
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import recording
-from evdg import video
+from evdg.applications import recording
+from evdg.applications import video
+from evdg.core import command_line as cli
+from evdg.core import errors
+from evdg.data import input_pipeline
+from evdg.evaluation import streaming as evaluation
 from evdg.events import io as evio
 
 FLAGS = flags.FlagValues()

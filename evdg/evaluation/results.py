@@ -8,9 +8,9 @@ and `table3` render the paper's Table 2 (AP per configuration) and Table 3
 Files in a workdir: `results.json` / `results.md` for the test split
 (`results_<split>.*` for the others), and the per-image COCO match records
 of each configuration in `matches/<split>_<config>.npz`
-(`evdg.coco_matches`: the AP of any resampled set of sequences, for the
+(`evdg.evaluation.matches`: the AP of any resampled set of sequences, for the
 study's bootstrap intervals). An evaluation at another window length
-(`meta['window_ms']`, `evdg.eval_windows`) writes beside them, never over
+(`meta['window_ms']`, `evdg.evaluation.window_length`) writes beside them, never over
 them: `results_window25ms.json`, `results_validation_window25ms.json`,
 `matches/window25ms_<split>_<config>.npz`. So does an evaluation that ranks
 detections by another score than the run's `eval.score` (`meta['rescore']`,
@@ -26,8 +26,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from evdg import coco_matches
-from evdg import sensors
+from evdg.core import sensors
+from evdg.evaluation import matches as coco_matches
 
 SCORE_METRICS = ("AP", "AP50", "AP75", "AP_L", "AP_M")
 

@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import ml_collections
 
-from evdg import errors
+from evdg.core import errors
 
 ConfigError = errors.ConfigError
 
@@ -108,7 +108,7 @@ def _positions(v) -> str | None:
   """Sequence positions such as '', '0', '0,3' or '0-2'."""
   if not isinstance(v, str):
     return "a string of sequence positions such as '0', '0,3' or '0-2'"
-  from evdg import input_pipeline  # pylint: disable=g-import-not-at-top
+  from evdg.data import input_pipeline  # pylint: disable=g-import-not-at-top
   try:
     input_pipeline.parse_positions(v)
   except ValueError:
@@ -190,7 +190,7 @@ RULES: dict[str, Rule] = {
     "eval.max_detections": integer(1),
     "eval.seq_len": integer(1),
     "eval.batch_size": integer(1),
-    # evdg.eval_protocol.NAMES, spelled out: validation imports no JAX
+    # evdg.evaluation.protocol.NAMES, spelled out: validation imports no JAX
     # (a test keeps the two equal).
     "eval.protocol": one_of("gen1", "gen4", "paper", "gen1_ds2", "gen4_ds2"),
     "eval.skip_empty_frames": boolean,
@@ -218,7 +218,7 @@ def _cross_checks(config, sensor_names: bool) -> Iterable[str]:
     except KeyError:
       return False
 
-  from evdg import sensors  # pylint: disable=g-import-not-at-top
+  from evdg.core import sensors  # pylint: disable=g-import-not-at-top
   if has("mixture.names"):
     try:
       sensors.parse_mixture(config.mixture, validate_names=sensor_names)
@@ -247,7 +247,7 @@ def problems(config: ml_collections.ConfigDict, *,
   Args:
     config: a training config.
     sensor_names: whether the mixture and `eval.configs` name sensor
-      configurations of `evdg.sensors` (False for recordings).
+      configurations of `evdg.core.sensors` (False for recordings).
     extra: further problems to report with these (the data source's).
   """
   out = []

@@ -52,7 +52,7 @@ class Dataset(Protocol):
 
   Attributes:
     names_are_sensors: True when the configuration names are the sensor
-      configurations of `evdg.sensors` (the generated dataset); False for
+      configurations of `evdg.core.sensors` (the generated dataset); False for
       recordings, whose "configuration" is their source (e.g. "gen1").
   """
 
@@ -175,7 +175,7 @@ def input_kind(frames: Sequence[Sequence[dict]]) -> str:
 
 # The smallest padded change count of an in-step batch (all rows' changed
 # pixels per frame; powers of two above it, each compiling the in-step
-# simulation once, `train.make_sim_fn`).
+# simulation once, `evdg.training.step.make_sim_fn`).
 MIN_CHANGES = 1 << 16
 
 

@@ -11,7 +11,7 @@ Two kinds of map (`Grid`, `cells`):
 whose configuration names are settings (`setting_name`; e.g.
 `data_pipeline.resimulated_source.ResimulatedDataset`, which simulates the
 events again on the kept frames), with the evaluation's own streaming
-prediction and COCO scoring (`evdg.evaluation.predict_split`,
+prediction and COCO scoring (`evdg.evaluation.streaming.predict_split`,
 `config_metrics`): a cell whose setting is a paper configuration gives the
 AP `python -m evdg.evaluate` gives for that configuration. It also measures
 the events per second the setting produces (mean over the split's windows).
@@ -35,9 +35,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import sensors
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import streaming as evaluation
 
 MAPS = ("th_tr", "thp_thn")
 # Default values: the paper's ranges (Table 1: thresholds 0.25-1.0 log

@@ -2,7 +2,7 @@
 
 Layout: `<workdir>/checkpoints/<step>/{state, meta}` (orbax
 `CheckpointManager`, V0 API). `state` holds the train state packed into one
-flat array per dtype (`evdg.checkpoint_packing`; orbax's cost is per array,
+flat array per dtype (`evdg.training.checkpoint_packing`; orbax's cost is per array,
 ~6 ms each on a 2-core CPU), `meta` the packing's layout with the rest;
 checkpoints of one array per leaf (older runs) still restore. Preservation keeps the last `keep` checkpoints
 and the best one by validation AP; `best.json` beside them names the best
@@ -55,10 +55,11 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint import multihost
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
-from evdg import checkpoint_packing as packing
-from evdg import errors
-from evdg import optim
-from evdg import train_state as train_state_lib
+from evdg.core import errors
+from evdg.models import detector
+from evdg.training import checkpoint_packing as packing
+from evdg.training import optim
+from evdg.training import state as train_state_lib
 
 CheckpointError = errors.CheckpointError
 
@@ -368,7 +369,7 @@ def load_trained(workdir, which: str | int = "best",
     raise ValueError(f"{workdir}/config.json does not record the input size "
                      "(data.height, data.width); pass frame_size")
   height, width = (int(v) for v in size)
-  model = train_state_lib.build_model(config.model)
+  model = detector.from_config(config.model)
   tx, _ = optim.make_optimizer(config.optim, config.train.steps)
   ckpt = Checkpointer(workdir, keep=config.train.keep_checkpoints)
   try:

@@ -4,7 +4,7 @@ A recording (a Prophesee DAT file, `evdg.events.windows`) is cut into
 consecutive windows of any length; the windows go through the detector in
 chunks of L with the recurrent state carried from chunk to chunk (reset
 once, at the start), exactly as the streaming evaluation runs a sequence
-(`evdg.evaluation.run_chunk`, batch of one). Each window yields every
+(`evdg.evaluation.streaming.run_chunk`, batch of one). Each window yields every
 detection that survives the evaluation's confidence threshold and NMS;
 `select` then keeps those above a score.
 
@@ -32,12 +32,12 @@ from typing import Callable, Iterable, Iterator, Optional
 
 import numpy as np
 
-from evdg import errors
-from evdg import eval_windows
-from evdg import evaluation
-from evdg import train_state as train_state_lib
+from evdg.core import errors
+from evdg.evaluation import streaming as evaluation
+from evdg.evaluation import window_length as eval_windows
 from evdg.events import io as evio
 from evdg.events import windows as windows_lib
+from evdg.models import detector
 
 # The configuration name the windows of a recording carry in a batch.
 RECORDING = "recording"
@@ -59,7 +59,7 @@ def step_scaled_model(model_config, scale: float):
     raise ValueError(f"step scale must be > 0, got {scale}")
   # One rule for every re-windowed run (`eval_windows`): step_scale x scale.
   config, _ = eval_windows.scaled_model_config(model_config, scale, 1.0)
-  return train_state_lib.build_model(config)
+  return detector.from_config(config)
 
 
 def open_recording(path, *, height: int, width: int, crop: bool = False,

@@ -179,7 +179,7 @@ class MatchRecords:
   def metrics(self, weights: np.ndarray | None = None
               ) -> dict[str, float | None]:
     """{AP, AP50} of one multiset (None = every image once), as
-    `evdg.coco.coco_metrics` reports them (None where undefined)."""
+    `evdg.evaluation.coco.coco_metrics` reports them (None where undefined)."""
     w = np.ones(self.num_images) if weights is None else weights
     ap, ap50 = self.ap_batch(w)
     return {"AP": None if np.isnan(ap) else float(ap),

@@ -146,7 +146,7 @@ def breakdown(frames: Sequence[dict], events: Sequence[np.ndarray], *,
      "share_gt_lt10_events": float, "n_gt": int}. Frames whose filtered GT
     is empty are skipped (as the evaluation does).
   """
-  from evdg import eval_protocol  # pylint: disable=g-import-not-at-top
+  from evdg.evaluation import protocol as eval_protocol  # pylint: disable=g-import-not-at-top
   gt, det, gsize, dsize, gev, dev = [], [], [], [], [], []
   for f, ev in zip(frames, events):
     gk = eval_protocol.filter_boxes(f["gt_boxes"], f["t_end_us"], protocol)

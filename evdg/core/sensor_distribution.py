@@ -20,7 +20,7 @@ same spec on the command line of `python -m data_pipeline.resimulate`
 gives the events a training run saw.
 
 Units: thresholds in log-intensity units, refractory period in
-microseconds, field of view in degrees (as `evdg.sensors`).
+microseconds, field of view in degrees (as `evdg.core.sensors`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Mapping, Sequence
 import ml_collections
 import numpy as np
 
-from evdg import sensors
+from evdg.core import sensors
 
 # The FoVs the default randomisation may draw: those of S_train. The test
 # sets' unseen FoVs (65, 130 deg; 135 deg of E8 lies between seen ones) stay

@@ -6,7 +6,7 @@
       [--data_dir=DIR] [--name=NAME]
 
 Streams every sequence of the split through the restored detector while a
-rate controller (`evdg.adaptive_eval.RateController`) scales the contrast
+rate controller (`evdg.applications.adaptive.RateController`) scales the contrast
 thresholds after every window towards the event budget --target_rate
 (events per second, counted on the stored grid), on events simulated again
 from the frames a `--keep_frames` build stored; the DVS state carries
@@ -18,7 +18,7 @@ adaptive run's mean rate, per-window thresholds and rates) and
 `DIR/adaptive_<name>.png`.
 
 This module is wiring only: the controller and the evaluation are
-`evdg.adaptive_eval`, the events `data_pipeline.resimulation`
+`evdg.applications.adaptive`, the events `data_pipeline.resimulation`
 (docs/sensitivity.md).
 """
 
@@ -33,12 +33,12 @@ from absl import logging
 
 from data_pipeline import resimulated_source
 from data_pipeline import sources
-from evdg import adaptive_eval
-from evdg import checkpoint as ckpt_lib
-from evdg import cli
-from evdg import errors
-from evdg import sensitivity_maps as maps_lib
-from evdg import sensors
+from evdg.applications import adaptive as adaptive_eval
+from evdg.applications import sensitivity as maps_lib
+from evdg.core import command_line as cli
+from evdg.core import errors
+from evdg.core import sensors
+from evdg.training import checkpoint as ckpt_lib
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)

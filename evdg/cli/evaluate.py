@@ -5,15 +5,15 @@
       [--score=class|obj_class]
   python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
 
-The first form restores the checkpoint (`evdg.checkpoint`), opens the run's
+The first form restores the checkpoint (`evdg.training.checkpoint`), opens the run's
 data source (`data_pipeline.sources`, building missing configurations when
 the run's config allows it), streams every configuration through the
-detector (`evdg.evaluation`) and writes `DIR/results.json` and
+detector (`evdg.evaluation.streaming`) and writes `DIR/results.json` and
 `DIR/results.md` (for `--split=train` or `validation`:
 `results_<split>.json/.md`, beside the test results) with the per-image
-COCO match records `DIR/matches/<split>_<config>.npz` (`evdg.results`).
+COCO match records `DIR/matches/<split>_<config>.npz` (`evdg.evaluation.results`).
 With `--window_ms=W` the sequences are re-cut into windows of W ms and an
-S5 backbone's step is scaled by W / the trained window (`evdg.eval_windows`
+S5 backbone's step is scaled by W / the trained window (`evdg.evaluation.window_length`
 has the protocol); the results go to `results_windowWms.json/.md` and
 `matches/windowWms_<split>_<config>.npz`, beside the default ones. With
 `--score=S` other than the run's `eval.score` the detections are ranked by
@@ -22,7 +22,7 @@ YOLOX's objectness x class confidence) and the results go to
 `results_score-S.json/.md` and `matches/score-S_<split>_<config>.npz`.
 The second prints the paper's Tables 2 and 3 with one column per workdir.
 
-This module is wiring only; the evaluation itself is `evdg.evaluation`.
+This module is wiring only; the evaluation itself is `evdg.evaluation.streaming`.
 """
 
 from __future__ import annotations
@@ -30,12 +30,12 @@ from __future__ import annotations
 import pathlib
 
 from data_pipeline import sources
-from evdg import eval_windows
-from evdg import evaluation
-from evdg import input_pipeline
-from evdg import results as results_lib
-from evdg import sensors
-from evdg import train_state
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.evaluation import results as results_lib
+from evdg.evaluation import streaming as evaluation
+from evdg.evaluation import window_length as eval_windows
+from evdg.models import detector
 from evdg.models import postprocess as post_lib
 
 
@@ -46,7 +46,7 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   configuration in `configs` (names or 'all'; for recordings, the run's
   sources); writes the results files and returns the results dict.
 
-  `window_ms`: evaluate on windows of that many ms (`evdg.eval_windows`);
+  `window_ms`: evaluate on windows of that many ms (`evdg.evaluation.window_length`);
   None = the dataset's own windows. `data`: a dataset ready to use (an
   `input_pipeline.Dataset`); default the run's `config.data` source, its
   missing configurations built first. `score`: rank the detections by this
@@ -81,7 +81,7 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   if window_ms is not None:
     source, model_cfg, windowed = eval_windows.rewindow(
         source, names, config.model, window_ms)
-    model = train_state.build_model(model_cfg)  # same variables
+    model = detector.from_config(model_cfg)  # same variables
   log(f"Evaluating {workdir} (step {step}, {checkpoint}) on the {split} "
       f"split{f' in {window_ms} ms windows' if windowed else ''}"
       f"{f', ranked by {rescore}' if rescore else ''}:")
@@ -111,7 +111,7 @@ def _define_flags():
   flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
                     "Dataset split to evaluate on.")
   flags.DEFINE_integer("window_ms", None, "Evaluate on windows of this "
-                       "many ms (e.g. 10, 25, 100; evdg.eval_windows); "
+                       "many ms (e.g. 10, 25, 100; evdg.evaluation.window_length); "
                        "results go to results_window<W>ms.json.")
   flags.DEFINE_bool("compare", False, "Render the tables of the evaluated "
                     "workdirs given as arguments side by side.")
@@ -132,7 +132,7 @@ def main(argv) -> None:
     # orbax and TFDS log every file they touch at INFO; keep the console to
     # the results unless -v is given (as evdg.main does).
     logging.set_verbosity(logging.WARNING)
-  from evdg import errors  # pylint: disable=g-import-not-at-top
+  from evdg.core import errors  # pylint: disable=g-import-not-at-top
   try:
     if flags.compare:
       if len(argv) < 2:

@@ -20,7 +20,7 @@ without boxes is just an all-False row and gives a finite loss.
 import jax
 import jax.numpy as jnp
 
-from evdg import boxes as boxes_lib
+from evdg.core import boxes as boxes_lib
 from evdg.models.yolox_head import decode_boxes
 
 CENTER_RADIUS = 1.5
@@ -179,7 +179,7 @@ def yolox_loss(raw: jax.Array, grids: jax.Array, strides: jax.Array,
     grids: float32 [A, 2] cell indices (j, i) from `make_grids`.
     strides: float32 [A] anchor strides from `make_grids`.
     gt_boxes: float32 [N, M, 4] (cx, cy, w, h) in input pixels (a
-      dataset's xywh boxes through `evdg.boxes.xywh_to_cxcywh`).
+      dataset's xywh boxes through `evdg.core.boxes.xywh_to_cxcywh`).
     gt_labels: int32 [N, M] class indices in [0, C).
     gt_valid: bool [N, M], False for padding.
     iou_weight: weight of the IoU term (5.0 in YOLOX).

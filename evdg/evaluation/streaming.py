@@ -3,8 +3,8 @@
 For every sensor configuration, each sequence of the split is streamed
 whole in chunks of L frames with the recurrent state carried (reset at the
 sequence start), predictions are made at every label frame, and COCO
-metrics are computed over all frames of the configuration (`evdg.coco`),
-after the evaluation protocol's box filter (`evdg.eval_protocol`).
+metrics are computed over all frames of the configuration (`evdg.evaluation.coco`),
+after the evaluation protocol's box filter (`evdg.evaluation.protocol`).
 
 Detections as RVT evaluates them: the candidates above `eval.conf_threshold`
 (the top `PRE_NMS_TOPK` by objectness x class confidence, a static cap for
@@ -14,7 +14,7 @@ highest by the detection score it ranks by: `eval.score`, RVT's class
 confidence ("class", the papers' protocol) or YOLOX's objectness x class
 confidence ("obj_class"; `models.postprocess.detection_scores`).
 
-The tables and result files built from these numbers are `evdg.results`;
+The tables and result files built from these numbers are `evdg.evaluation.results`;
 the command line is `python -m evdg.evaluate`.
 """
 
@@ -26,12 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evdg import boxes as boxes_lib
-from evdg import coco
-from evdg import eval_protocol
-from evdg import input_pipeline
-from evdg import model_input
-from evdg import sensors
+from evdg.core import boxes as boxes_lib
+from evdg.core import sensors
+from evdg.data import input_pipeline
+from evdg.data import model_input
+from evdg.evaluation import coco
+from evdg.evaluation import protocol as eval_protocol
 from evdg.models import postprocess as post_lib
 from evdg.models import yolox_head
 
@@ -172,7 +172,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
 
   Every frame of the source is a step of the recurrent model; a frame
   marked `scored=False` (a window that does not end at a label time, from
-  `evdg.eval_windows`) is run but not returned, and `label_index`, where a
+  `evdg.evaluation.window_length`) is run but not returned, and `label_index`, where a
   frame has it, is the label frame it is scored as.
 
   Returns:
@@ -219,7 +219,7 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
             continue  # padding past the end of a shorter sequence
           f = loaded[s, i]
           if not f.get("scored", True):
-            continue  # a window between label times (evdg.eval_windows)
+            continue  # a window between label times (evdg.evaluation.window_length)
           d_boxes, d_scores, d_labels = dets[b][l]
           out.append({
               "sequence_id": s, "frame_index": f.get("label_index", i),
@@ -237,7 +237,7 @@ def predict_sequence(model, variables, source, config_name: str,
                      width: int) -> list[dict]:
   """`predict_split` of one sequence (its position in the split), each
   frame also with its `events` (EVENT_DTYPE) and `t_start_us`: what a
-  prediction video shows (`evdg.video`).
+  prediction video shows (`evdg.applications.video`).
 
   Raises:
     ValueError: no sequence at `position`.
@@ -266,8 +266,8 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
     return_matches: also return the evaluation's per-image match records.
 
   Returns:
-    {AP, AP50, ...} as `evdg.coco.coco_metrics`; with `return_matches`,
-    (metrics, records): records an `evdg.coco_matches.MatchRecords` over the
+    {AP, AP50, ...} as `evdg.evaluation.coco.coco_metrics`; with `return_matches`,
+    (metrics, records): records an `evdg.evaluation.matches.MatchRecords` over the
     evaluated frames, each image tagged with its `sequence_id` and
     `frame_index` (None with engine='faster').
   """

@@ -4,7 +4,7 @@ A detector is trained on the windows of its dataset: length P, one per
 label frame (the synthetic presets' `window_ms`, 50 ms at 20 Hz labels;
 the records of a sequence tile its time line). `RewindowedSource` re-cuts
 those records into windows of w ms; `python -m evdg.evaluate --window_ms`
-streams them through the usual evaluation (`evdg.evaluation`), the
+streams them through the usual evaluation (`evdg.evaluation.streaming`), the
 recurrent state carried from window to window. An S5 backbone runs with
 `step_scale` multiplied by w / P (its discretisation step Δ is per window:
 `scaled_model_config`); RVT's LSTMs have no time step and run as trained.
@@ -38,8 +38,8 @@ import copy
 
 import numpy as np
 
-from evdg import errors
-from evdg import train_state as train_state_lib
+from evdg.core import errors
+from evdg.models import detector
 
 
 def record_window_us(source, config: str) -> int:
@@ -67,7 +67,7 @@ def scaled_model_config(model_config, window_us: float, trained_us: float):
   Returns:
     (model config, the S5 step_scale used or None).
   """
-  if not train_state_lib.uses_s5(model_config):
+  if not detector.uses_s5(model_config):
     return model_config, None
   out = copy.deepcopy(model_config)
   scale = float(out.backbone.s5.step_scale) * window_us / trained_us

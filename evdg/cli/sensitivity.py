@@ -18,7 +18,7 @@ checkpoint, grid, preset) and `DIR/sensitivity_<map>.png`
 (`sensitivity_th_tr_fov90.png`, ..., `sensitivity_thp_thn.png`).
 The second draws the maps of several such workdirs side by side.
 
-This module is wiring only; the maps are `evdg.sensitivity_maps`
+This module is wiring only; the maps are `evdg.applications.sensitivity`
 (docs/sensitivity.md).
 """
 
@@ -33,10 +33,10 @@ from absl import logging
 
 from data_pipeline import resimulated_source
 from data_pipeline import sources
-from evdg import checkpoint as ckpt_lib
-from evdg import cli
-from evdg import errors
-from evdg import sensitivity_maps as maps_lib
+from evdg.applications import sensitivity as maps_lib
+from evdg.core import command_line as cli
+from evdg.core import errors
+from evdg.training import checkpoint as ckpt_lib
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)

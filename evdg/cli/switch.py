@@ -7,7 +7,7 @@
 Streams every sequence of the split through the restored detector with the
 sensor changed at the schedule's times (`;`-separated `SETTING@SECONDS`,
 SETTING a paper name or "th_p=..,th_n=..,refractory_us=..,fov=..";
-`evdg.switch_eval.parse_schedule`), on events simulated again from the
+`evdg.applications.switch.parse_schedule`), on events simulated again from the
 frames a `--keep_frames` build stored. The recurrent state carries across
 every switch; the DVS state (reference levels, last-event times) carries
 across a threshold / refractory switch, and a FoV switch starts a fresh
@@ -17,7 +17,7 @@ sequences, for the switched run and the runs that stay on the pre-switch
 setting / start on the post-switch one) and `DIR/switch_<name>.png`.
 
 This module is wiring only: the schedule and the bins are
-`evdg.switch_eval`, the events `data_pipeline.resimulated_source`
+`evdg.applications.switch`, the events `data_pipeline.resimulated_source`
 (docs/sensitivity.md).
 """
 
@@ -33,10 +33,10 @@ from absl import logging
 
 from data_pipeline import resimulated_source
 from data_pipeline import sources
-from evdg import checkpoint as ckpt_lib
-from evdg import cli
-from evdg import errors
-from evdg import switch_eval
+from evdg.applications import switch as switch_eval
+from evdg.core import command_line as cli
+from evdg.core import errors
+from evdg.training import checkpoint as ckpt_lib
 
 FLAGS = flags.FlagValues()
 flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
