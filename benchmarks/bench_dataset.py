@@ -80,8 +80,8 @@ def report_build(preset: str, s: dict) -> None:
 
 def rates(resolutions, n_frames: int, repeats: int) -> None:
   """Renderer frames/s and simulator throughput at the given resolutions."""
-  world = generate._default_world()  # pylint: disable=protected-access
-  sim_mod = generate._default_simulator()  # pylint: disable=protected-access
+  world = generate.default_world()
+  sim_mod = generate.default_simulator()
   sc = sensors.get("base")
   print(f"\n== renderer / simulator rates (FoV 90, {n_frames} frames at "
         "200 Hz, median of repeats) ==")

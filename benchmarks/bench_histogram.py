@@ -10,7 +10,7 @@ run on the same events:
                   usual NumPy reference).
 Every JAX variant is checked to be identical to the NumPy result.
 
-Targets (issue 2): >= 150 M events/s inside jit, >= 3x np.bincount.
+Targets: >= 150 M events/s inside jit, >= 3x np.bincount.
 
   ./run.sh bench histogram            # full run
   ./run.sh bench histogram --quick    # a short check that it works

@@ -1,6 +1,6 @@
 """Benchmark: RVT / SSMS inference and training steps on CPU (float32).
 
-Rows (issue 4), each a median over repeats after a warm-up call, with the
+Rows, each a median over repeats after a warm-up call, with the
 compile time reported separately:
   inference   batch 1, one time step with the recurrent state carried,
               256x320x20 input, raw head outputs (no decoding, no NMS), for
@@ -23,7 +23,6 @@ faster than it) are printed next to each figure.
 from __future__ import annotations
 
 import json
-import statistics
 import time
 
 from absl import flags
@@ -32,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from benchmarks import timing
 from evdg.core import boxes as boxes_lib
 from evdg.core import command_line as cli
 from evdg.models import presets
@@ -40,7 +40,7 @@ from evdg.training import runtime
 
 # The PyTorch reference (uzh-rpg/RVT's YoloXDetector, torch 2.13 CPU,
 # oneDNN, 2 threads, same shapes), measured on REF_DATE on the 2-core CPU
-# machine, and evdg's targets (1.5x faster than it; issue 11). The
+# machine, and evdg's targets (1.5x faster than it). The
 # reference is a figure from another sitting: the column says so, and no
 # speed-up is printed against it (rerun the reference beside evdg for
 # ratios, see benchmarks/RESULTS.md).
@@ -50,15 +50,6 @@ INFER_REF = {"rvt_t": (37.7, 25), "rvt_s": (68.8, 46), "rvt_b": (105, 70),
 TRAIN_REF = {("rvt_t", 128, 160): (310, 207), ("rvt_t", 256, 320): (818, 545),
              ("rvt_b", 256, 320): (2147, 1430)}
 NUM_CLASSES = 2
-
-
-def _median_ms(fn, repeats: int) -> float:
-  times = []
-  for _ in range(repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    times.append(time.perf_counter() - t0)
-  return 1e3 * statistics.median(times)
 
 
 def _histograms(key, steps, batch, height, width):
@@ -78,7 +69,10 @@ def _init(model, height, width, batch, steps):
   return variables, state
 
 
-def bench_inference(name: str, repeats: int, height=256, width=320):
+def bench_inference(name: str, repeats: int, height=256, width=320,
+                    timer=timing.median_ms):
+  """(median ms of one streaming inference step, compile seconds) of a
+  preset; `timer` times the compiled step (`timing.median_ms`)."""
   model = presets.build(name, num_classes=NUM_CLASSES)
   variables, state = _init(model, height, width, 1, 1)
   x = _histograms(jax.random.key(1), 1, 1, height, width)
@@ -97,7 +91,7 @@ def bench_inference(name: str, repeats: int, height=256, width=320):
     return raw
 
   run()  # warm-up
-  return _median_ms(run, repeats), compile_s
+  return timer(run, repeats), compile_s
 
 
 def _targets(batch, height, width, rng, max_boxes=8):
@@ -116,7 +110,9 @@ def _targets(batch, height, width, rng, max_boxes=8):
 
 
 def bench_train(name: str, height: int, width: int, repeats: int,
-                batch: int = 2, steps: int = 5):
+                batch: int = 2, steps: int = 5, timer=timing.median_ms):
+  """(median ms of one training step, compile seconds) of a preset; `timer`
+  times the compiled step (`timing.median_ms`)."""
   model = presets.build(name, num_classes=NUM_CLASSES)
   variables, state0 = _init(model, height, width, batch, 1)
   grids, strides = (jnp.asarray(a) for a in model.anchor_grids(height,
@@ -162,7 +158,7 @@ def bench_train(name: str, height: int, width: int, repeats: int,
   loss = run()  # warm-up
   if not np.isfinite(float(loss)):
     raise RuntimeError(f"non-finite loss {loss} in {name} train step")
-  return _median_ms(run, repeats), compile_s
+  return timer(run, repeats), compile_s
 
 
 def _row(label, ms, compile_s, ref):

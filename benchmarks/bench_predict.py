@@ -3,8 +3,9 @@
 A trained workdir streams (1) a synthetic recording of --seconds at the
 trained frame size, --rate events per second (uniform positions, random
 polarity), written with `evdg.events.write_dat`, and (2) every `--dat`
-file given, through `evdg.applications.recording.predict_recording` with 50 ms windows
-(the state carried, `config.eval.seq_len` windows per call). Reported per
+file given, through `evdg.applications.recording.predict_recording` with 50 ms
+windows (the state carried, `config.eval.seq_len` windows per call). Reported
+per
 recording: windows/s and events/s over the whole run and after the first,
 compiling, chunk (only the first recording compiles: the step is shared),
 and the process's resident memory before and at its peak during the
@@ -33,9 +34,8 @@ from evdg.events import io as evio
 from evdg.events.types import make_events
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("workdir", None, "a trained workdir", flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "last", "best | last | STEP",
-                    flag_values=FLAGS)
+cli.define_workdir(FLAGS, "A trained workdir.")
+cli.define_checkpoint(FLAGS, "last")
 flags.DEFINE_multi_string("dat", [], "recordings to time as well",
                           flag_values=FLAGS)
 flags.DEFINE_float("seconds", 10.0, "length of the synthetic recording",

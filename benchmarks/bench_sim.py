@@ -18,7 +18,7 @@ Timed, medians over repeats, compile (first call) separately:
 A breakdown of `DVSSimulator.step` (input transfer, device rounds, host
 collection of the event codes, sorting, packing) shows where the time goes.
 
-Target (issue 2): events + histogram <= 0.4 s at 720x1280 on 2 cores.
+Target: events + histogram <= 0.4 s at 720x1280 on 2 cores.
 
   ./run.sh bench sim            # full run
   ./run.sh bench sim --quick    # a short check that it works

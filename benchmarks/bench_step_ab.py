@@ -12,10 +12,10 @@ its ratio to the first variant, the CPU time per step (all threads: cores
 used = CPU / wall) and what other processes used of the machine meanwhile
 (read from /proc/stat: the load to report).
 
-Rows: `bench_train`'s (the real `evdg.training.loop` step, data loading excluded:
-the batch is fixed), `models:NAME:H:W`, `bench_models`' train step
-(e.g. `models:rvt_t:256:320`, its RVT-T 256x320 B2 L5 row), or
-`infer:NAME`, its batch-1 inference step at 256x320.
+Rows: `bench_train`'s (the real `evdg.training.loop` step, data loading
+excluded: the batch is fixed), `models:NAME:H:W`, `bench_models`' train step
+(e.g. `models:rvt_t:256:320`, its RVT-T 256x320 B2 L5 row), or `infer:NAME`, its
+batch-1 inference step at 256x320.
 
   ./run.sh bench step_ab main=/path/to/main speed=.
   ./run.sh bench step_ab --row=models:rvt_t:256:320 --repeats=9 a=. b=../x
@@ -60,12 +60,11 @@ def _worker(row: str) -> None:
       captured["fn"] = fn
       return 0.0
 
-    bench_models._median_ms = capture  # pylint: disable=protected-access
     if row.startswith("models:"):
       _, name, h, w = row.split(":")
-      bench_models.bench_train(name, int(h), int(w), 1)
+      bench_models.bench_train(name, int(h), int(w), 1, timer=capture)
     else:
-      bench_models.bench_inference(row.split(":")[1], 1)
+      bench_models.bench_inference(row.split(":")[1], 1, timer=capture)
     step = captured["fn"]
     loss = float(jax.numpy.sum(step()))
   else:

@@ -1,13 +1,13 @@
 """Benchmark: training throughput (frames/s) and the data-loading share.
 
-Runs the real jitted train step of `evdg.training.loop` (histograms + augmentation
-+ detector + SimOTA loss (+ H2) + clip + Adam) with the real sampler and
-collate, on an in-memory source of random events and boxes at the given
-resolution (so any resolution can be timed without building a dataset).
+Runs the real jitted train step of `evdg.training.loop` (histograms +
+augmentation + detector + SimOTA loss (+ H2) + clip + Adam) with the real
+sampler and collate, on an in-memory source of random events and boxes at the
+given resolution (so any resolution can be timed without building a dataset).
 
 Rows: the default CPU config (RVT, E = 16, batch 4 x L 5) at the `small`
 preset's 90x160 (datasets 1.6.0 and 1.7.0) and at 180x320 (the size of datasets up to
-1.5.0, the row the speed issue's targets refer to), and RVT-T / SSMS-S at
+1.5.0, the row the speed targets refer to), and RVT-T / SSMS-S at
 256x320 (same batch and L).
 
   ./run.sh bench train            # all rows, 6 timed steps each

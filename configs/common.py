@@ -110,22 +110,18 @@ BY_MODE = {
         eval_configs="base,e3,e9", eval_seq_len=4, eval_batch_size=2,
         zoom=True, eval_score="obj_class"),
     "cpu": dict(
-        # min_events: the busiest training window of `small` 1.7.0 holds
-        # 125 755 events (E1), so a bucket of 2^17 from the start saves the
-        # recompile at the first busy batch (~25 s; the losses are the same
-        # to the bit, the padded events are masked).
+        # min_events 2^17: `small` 1.7.0's busiest training window fits, so
+        # the step never recompiles (the padded events are masked).
+        # measured: benchmarks/RESULTS.md, 2026-12-24, "recipe probes".
         preset="small", build_workers=2, max_boxes=16, min_events=131072,
-        # L 3 steps: the frames of L 5 x 5 000 in more, cheaper steps
-        # (validation 29.2 / 28.9 % at 8 000 against 27.4 / 27.9, seeds 0 /
-        # 1). 7 000 of them score as 8 000 on validation (32.35 against
-        # 32.26 %, ranked by objectness x class, seed 0) and leave the 30
-        # minutes a margin for slow sittings (docs/benchmark.md).
+        # L 3 x 7 000: more, cheaper steps score higher on validation and
+        # leave the 30 minutes a margin for slow sittings. measured:
+        # benchmarks/RESULTS.md, "Measurements behind configuration defaults".
         size="cpu", batch_size=4, seq_len=3, steps=7000, log_every=50,
         eval_every=2000, checkpoint_every=500, lr=2e-3, warmup_steps=100,
         eval_configs="all", eval_seq_len=10, eval_batch_size=4,
-        # Flips only: RVT's zoom augmentation held the 3 500-step run back
-        # (validation AP 22.6 % without it against 19.6 / 18.5 % with it,
-        # docs/benchmark.md).
+        # Flips only: RVT's zooms held the CPU recipe back on validation.
+        # measured: benchmarks/RESULTS.md, "The CPU recipe without RVT's zooms".
         zoom=False, eval_score="obj_class"),
     "paper": dict(
         preset="paper", build_workers=2, max_boxes=32, min_events=1 << 20,
@@ -154,8 +150,7 @@ def base_config(arg: str | None, mixture_name: str,
   m = BY_MODE[mode]
 
   c = ml_collections.ConfigDict()
-  c.name = f"{a.backbone}_{mixture_name}" + ("" if mode == "cpu" else
-                                             f"_{mode}")
+  c.name = f"{a.backbone}_{name}" + ("" if mode == "cpu" else f"_{mode}")
   c.seed = 0
   c.num_devices = 0  # 0 = all of jax.devices()
   c.progress = True
@@ -207,11 +202,10 @@ def _data(m: dict, preset: str) -> ml_collections.ConfigDict:
   # Smallest padded event count per window; the bucket grows (powers of
   # two) when a window holds more, each growth costs one recompile.
   d.min_events = m["min_events"]
-  # Memory for decoded frames per opened split (MiB; 0 = off). The default
-  # run reads every frame of `small` ~20 times; the cache cut the run's time
-  # in `next(batches)` from 10.5 % to 6.2 % of its wall but not the wall
-  # itself (92.4 against 92.6 frames/s): the host already prepares the next
-  # batch while the previous step computes. Off by default; for slow disks.
+  # Memory for decoded frames per opened split (MiB; 0 = off). Off by
+  # default: the host already prepares the next batch while the step runs,
+  # so only slow disks gain. measured: benchmarks/RESULTS.md, 2026-12-24,
+  # "dataset 1.7.0" (Frame cache).
   d.cache_mb = 0.0
   return d
 
@@ -244,18 +238,10 @@ def _model(backbone: str, size: str, mode: str) -> ml_collections.ConfigDict:
 
 def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   t = ml_collections.ConfigDict()
-  # The CPU run: ~0.13 s per step of B 4 x L 3 at 90x160 inside a run on
-  # 2 AMD EPYC cores (E = 16; the Intel Xeon machine is ~2x slower). The
-  # detector is optimisation-bound: on dataset 1.7.0 the L 5 schedule
-  # stretched from 3500 to 6000 steps reached validation AP 30.9 % against
-  # 24.3 % (seed 0), and the frames of 5000 L 5 steps in 8000 L 3 steps
-  # scored 29.2 / 28.9 % against 27.4 / 27.9 (seeds 0 / 1,
-  # docs/benchmark.md). 7000 steps (17-20 min, depending on the sitting)
-  # fit the default run's 30 minutes beside the environment, the dataset
-  # build (~5 min) and the evaluation; validation every 2000 steps and at
-  # the end (each costs ~18 s).
-  # At most 13 boxes per training frame in `small` 1.7.0 (E7), hence
-  # max_boxes 16.
+  # The CPU run is optimisation-bound: as many cheap steps as fit the 30
+  # minutes beside the environment, the build and the evaluation. measured:
+  # benchmarks/RESULTS.md, "Measurements behind configuration defaults".
+  # max_boxes 16: `small` 1.7.0 holds at most 13 boxes in a training frame.
   t.batch_size = m["batch_size"]
   t.seq_len = m["seq_len"]
   t.sampling = "mixed"

@@ -29,9 +29,7 @@ def sweep(add, arg=None):
     mix = common.mixture(name)
     add(name=f"mixture_{name}", **{"mixture.names": mix.names,
                                    "mixture.weights": mix.weights})
-  # The H2 regulariser exists for the S5 layers only: SSMS runs. Trained
-  # without it the band energy reaches 0.05-0.15 against a loss of ~6; with
-  # weights 1, 10, 100 it ends 170x, 1 400x and 31 000x lower
-  # (docs/models.md, measured 2026-12-17); 100 is the default.
+  # The H2 regulariser exists for the S5 layers only: SSMS runs. What each
+  # weight does to the band energy: docs/models.md; 100 is the default.
   for w in (0.0, 1.0, 10.0, 100.0):
     add(name=f"h2_{w:g}", arg="backbone=ssms", **{"loss.h2_weight": w})

@@ -103,11 +103,14 @@ WORLD_VERSION = 4
 # Producing the examples of one sequence for the configurations of one FoV.
 
 
-def _default_world():
+def default_world():
+  """The procedural world module (imported on first use; tests pass a
+  small fake instead)."""
   return importlib.import_module("data_pipeline.world")
 
 
-def _default_simulator():
+def default_simulator():
+  """The DVS simulator module (imported on first use; tests pass a fake)."""
   return importlib.import_module("evdg.events.simulator")
 
 
@@ -163,8 +166,8 @@ def produce_group(preset: presets_lib.Preset, town: int, route: int,
                      if fovs else "produce_group without sensors needs "
                      "fov_deg")
   run = _GroupRun(preset, town, route, sensors, fovs.pop(),
-                  world or _default_world(),
-                  simulator or _default_simulator(),
+                  world or default_world(),
+                  simulator or default_simulator(),
                   {} if timings is None else timings, frames)
   run.start()
   out = {s.name: [] for s in sensors}
@@ -896,9 +899,7 @@ flags.DEFINE_string("splits", "all",
                     "configuration built without one of them is rebuilt "
                     "with the union of its splits and these",
                     flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None,
-                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
-                    flag_values=FLAGS)
+cli.define_data_dir(FLAGS)
 flags.DEFINE_bool("keep_raw", False,
                   "keep the raw per-sequence shards after packing",
                   flag_values=FLAGS)

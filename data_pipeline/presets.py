@@ -30,6 +30,8 @@ import dataclasses
 import math
 from typing import Sequence
 
+from evdg.core import name_list
+
 # The paper's town split (docs/dataset.md): 13 towns, 70/15/15 % -> 9/2/2.
 PAPER_TOWNS: dict[str, tuple[int, ...]] = {
     "train": tuple(range(0, 9)),
@@ -119,10 +121,9 @@ each 0.5 s (10 label frames) instead of 1.5 s (town 1 has only 4 such
 routes). Train 52 sequences (26 s; small_driving: 27 s), validation and test
 12 each (6 s; small_driving has 2 and 4 scenes). For experiments: more
 street layouts, traffic mixes and lightings per training step, and
-validation / test AP averaged over 12 scenes instead of 2 or 4. Measured
-2026-12-16 (static RVT, 300 steps): training on it did not beat training on
-small_driving (docs/benchmark.md). small (1.6.0) used the same scenes;
-1.7.0 keeps them for validation and test and trains on more."""
+validation / test AP averaged over 12 scenes instead of 2 or 4. Training on
+it did not beat training on small_driving (docs/benchmark.md); `small`
+keeps its scenes for validation and test and trains on more."""
 
 SMOKE_NOTE = """\
 smoke = 90x160 (1/8 of the paper's resolution), one 0.5 s sequence per split
@@ -390,15 +391,8 @@ def parse_splits(spec: str | Sequence[str]) -> tuple[str, ...]:
   Raises:
     ValueError: an empty list, an empty or unknown name.
   """
-  if isinstance(spec, str):
-    if spec.strip().lower() == "all":
-      return SPLITS
-    names = [s.strip() for s in spec.split(",")]
-  else:
-    names = list(spec)
-  if not names or any(not n for n in names):
-    raise ValueError("a split list must be 'all' or comma-separated split "
-                     f"names ({', '.join(SPLITS)}), got {spec!r}")
+  names = name_list.parse_name_list(spec, SPLITS, "split",
+                                    f" ({', '.join(SPLITS)})")
   unknown = [n for n in names if n not in SPLITS]
   if unknown:
     raise ValueError(f"unknown split(s) {', '.join(map(repr, unknown))}; "

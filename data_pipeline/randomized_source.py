@@ -418,7 +418,7 @@ class InStepFrames:
       self._readers.move_to_end(key)
       return self._readers[key]
     town, route = resimulation.parse_sequence(self.preset, self.split, base)
-    got = resimulation._open_frames(self.preset, self.split, town, route,  # pylint: disable=protected-access
+    got = resimulation.open_frames(self.preset, self.split, town, route,
                                     sensor, self.data_dir)
     self._readers[key] = got
     if len(self._readers) > self.READERS:
@@ -434,7 +434,7 @@ class InStepFrames:
     reader, damaged = self._reader(base, sensor)
     try:
       a = reader.chunk(c)
-    except resimulation._DAMAGE as e:  # pylint: disable=protected-access
+    except resimulation.DAMAGE_ERRORS as e:
       raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
     self._keep(key, a)
     return a

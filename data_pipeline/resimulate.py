@@ -38,8 +38,7 @@ FLAGS = flags.FlagValues()
 flags.DEFINE_string("preset", presets_lib.DEFAULT_PRESET,
                     f"size preset: {', '.join(presets_lib.PRESETS)}",
                     flag_values=FLAGS)
-flags.DEFINE_string("split", "train", ", ".join(presets_lib.SPLITS),
-                    flag_values=FLAGS)
+cli.define_split(FLAGS, "train", choices=presets_lib.SPLITS)
 flags.DEFINE_string("sequence", "0",
                     "index within the split, tTTrRR, or a sequence id "
                     "evdg-<preset>-<config>-tTTrRR", flag_values=FLAGS)
@@ -49,9 +48,7 @@ flags.DEFINE_string("sensor", None,
                     "sigma_pos=.., sigma_neg=.., noise_seed=..]",
                     flag_values=FLAGS)
 flags.DEFINE_string("out", None, "output .npz file", flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None,
-                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
-                    flag_values=FLAGS)
+cli.define_data_dir(FLAGS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

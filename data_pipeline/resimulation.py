@@ -46,8 +46,8 @@ from evdg.events.types import EVENT_DTYPE, empty_events
 _TOWN_ROUTE = re.compile(r"t(\d+)r(\d+)")
 _SEQUENCE_ID = re.compile(r"evdg-(.+)-([^-]+)-t(\d+)r(\d+)")
 # What a damaged or foreign frames file raises while it is read.
-_DAMAGE = (OSError, ValueError, KeyError, IndexError, EOFError,
-           zipfile.BadZipFile, zlib.error)
+DAMAGE_ERRORS = (OSError, ValueError, KeyError, IndexError, EOFError,
+                 zipfile.BadZipFile, zlib.error)
 
 
 class FramesNotStoredError(errors.EvdgError, FileNotFoundError):
@@ -172,7 +172,35 @@ def store_hint(p: presets_lib.Preset, fov: float, data_dir: str) -> str:
     return f"the build cannot store them: {e}"
 
 
-def _open_frames(p, split, town, route, sensor, data_dir):
+def _label_windows(p, times, off, num_chunks, prepare
+                   ) -> tuple[Windows, list[Any]]:
+  """Simulates a sequence's label windows from its kept frames.
+
+  Chunk c >= 1 of the frames is label period c - 1, fed in one `step` as
+  the build did; its last frame is the label frame that ends the window
+  [t_end - window, t_end). Before each chunk, `prepare(c, windows so far)`
+  returns (the event stream to feed, the chunk's log intensities, a tag
+  for the window: the setting or schedule entry in use).
+
+  Returns:
+    (Windows, the tag of each window).
+  """
+  out, starts, ends, tags = [], [], [], []
+  for c in range(1, num_chunks):
+    stream, frames, tag = prepare(c, out)
+    ts = times[off[c]:off[c + 1]]
+    stream.step(frames, ts)
+    t_end = int(ts[-1])
+    t_start = t_end - p.window_us
+    out.append(stream.window(t_start, t_end))
+    starts.append(t_start)
+    ends.append(t_end)
+    tags.append(tag)
+  return (Windows(out, np.asarray(starts, np.int64),
+                  np.asarray(ends, np.int64)), tags)
+
+
+def open_frames(p, split, town, route, sensor, data_dir):
   """The `FramesReader` of the sequence at the sensor's FoV, checked
   against the preset; errors name the file and the fix."""
   fov = sensor.fov_deg
@@ -196,7 +224,7 @@ def _open_frames(p, split, town, route, sensor, data_dir):
 
   try:
     reader = layout.FramesReader(path)
-  except _DAMAGE as e:
+  except DAMAGE_ERRORS as e:
     raise damaged(f"damaged or truncated frames file "
                   f"({errors.brief(e)})") from e
   want = generate.frames_meta(p, split, town, route, fov)
@@ -292,12 +320,12 @@ def resimulate_closed_loop(preset: str | presets_lib.Preset, split: str,
   data_dir = _data_dir(data_dir)
   # Imported on use, as the generator does: JAX loads only to simulate.
   sim_mod = simulator or importlib.import_module("evdg.events.simulator")
-  reader, damaged = _open_frames(p, split, town, route, s, data_dir)
+  reader, damaged = open_frames(p, split, town, route, s, data_dir)
 
   def chunk(c):
     try:
       return reader.chunk(c)
-    except _DAMAGE as e:
+    except DAMAGE_ERRORS as e:
       raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
 
   with reader:
@@ -305,10 +333,9 @@ def resimulate_closed_loop(preset: str | presets_lib.Preset, split: str,
     stream = generate.EventStream(sim_mod, s, p)
     stream.reset(sim_mod.log_intensity(chunk(0)[0], s.log_eps),
                  int(times[0]))
-    out, starts, ends, used = [], [], [], []
-    # Chunk c >= 1 is label period c - 1, fed in one `step` as the build
-    # did; its last frame is the label frame that ends the window.
-    for c in range(1, reader.num_chunks):
+
+    def prepare(c, out):
+      nonlocal s
       if c > 1 and choose is not None:
         nxt = sensor_setting(choose(c - 2, s, out[-1]))
         if (nxt.fov_deg, nxt.log_eps) != (s.fov_deg, s.log_eps):
@@ -319,16 +346,9 @@ def resimulate_closed_loop(preset: str | presets_lib.Preset, split: str,
         if dataclasses.replace(nxt, name=s.name) != s:  # names aside
           stream.sim.switch_sensor(nxt)
         s = nxt
-      ts = times[off[c]:off[c + 1]]
-      stream.step(sim_mod.log_intensity(chunk(c), s.log_eps), ts)
-      t_end = int(ts[-1])
-      t_start = t_end - p.window_us
-      out.append(stream.window(t_start, t_end))
-      starts.append(t_start)
-      ends.append(t_end)
-      used.append(s)
-  return (Windows(out, np.asarray(starts, np.int64),
-                  np.asarray(ends, np.int64)), used)
+      return stream, sim_mod.log_intensity(chunk(c), s.log_eps), s
+
+    return _label_windows(p, times, off, reader.num_chunks, prepare)
 
 
 def resimulate(preset: str | presets_lib.Preset, split: str,
@@ -439,13 +459,13 @@ def resimulate_schedule(preset: str | presets_lib.Preset, split: str,
   try:
     for _, s in entries:
       if s.fov_deg not in readers:
-        readers[s.fov_deg] = _open_frames(p, split, town, route, s, data_dir)
+        readers[s.fov_deg] = open_frames(p, split, town, route, s, data_dir)
 
     def chunk(fov, c):
       reader, damaged = readers[fov]
       try:
         return reader.chunk(c)
-      except _DAMAGE as e:
+      except DAMAGE_ERRORS as e:
         raise damaged(f"damaged chunk {c} ({errors.brief(e)})") from e
 
     ref_times = None
@@ -459,8 +479,10 @@ def resimulate_schedule(preset: str | presets_lib.Preset, split: str,
     first_reader = next(iter(readers.values()))[0]
     times, off = first_reader.times_us, first_reader.chunk_offsets
     stream, cur, j = None, None, -1
-    out, starts, ends, active = [], [], [], []
-    for c in range(1, first_reader.num_chunks):
+
+    def prepare(c, out):
+      del out
+      nonlocal stream, cur, j
       if c in at_chunk:
         j = at_chunk[c]
         s = entries[j][1]
@@ -475,18 +497,12 @@ def resimulate_schedule(preset: str | presets_lib.Preset, split: str,
         else:
           stream.sim.switch_sensor(s)
         cur = s
-      ts = times[off[c]:off[c + 1]]
-      stream.step(sim_mod.log_intensity(chunk(cur.fov_deg, c), cur.log_eps),
-                  ts)
-      t_end = int(ts[-1])
-      t_start = t_end - p.window_us
-      out.append(stream.window(t_start, t_end))
-      starts.append(t_start)
-      ends.append(t_end)
-      active.append(j)
+      return (stream,
+              sim_mod.log_intensity(chunk(cur.fov_deg, c), cur.log_eps), j)
+
+    windows, active = _label_windows(p, times, off, first_reader.num_chunks,
+                                     prepare)
   finally:
     for reader, _ in readers.values():
       reader.close()
-  return (Windows(out, np.asarray(starts, np.int64),
-                  np.asarray(ends, np.int64)),
-          np.asarray(active, np.int32))
+  return windows, np.asarray(active, np.int32)

@@ -37,8 +37,9 @@ from data_pipeline import presets as presets_lib
 from evdg.core import errors
 from evdg.training import config_check
 
-# JAX-side modules (evdg.data.input_pipeline, evdg.training.checkpoint) are imported where
-# they are used: validating a command line stays a fraction of a second.
+# JAX-side modules (evdg.data.input_pipeline, evdg.training.checkpoint) are
+# imported where they are used: validating a command line stays a fraction of a
+# second.
 
 # What a caller needs built: configuration names (every split) or
 # {name: the splits it needs}.
@@ -381,8 +382,8 @@ def load_for_window(workdir, which: str | int, window_us: int):
 
   The trained window is the run's data source's (`window_us()`: the
   preset's, or the converted recordings'); an S5 backbone gets
-  `step_scale` x window_us / trained window (`evdg.applications.recording`), an LSTM
-  one is unchanged.
+  `step_scale` x window_us / trained window (`evdg.applications.recording`), an
+  LSTM one is unchanged.
 
   Returns:
     (config, model, variables, step, (height, width), trained_window_us).

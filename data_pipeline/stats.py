@@ -365,10 +365,8 @@ FLAGS = flags.FlagValues()
 flags.DEFINE_string("preset", "small", "size preset", flag_values=FLAGS)
 flags.DEFINE_string("configs", "all", "'all' or a comma-separated list",
                     flag_values=FLAGS)
-flags.DEFINE_string("split", "train", "dataset split", flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None,
-                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
-                    flag_values=FLAGS)
+cli.define_split(FLAGS, "train")
+cli.define_data_dir(FLAGS)
 flags.DEFINE_string("json", None, "also write the stats here",
                     flag_values=FLAGS)
 flags.DEFINE_bool("checksum", False,

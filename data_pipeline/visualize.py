@@ -23,6 +23,7 @@ import numpy as np
 
 from data_pipeline import presets as presets_lib
 from data_pipeline import reader as reader_lib
+from evdg.applications import plotting
 from evdg.applications import video
 from evdg.core import command_line as cli
 from evdg.core import sensors as sensors_lib
@@ -67,9 +68,7 @@ def figure(rows: Sequence[tuple[str, np.ndarray, dict[str, Any]]],
   Returns:
     out_path.
   """
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+  plt = plotting.pyplot()
   from matplotlib import patches  # pylint: disable=g-import-not-at-top
   h, w = rows[0][2]["height"], rows[0][2]["width"]
   fig, axes = plt.subplots(len(rows), 2, squeeze=False,
@@ -143,15 +142,13 @@ flags.DEFINE_string("preset", "small", "size preset", flag_values=FLAGS)
 flags.DEFINE_string("configs", "base,e9",
                     "comma-separated configurations, one row each",
                     flag_values=FLAGS)
-flags.DEFINE_string("split", "test", "dataset split", flag_values=FLAGS)
+cli.define_split(FLAGS, "test")
 flags.DEFINE_integer("sequence", 0, "sequence position in the split",
                      flag_values=FLAGS)
 flags.DEFINE_integer("frame", -1, "label frame (default: the middle one)",
                      flag_values=FLAGS)
 flags.DEFINE_string("out", "fig2.png", "output PNG", flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None,
-                    "dataset root (default $EVDG_DATA_DIR or <repo>/data)",
-                    flag_values=FLAGS)
+cli.define_data_dir(FLAGS)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

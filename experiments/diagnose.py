@@ -19,26 +19,29 @@ from __future__ import annotations
 import json
 import pathlib
 
-from absl import app
 from absl import flags
 from absl import logging
 
 from data_pipeline import sources
+from evdg.applications import plotting
+from evdg.core import command_line as cli
 from evdg.core import sensors
 from evdg.data import input_pipeline
 from evdg.evaluation import diagnostics
 from evdg.evaluation import protocol as eval_protocol
 from evdg.evaluation import streaming as evaluation
 from evdg.training import metrics_log
-from experiments import figures
 
-_WORKDIR = flags.DEFINE_string("workdir", None, "A training workdir.")
+PROG = "python -m experiments.diagnose"
+FLAGS = flags.FlagValues()
+_WORKDIR = cli.define_workdir(FLAGS)
 _CONFIGS = flags.DEFINE_string("configs", "base",
-                               "all, or comma-separated names.")
-_SPLIT = flags.DEFINE_enum("split", "validation",
-                           ["train", "validation", "test"], "Split.")
-_CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
-_OUT = flags.DEFINE_string("out", None, "Output dir (default W/diagnostics).")
+                               "all, or comma-separated names.",
+                               flag_values=FLAGS)
+_SPLIT = cli.define_split(FLAGS, "validation", "Split.")
+_CHECKPOINT = cli.define_checkpoint(FLAGS)
+_OUT = flags.DEFINE_string("out", None, "Output dir (default W/diagnostics).",
+                           flag_values=FLAGS)
 
 
 def diagnose(workdir, configs, split="validation", checkpoint="best"):
@@ -72,7 +75,7 @@ def _pct(v) -> str:
 
 
 def _bars(result, key, bins, path, title):
-  plt = figures._plt()  # pylint: disable=protected-access
+  plt = plotting.pyplot()
   names = list(result["configs"])
   fig, ax = plt.subplots(figsize=(6.4, 3.6))
   width = 0.8 / max(len(names), 1)
@@ -90,11 +93,11 @@ def _bars(result, key, bins, path, title):
   ax.set_title(title + " (numbers: GT boxes)", fontsize=9)
   ax.legend(fontsize=8)
   fig.tight_layout()
-  figures._save(fig, path)  # pylint: disable=protected-access
+  plotting.save(fig, path)
 
 
 def _val_curve(result, path):
-  plt = figures._plt()  # pylint: disable=protected-access
+  plt = plotting.pyplot()
   fig, ax = plt.subplots(figsize=(5, 3.2))
   if result["val_ap"]:
     s, ap = zip(*result["val_ap"])
@@ -103,15 +106,15 @@ def _val_curve(result, path):
   ax.set_ylabel("validation AP (%)")
   ax.grid(alpha=0.3)
   fig.tight_layout()
-  figures._save(fig, path)  # pylint: disable=protected-access
+  plotting.save(fig, path)
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+def main(argv=None) -> None:
+  """The command: `argv` without the program name (None: sys.argv[1:])."""
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
   logging.set_verbosity(logging.WARNING)
   if not _WORKDIR.value:
-    raise app.UsageError("--workdir is required")
+    cli.usage_error(PROG, "--workdir is required")
   configs = sensors.parse_names(_CONFIGS.value)
   res = diagnose(_WORKDIR.value, configs, _SPLIT.value, _CHECKPOINT.value)
   out = pathlib.Path(_OUT.value or pathlib.Path(_WORKDIR.value) /
@@ -135,4 +138,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  main()

@@ -19,7 +19,6 @@
 
 from __future__ import annotations
 
-import os
 import pathlib
 import sys
 from typing import Any, Sequence
@@ -27,6 +26,7 @@ from typing import Any, Sequence
 from absl import flags
 import numpy as np
 
+from evdg.applications import plotting
 from evdg.core import command_line as cli
 from evdg.core import sensors
 from evdg.evaluation import results as results_lib
@@ -45,21 +45,6 @@ PARAMETERS: dict[str, dict[str, Any]] = {
             "label": "horizontal field of view (deg)"},
 }
 _SWEPT_FIELDS = tuple(f for p in PARAMETERS.values() for f in p["fields"])
-
-
-def _plt():
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
-  return plt
-
-
-def _save(fig, out_path) -> str:
-  out_path = str(out_path)
-  os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-  fig.savefig(out_path, dpi=120)
-  _plt().close(fig)
-  return out_path
 
 
 def parameter_sweep(parameter: str) -> list[tuple[str, float]]:
@@ -132,7 +117,7 @@ def ap_bars(columns: dict[str, dict[str, Any]], out_path,
   Returns:
     out_path.
   """
-  plt = _plt()
+  plt = plotting.pyplot()
   groups: dict[str, list[tuple[str, str]]] = {}
   for name, res in columns.items():
     bb, tr = describe(name, res, (workdirs or {}).get(name))
@@ -180,7 +165,7 @@ def ap_bars(columns: dict[str, dict[str, Any]], out_path,
   if title:
     fig.suptitle(title, fontsize=9)
   fig.tight_layout()
-  return _save(fig, out_path)
+  return plotting.save(fig, out_path)
 
 
 def ap_vs_parameter(columns: dict[str, dict[str, Any]], out_path,
@@ -197,7 +182,7 @@ def ap_vs_parameter(columns: dict[str, dict[str, Any]], out_path,
     out_path. Points without a value are left out of a line; training
     configurations (S_train) are drawn filled, unseen ones hollow.
   """
-  plt = _plt()
+  plt = plotting.pyplot()
   fig, axes = plt.subplots(1, len(PARAMETERS), figsize=(12.0, 3.4))
   plotted = 0
   for ax, param in zip(axes, PARAMETERS):
@@ -227,7 +212,7 @@ def ap_vs_parameter(columns: dict[str, dict[str, Any]], out_path,
   fig.suptitle(title or f"{metric} against each sensor parameter (filled: "
                "in S_train, hollow: unseen)", fontsize=9)
   fig.tight_layout()
-  return _save(fig, out_path)
+  return plotting.save(fig, out_path)
 
 
 # ---------------------------------------------------------------------------
@@ -284,7 +269,8 @@ def predictions_figure(workdirs: Sequence[str], out_path,
     configs: configuration names; those whose data is not built are
       skipped (with a log line).
     frames_per_config: frames shown per configuration.
-    checkpoint: "best" | "last" | a step, as `evdg.training.checkpoint.load_trained`.
+    checkpoint: "best" | "last" | a step, as
+    `evdg.training.checkpoint.load_trained`.
     split: dataset split.
     min_score: detections below this class confidence are not drawn (the
       evaluation keeps everything down to conf 0.001).
@@ -330,7 +316,7 @@ def predictions_figure(workdirs: Sequence[str], out_path,
         shown += [(n, i) for i in choose_frames(per_config[n], source, n,
                                                 frames_per_config)]
     rows.append((f"{config.name}\n(step {step})", per_config))
-  plt = _plt()
+  plt = plotting.pyplot()
   first = rows[0][1][shown[0][0]][shown[0][1]]
   ex0 = source.frame(shown[0][0], first["sequence_id"], first["frame_index"])
   h, w = ex0["height"], ex0["width"]
@@ -364,7 +350,7 @@ def predictions_figure(workdirs: Sequence[str], out_path,
               f"{len(f['gt_boxes'])} GT", color="yellow", fontsize=6)
   fig.suptitle("predictions (blue) vs ground truth (red)", fontsize=9)
   fig.tight_layout()
-  return _save(fig, out_path)
+  return plotting.save(fig, out_path)
 
 
 def make_all(workdirs: Sequence[str], out_dir, *, fig4: bool = True,
@@ -403,8 +389,7 @@ flags.DEFINE_string("out", None, "output folder", flag_values=FLAGS)
 flags.DEFINE_string("fig4_configs", "base,e3,e8",
                     "configurations of the predictions figure",
                     flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
+cli.define_checkpoint(FLAGS)
 flags.DEFINE_bool("no_fig4", False,
                   "skip the predictions figure (no model restore)",
                   flag_values=FLAGS)

@@ -8,8 +8,8 @@ A detector trained on windows of P ms (50 ms, 20 Hz, on the synthetic
 presets) is streamed again over the test split (or --split=validation, on
 which a recipe such as the H2 weight is chosen) in windows of w ms for each
 w of --window_ms (`evdg.cli.evaluate.evaluate_workdir(window_ms=w)`, protocol in
-`evdg.evaluation.window_length`): the stream then advances w per model step, i.e. the
-detector runs at 1000 / w Hz. S5 backbones get the step scale w / P; an
+`evdg.evaluation.window_length`): the stream then advances w per model step,
+i.e. the detector runs at 1000 / w Hz. S5 backbones get the step scale w / P; an
 LSTM has no time step and runs as trained. w = P is the default evaluation.
 
 Writes to --out (default: the first workdir; `frequency_<split>.*` for a
@@ -34,30 +34,35 @@ import json
 import pathlib
 from typing import Any, Callable, Sequence
 
-from absl import app
 from absl import flags
 from absl import logging
 
 from data_pipeline import sources
+from evdg.applications import plotting
 from evdg.cli import evaluate
+from evdg.core import command_line as cli
 from evdg.core import sensors
 from evdg.data import input_pipeline
 from evdg.evaluation import results as results_lib
 from evdg.evaluation import window_length as eval_windows
 from evdg.training import checkpoint as ckpt_lib
 
-_WORKDIRS = flags.DEFINE_list("workdirs", None, "Training workdirs.")
+PROG = "python -m experiments.frequency"
+FLAGS = flags.FlagValues()
+_WORKDIRS = flags.DEFINE_list("workdirs", None, "Training workdirs.",
+                              flag_values=FLAGS)
 _WINDOWS = flags.DEFINE_list("window_ms", ["10", "25", "50", "100"],
                              "Evaluation windows (ms); each must divide the "
-                             "trained window or be a multiple of it.")
+                             "trained window or be a multiple of it.",
+                             flag_values=FLAGS)
 _CONFIGS = flags.DEFINE_string("configs", "base",
-                               "all, or comma-separated names.")
-_CHECKPOINT = flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
-_SPLIT = flags.DEFINE_enum("split", "test", ["test", "validation"],
-                           "Split to evaluate on (choose recipes on "
-                           "validation).")
+                               "all, or comma-separated names.",
+                               flag_values=FLAGS)
+_CHECKPOINT = cli.define_checkpoint(FLAGS)
+_SPLIT = cli.define_split(FLAGS, "test", "Split to evaluate on (choose recipes on " "validation).",
+                 choices=("test", "validation"))
 _OUT = flags.DEFINE_string("out", None, "Output folder (default: the first "
-                           "workdir).")
+                           "workdir).", flag_values=FLAGS)
 
 
 def parse_windows(values: Sequence[str]) -> list[int]:
@@ -158,8 +163,7 @@ def run_curve(workdir, windows_ms: Sequence[int], configs: Sequence[str],
 def plot(records: Sequence[dict[str, Any]], out_path) -> str:
   """AP (%) against the evaluation rate (Hz, log axis): one line per (run,
   configuration); a hollow marker at each run's trained rate."""
-  from experiments import figures  # pylint: disable=g-import-not-at-top
-  plt = figures._plt()  # pylint: disable=protected-access
+  plt = plotting.pyplot()
   fig, ax = plt.subplots(figsize=(5.5, 3.6))
   lines: dict[tuple[str, str], list[dict[str, Any]]] = {}
   for r in records:
@@ -189,20 +193,20 @@ def plot(records: Sequence[dict[str, Any]], out_path) -> str:
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7)
   fig.tight_layout()
-  return figures._save(fig, out_path)  # pylint: disable=protected-access
+  return plotting.save(fig, out_path)
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+def main(argv=None) -> None:
+  """The command: `argv` without the program name (None: sys.argv[1:])."""
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
   logging.set_verbosity(logging.WARNING)
   if not _WORKDIRS.value:
-    raise app.UsageError("--workdirs is required")
+    cli.usage_error(PROG, "--workdirs is required")
   try:
     windows = parse_windows(_WINDOWS.value)
     configs = sensors.parse_names(_CONFIGS.value)
   except ValueError as e:
-    raise app.UsageError(str(e)) from None
+    cli.usage_error(PROG, str(e))
   records = []
   for wd in _WORKDIRS.value:
     records += run_curve(wd, windows, configs, _CHECKPOINT.value,
@@ -226,4 +230,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  main()

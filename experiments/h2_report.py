@@ -46,8 +46,7 @@ from evdg.training import state as train_state_lib
 FLAGS = flags.FlagValues()
 flags.DEFINE_list("workdirs", None, "SSMS training workdirs.",
                   flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
+cli.define_checkpoint(FLAGS)
 flags.DEFINE_string("out", None, "Output folder (default: the first "
                     "workdir).", flag_values=FLAGS)
 _PROG = "python -m experiments.h2_report"

@@ -30,7 +30,7 @@ Presets (the config argument after the colon, plus field overrides):
   cpu    The CPU-sized default configs (`small` dataset at 90x160, E = 16,
          batch 4 x L 3) with train.steps = CPU_STEPS = 5000 per model (the
          default main job trains longer; 12 runs of 5000 steps fit the
-         study's 4-hour budget, see CPU_BUDGET_NOTE for the time per seed
+         study's 4-hour budget, see docs/study.md for the time per seed
          and the scaling); --steps sets another count.
   smoke  `:smoke` (tiny data and model, 3 steps): seconds per model, for
          tests.
@@ -53,6 +53,9 @@ import sys
 import time
 from typing import Any, Sequence
 
+from absl import flags
+
+from evdg.core import command_line as cli
 from experiments import study_stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -72,48 +75,19 @@ DEFAULT_MODELS: tuple[str, ...] = study_stats.MODELS
 
 # Steps per model of the cpu preset: the main job's recipe (B 4 x L 3, the
 # same lr and one-cycle schedule) on a shorter schedule, so that twelve
-# runs (4 models x 3 seeds) fit 4 hours on 2 cores (CPU_BUDGET_NOTE). Its
-# rvt_joint is the main job's model and data trained for 5000 steps
-# instead of the main job's own count. (Before 2026-12-24: 1500 steps of
-# L 5, models at ~10 % set-average AP whose differences sat in the noise.)
+# runs (4 models x 3 seeds) fit 4 hours on 2 cores.
 CPU_STEPS = 5000
 
-CPU_BUDGET_NOTE = """\
-cpu preset budget (2 CPU cores, <= 4 h for the whole study): 4 models x
-3 seeds x CPU_STEPS = 5000 steps of batch 4 x L 3 at 90x160 (the configs'
-cpu model, E = 16, the `small` dataset 1.7.0), validation every 2500 steps,
-the final streaming evaluation of all 14 configurations per model (14 x 120
-test frames), plus building `small` once (~5 min). Measured 2026-12-24 on 2
-AMD EPYC cores: an RVT step of L 3 costs ~0.137 s inside a quiet run; SSMS
-ran at 1.31x RVT's step time side by side (400 steps each, beside another
-run). So one seed of the four models is ~2 x 5000 x (0.137 + 0.18) s = 53
-min of steps plus ~3 min per run of compilation, validation and evaluation
-(~65 min), and --seeds=3 ~3.3 h with the build (estimated from those step
-times; the study records each run's wall time, see docs/study.md).
-Measured the same day, quiet, one run at a time: the whole study took
-2 h 33 min (RVT runs 586-632 s each, SSMS runs 14.7-16.3 min in a later
-quiet sitting, ~1.56x: more than the 1.31x of the side-by-side probe),
-plus the build. On the
-2-core Intel Xeon machine steps cost about twice as much: pass --steps
-(~2500 there).
-
-In general a budget of T minutes, a build of D minutes and N seeds allow
-about
-  steps ~ (T - D - 4 N x 3) x 60 / (2 N x (t_rvt + t_ssms))
-per model (T = 240, D = 5, N = 3, t = 0.137 / 0.18 s: ~6300; 5000 leaves
-room for a slower machine). The bootstrap adds ~0.6 s per run and
-configuration at B = 1000 (measured on synthetic records of the cpu
-scale's size, 120 frames and 12 000 detections per configuration): ~2 min
-for 12 runs x 14 configurations; it scales with B and the number of true
-positives."""
+# The cpu preset's budget, time per seed and how to scale it to another
+# machine: docs/study.md, "Budget".
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The study names its recipe, so that a change of the main job's
     # does not change the study's silently.
     # The study scores detections as RVT (class confidence, the papers'
-    # protocol), as its runs of 2026-12-24 were scored, although the main
-    # job ranks by objectness x class confidence (configs/common.py).
+    # protocol), although the main job ranks by objectness x class
+    # confidence (configs/common.py).
     "cpu": {"arg": "", "overrides": {"train.steps": CPU_STEPS,
                                      "train.seq_len": 3,
                                      "train.eval_every": 2500,
@@ -582,11 +556,43 @@ def write_study(workdirs: Sequence[str], base, preset: str,
   return md
 
 
-def main(argv):
-  from absl import flags  # pylint: disable=g-import-not-at-top
-  if len(argv) > 1:
-    raise SystemExit(f"unexpected arguments: {argv[1:]}")
-  f = flags.FLAGS
+PROG = "python -m experiments.paper_study"
+FLAGS = flags.FlagValues()
+flags.DEFINE_enum("preset", "cpu", list(PRESETS), "Study scale.",
+                  flag_values=FLAGS)
+flags.DEFINE_string("base", "", "Parent of the four run workdirs "
+                    "(default workdirs/study_<preset>).", flag_values=FLAGS)
+flags.DEFINE_string("models", "", "Comma-separated subset of "
+                    + ", ".join(m[0] for m in MODELS) + ", or all "
+                    "(default: the paper's four, "
+                    + ", ".join(DEFAULT_MODELS) + ").", flag_values=FLAGS)
+flags.DEFINE_integer("steps", 0, "train.steps per model (0 = preset's).",
+                     flag_values=FLAGS)
+flags.DEFINE_string("data_dir", "", "Dataset root passed to every run.",
+                    flag_values=FLAGS)
+flags.DEFINE_multi_string("override", [], "Extra field=value config "
+                          "override for every run (repeatable).",
+                          flag_values=FLAGS)
+flags.DEFINE_integer("seeds", 1, "Training runs per model: 1 = one run "
+                     "named after the model; N > 1 = runs <model>_s<k> "
+                     "with --config.seed=k, k = 0..N-1.", flag_values=FLAGS)
+flags.DEFINE_integer("n_boot", 1000, "Bootstrap resamples for the "
+                     "intervals.", flag_values=FLAGS)
+flags.DEFINE_integer("boot_seed", 0, "Seed of the bootstrap's draws.",
+                     flag_values=FLAGS)
+flags.DEFINE_float("flat_tolerance", study_stats.FLAT_TOLERANCE,
+                   "AP points: the refractory-is-flat finding agrees when "
+                   "its interval lies inside +-this.", flag_values=FLAGS)
+flags.DEFINE_bool("figures", True, "Also write the PNG figures.",
+                  flag_values=FLAGS)
+flags.DEFINE_bool("dry_run", False, "Print the commands only.",
+                  flag_values=FLAGS)
+
+
+def main(argv=None) -> None:
+  """The command: `argv` without the program name (None: sys.argv[1:])."""
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
+  f = FLAGS
   overrides = {}
   if f.data_dir:
     overrides["data.data_dir"] = f.data_dir
@@ -612,33 +618,5 @@ def main(argv):
   print(md)
 
 
-def _define_flags():
-  from absl import flags  # pylint: disable=g-import-not-at-top
-  flags.DEFINE_enum("preset", "cpu", list(PRESETS), "Study scale.")
-  flags.DEFINE_string("base", "", "Parent of the four run workdirs "
-                      "(default workdirs/study_<preset>).")
-  flags.DEFINE_string("models", "", "Comma-separated subset of "
-                      + ", ".join(m[0] for m in MODELS) + ", or all "
-                      "(default: the paper's four, "
-                      + ", ".join(DEFAULT_MODELS) + ").")
-  flags.DEFINE_integer("steps", 0, "train.steps per model (0 = preset's).")
-  flags.DEFINE_string("data_dir", "", "Dataset root passed to every run.")
-  flags.DEFINE_multi_string("override", [], "Extra field=value config "
-                            "override for every run (repeatable).")
-  flags.DEFINE_integer("seeds", 1, "Training runs per model: 1 = one run "
-                       "named after the model; N > 1 = runs <model>_s<k> "
-                       "with --config.seed=k, k = 0..N-1.")
-  flags.DEFINE_integer("n_boot", 1000, "Bootstrap resamples for the "
-                       "intervals.")
-  flags.DEFINE_integer("boot_seed", 0, "Seed of the bootstrap's draws.")
-  flags.DEFINE_float("flat_tolerance", study_stats.FLAT_TOLERANCE,
-                     "AP points: the refractory-is-flat finding agrees when "
-                     "its interval lies inside +-this.")
-  flags.DEFINE_bool("figures", True, "Also write the PNG figures.")
-  flags.DEFINE_bool("dry_run", False, "Print the commands only.")
-
-
 if __name__ == "__main__":
-  from absl import app  # pylint: disable=g-import-not-at-top
-  _define_flags()
-  app.run(main)
+  main()

@@ -21,15 +21,22 @@ import pathlib
 import subprocess
 import sys
 
-from absl import app
 from absl import flags
 
-flags.DEFINE_string("config", "configs/joint.py", "Config file with sweep().")
-flags.DEFINE_string("arg", "", "Config argument shared by every run.")
-flags.DEFINE_string("base", "workdirs/sweep", "Parent of the run workdirs.")
-flags.DEFINE_string("only", "", "Run only names starting with this prefix.")
-flags.DEFINE_bool("dry_run", False, "Print the commands only.")
-FLAGS = flags.FLAGS
+from evdg.core import command_line as cli
+
+PROG = "python -m experiments.sweep"
+FLAGS = flags.FlagValues()
+flags.DEFINE_string("config", "configs/joint.py", "Config file with sweep().",
+                    flag_values=FLAGS)
+flags.DEFINE_string("arg", "", "Config argument shared by every run.",
+                    flag_values=FLAGS)
+flags.DEFINE_string("base", "workdirs/sweep", "Parent of the run workdirs.",
+                    flag_values=FLAGS)
+flags.DEFINE_string("only", "", "Run only names starting with this prefix.",
+                    flag_values=FLAGS)
+flags.DEFINE_bool("dry_run", False, "Print the commands only.",
+                  flag_values=FLAGS)
 
 
 def _merge_arg(shared: str, own: str | None) -> str:
@@ -64,8 +71,9 @@ def command(config_file, shared_arg, run, base) -> list[str]:
   return cmd
 
 
-def main(argv):
-  del argv
+def main(argv=None) -> None:
+  """The command: `argv` without the program name (None: sys.argv[1:])."""
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
   runs = [r for r in collect_runs(FLAGS.config, FLAGS.arg)
           if r["name"].startswith(FLAGS.only)]
   base = pathlib.Path(FLAGS.base)
@@ -87,4 +95,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  main()

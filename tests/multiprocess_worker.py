@@ -2,10 +2,10 @@
 
   python tests/multiprocess_worker.py ADDRESS NUM_PROCESSES PROCESS_ID WORKDIR
 
-Joins the job through `evdg.training.sharding.initialize_distributed` (gloo on CPU,
-one CPU device per process), exercises the multi-process helpers and a
-checkpoint round trip through the shared WORKDIR, and prints one JSON line
-of what it saw. Not collected by pytest (no test_ prefix).
+Joins the job through `evdg.training.sharding.initialize_distributed` (gloo on
+CPU, one CPU device per process), exercises the multi-process helpers and a
+checkpoint round trip through the shared WORKDIR, and prints one JSON line of
+what it saw. Not collected by pytest (no test_ prefix).
 """
 
 import json

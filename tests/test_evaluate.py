@@ -23,27 +23,21 @@ from data_pipeline import sources
 from evdg.core import sensors
 from evdg.evaluation import results
 from evdg.training import loop as train
+from experiments import study_stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 METRICS = {"AP", "AP50", "AP75", "AP_S", "AP_M", "AP_L"}
 
-# Table 2 of the paper (AP %): RVT-B / SSMS-B trained on E_base / S_train.
-TABLE2 = {
-    "base": (45.63, 44.12, 49.10, 50.58), "e1": (44.49, 45.94, 51.99, 53.90),
-    "e3": (23.74, 30.23, 26.72, 33.01), "e4": (45.13, 44.72, 48.97, 50.55),
-    "e6": (44.61, 44.13, 48.73, 50.05), "e7": (31.49, 35.61, 34.68, 41.31),
-    "e9": (7.32, 17.10, 7.08, 17.58), "e2": (35.69, 37.69, 38.69, 42.03),
-    "e5": (45.56, 44.48, 48.97, 50.98), "e8": (31.21, 35.95, 32.09, 41.27),
-    "e10": (33.92, 40.00, 40.68, 48.14), "e11": (34.22, 37.70, 40.54, 43.13),
-    "e12": (34.08, 37.30, 35.79, 40.86), "e13": (27.09, 31.03, 30.88, 37.26),
-}
-MODELS = ("RVT-B/E_base", "RVT-B/S_train", "SSMS-B/E_base", "SSMS-B/S_train")
+# Table 2 of the paper's four models (study_stats.PAPER_AP), as columns.
+MODELS = {"RVT-B/E_base": "rvt_static", "RVT-B/S_train": "rvt_joint",
+          "SSMS-B/E_base": "ssms_static", "SSMS-B/S_train": "ssms_joint"}
 
 
 def _paper_columns():
   cols = {}
-  for j, m in enumerate(MODELS):
-    per_config = {c: {"AP": v[j] / 100} for c, v in TABLE2.items()}
+  for m, model in MODELS.items():
+    per_config = {c: {"AP": v / 100}
+                  for c, v in study_stats.PAPER_AP[model].items()}
     cols[m] = {"per_config": per_config,
                "test_sets": results.test_set_scores(per_config)}
   return cols
@@ -332,8 +326,8 @@ def test_evaluating_a_split_not_built_builds_it_or_names_the_command(
   from data_pipeline import reader  # pylint: disable=g-import-not-at-top
   from evdg.cli import evaluate  # pylint: disable=g-import-not-at-top
   from tests.data_pipeline import fakes  # pylint: disable=g-import-not-at-top
-  monkeypatch.setattr(generate, "_default_world", fakes.World)
-  monkeypatch.setattr(generate, "_default_simulator",
+  monkeypatch.setattr(generate, "default_world", fakes.World)
+  monkeypatch.setattr(generate, "default_simulator",
                       lambda: fakes.simulator)
   data = tmp_path / "data"
   generate.run("smoke", {"e12": "test"}, str(data), progress=False,

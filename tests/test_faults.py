@@ -4,7 +4,7 @@ Each test damages real files the way a kill, a full disk or a wrong file
 does (a truncated newest checkpoint, a truncated dataset shard, a text file
 named .dat, box files with wrapped values, a mistyped config key) and checks
 the message (what, which file, what to do) and that nothing already written
-is gone. Numbers refer to the faults of issue #15:
+is gone. The number in a test's name is the fault it covers:
 
   1 a damaged newest checkpoint blocks resume    5 headerless DAT decoded
   2 a damaged dataset shard is not named         6 box values converted
@@ -14,8 +14,8 @@ is gone. Numbers refer to the faults of issue #15:
 Everything here is small: checkpoints of a toy train state, a dataset built
 with the fake world of tests/data_pipeline/fakes.py, and command lines that
 fail before JAX is imported. Faults are caught as the builtin type they
-derive from and then checked to be `evdg.core.errors` types, so that against code
-without these checks each test fails on the behaviour (no error, a wrong
+derive from and then checked to be `evdg.core.errors` types, so that against
+code without these checks each test fails on the behaviour (no error, a wrong
 message), not on an import.
 """
 
@@ -312,6 +312,9 @@ def _main(tmp_path, *args):
      "--config.train.steps?"),
     (["--config=configs/jiont.py:smoke"],
      "error: config file configs/jiont.py not found"),
+    (["--config=configs/joint.py:smokey"],
+     "error: --config=configs/joint.py:smokey: ValueError: unknown config "
+     "argument 'smokey'"),
 ])
 def test_3_bad_config_is_one_line_and_writes_nothing(tmp_path, args,
                                                       message):

@@ -2,8 +2,8 @@
 
 Seed-only bootstraps use hand-made AP values whose resampling distribution
 is known; sequence bootstraps use match records built from synthetic frames
-(`evdg.evaluation.coco`), where a detector is perfect on some sequences and blind on
-others, so every resample's AP is known in closed form.
+(`evdg.evaluation.coco`), where a detector is perfect on some sequences and
+blind on others, so every resample's AP is known in closed form.
 """
 
 import dataclasses

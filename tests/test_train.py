@@ -277,10 +277,10 @@ def test_two_devices_and_two_processes_give_the_same_loss(joint_run,
 
 def test_bfloat16_and_ema_options_train(smoke_data, joint_run, tmp_path):
   """Two options in one run (one compile). train.compute_dtype=bfloat16
-  (evdg.training.precision): the step trains, its first loss is the float32 run's
-  to bfloat16 rounding, and what it saves (parameters, optimizer state,
-  batch statistics, the average) stays float32. optim.ema_decay: the
-  saved average follows ema <- d ema + (1 - d) params with the warm-up
+  (evdg.training.precision): the step trains, its first loss is the float32
+  run's to bfloat16 rounding, and what it saves (parameters, optimizer state,
+  batch statistics, the average) stays float32. optim.ema_decay: the saved
+  average follows ema <- d ema + (1 - d) params with the warm-up
   d = min(decay, (1 + t) / (10 + t)), and restored models get it."""
   decay = 0.9
   c = _config(joint, "smoke", smoke_data, **{

@@ -36,6 +36,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from evdg.applications import plotting
 from evdg.applications import sensitivity as maps_lib
 from evdg.core import sensors
 from evdg.data import input_pipeline
@@ -214,7 +215,7 @@ def plot_adaptive(result: dict[str, Any], path) -> str:
   """Left: AP against the mean event rate, the fixed thresholds as a line
   and the adaptive run as a star; right: the threshold each window was
   simulated with, one line per sequence."""
-  plt = maps_lib._plt()  # pylint: disable=protected-access
+  plt = plotting.pyplot()
   fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
   pct = lambda v: float("nan") if v is None else 100 * v
   fx = sorted(result["fixed"], key=lambda f: f["events_per_s"])

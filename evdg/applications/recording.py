@@ -183,6 +183,8 @@ def select(pred: dict, score_threshold: float = 0.0,
   """
   scores = pred["det_scores"]
   keep = np.flatnonzero(scores >= score_threshold)
+  if max_detections is not None and max_detections < 1:
+    raise ValueError(f"max_detections must be >= 1, got {max_detections}")
   if max_detections is not None and keep.size > max_detections:
     keep = keep[np.argsort(-scores[keep], kind="stable")[:max_detections]]
   return dict(pred, **{k: pred[k][keep] for k in ("det_boxes", "det_scores",

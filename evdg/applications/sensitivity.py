@@ -35,6 +35,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from evdg.applications import plotting
 from evdg.core import sensors
 from evdg.data import input_pipeline
 from evdg.evaluation import streaming as evaluation
@@ -441,13 +442,6 @@ def _map_title(result, name):
   return f"AP % by th x T_r, FoV {name[len('th_tr_fov'):]} deg"
 
 
-def _plt():
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
-  return plt
-
-
 def _ap_range(results) -> tuple[float, float]:
   aps = [100 * r["AP"] for res in results for r in res["records"]
          if r["AP"] is not None]
@@ -459,7 +453,7 @@ def write_heatmaps(workdir, result: dict[str, Any]) -> list[str]:
   """One PNG per map, `<workdir>/sensitivity_<map>.png` (e.g.
   sensitivity_th_tr_fov90.png, sensitivity_thp_thn.png); one colour scale
   (AP %, 0 to the best cell) for all maps of the run. Returns the paths."""
-  plt = _plt()
+  plt = plotting.pyplot()
   vmin, vmax = _ap_range([result])
   meta = result["meta"]
   who = f"{meta.get('name', '')} step {meta.get('step', '?')}, {meta['split']}"
@@ -486,7 +480,7 @@ def compare_figure(results: dict[str, dict[str, Any]], out_path) -> str:
     results: {column title: sensitivity.json content}.
     out_path: the PNG to write.
   """
-  plt = _plt()
+  plt = plotting.pyplot()
   names = list(results)
   maps = list(results[names[0]]["meta"]["maps"])
   vmin, vmax = _ap_range(results.values())

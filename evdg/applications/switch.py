@@ -31,6 +31,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
+from evdg.applications import plotting
 from evdg.applications import sensitivity as maps_lib
 from evdg.core import sensors
 from evdg.data import input_pipeline
@@ -266,7 +267,7 @@ def plot_switch(result: dict[str, Any], path) -> str:
   stays on the pre-switch setting and the one on the post-switch setting
   from the start (one panel per switch; the first entry's panel when the
   schedule never switches)."""
-  plt = maps_lib._plt()  # pylint: disable=protected-access
+  plt = plotting.pyplot()
   panels = [s for s in result["switches"] if s["index"]] or result[
       "switches"][:1]
   fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.6),

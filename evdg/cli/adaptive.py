@@ -6,16 +6,15 @@
       [--data_dir=DIR] [--name=NAME]
 
 Streams every sequence of the split through the restored detector while a
-rate controller (`evdg.applications.adaptive.RateController`) scales the contrast
-thresholds after every window towards the event budget --target_rate
-(events per second, counted on the stored grid), on events simulated again
-from the frames a `--keep_frames` build stored; the DVS state carries
-across every change. As baselines the same sequences run under fixed
-symmetric thresholds (--fixed, the initial setting's refractory period and
-FoV). Writes `DIR/adaptive_<name>.json` (AP, AP50, mean events/s of the
-adaptive run and of each fixed setting, the fixed settings' AP at the
-adaptive run's mean rate, per-window thresholds and rates) and
-`DIR/adaptive_<name>.png`.
+rate controller (`evdg.applications.adaptive.RateController`) scales the
+contrast thresholds after every window towards the event budget --target_rate
+(events per second, counted on the stored grid), on events simulated again from
+the frames a `--keep_frames` build stored; the DVS state carries across every
+change. As baselines the same sequences run under fixed symmetric thresholds
+(--fixed, the initial setting's refractory period and FoV). Writes
+`DIR/adaptive_<name>.json` (AP, AP50, mean events/s of the adaptive run and of
+each fixed setting, the fixed settings' AP at the adaptive run's mean rate,
+per-window thresholds and rates) and `DIR/adaptive_<name>.png`.
 
 This module is wiring only: the controller and the evaluation are
 `evdg.applications.adaptive`, the events `data_pipeline.resimulation`
@@ -41,7 +40,7 @@ from evdg.core import sensors
 from evdg.training import checkpoint as ckpt_lib
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
+cli.define_workdir(FLAGS)
 flags.DEFINE_float("target_rate", None, "Event budget, events per second.",
                    flag_values=FLAGS)
 flags.DEFINE_string("initial", "base", "Setting of every sequence's first "
@@ -53,13 +52,9 @@ flags.DEFINE_list("th_range", ["0.1", "2.0"], "Thresholds' range "
                   "(min,max), log-intensity units.", flag_values=FLAGS)
 flags.DEFINE_list("fixed", ["0.25", "0.5", "0.75", "1.0"], "Symmetric "
                   "thresholds of the fixed baselines.", flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
-flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
-                  "Dataset split whose sequences are streamed.",
-                  flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None, "Dataset root (default: the run's "
-                    "data.data_dir).", flag_values=FLAGS)
+cli.define_checkpoint(FLAGS)
+cli.define_split(FLAGS, "test", "Dataset split whose sequences are streamed.")
+cli.define_data_dir(FLAGS, of_run=True)
 flags.DEFINE_string("name", None, "Output name (default: rate<R>).",
                     flag_values=FLAGS)
 

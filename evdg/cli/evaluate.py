@@ -5,31 +5,36 @@
       [--score=class|obj_class]
   python -m evdg.evaluate --compare DIR_A DIR_B ... [--out=FILE.md]
 
-The first form restores the checkpoint (`evdg.training.checkpoint`), opens the run's
-data source (`data_pipeline.sources`, building missing configurations when
-the run's config allows it), streams every configuration through the
-detector (`evdg.evaluation.streaming`) and writes `DIR/results.json` and
-`DIR/results.md` (for `--split=train` or `validation`:
-`results_<split>.json/.md`, beside the test results) with the per-image
-COCO match records `DIR/matches/<split>_<config>.npz` (`evdg.evaluation.results`).
-With `--window_ms=W` the sequences are re-cut into windows of W ms and an
-S5 backbone's step is scaled by W / the trained window (`evdg.evaluation.window_length`
-has the protocol); the results go to `results_windowWms.json/.md` and
-`matches/windowWms_<split>_<config>.npz`, beside the default ones. With
-`--score=S` other than the run's `eval.score` the detections are ranked by
-S (`class`: RVT's class confidence, the papers' protocol; `obj_class`:
-YOLOX's objectness x class confidence) and the results go to
-`results_score-S.json/.md` and `matches/score-S_<split>_<config>.npz`.
-The second prints the paper's Tables 2 and 3 with one column per workdir.
+The first form restores the checkpoint (`evdg.training.checkpoint`), opens the
+run's data source (`data_pipeline.sources`, building missing configurations when
+the run's config allows it), streams every configuration through the detector
+(`evdg.evaluation.streaming`) and writes `DIR/results.json` and `DIR/results.md`
+(for `--split=train` or `validation`: `results_<split>.json/.md`, beside the
+test results) with the per-image COCO match records
+`DIR/matches/<split>_<config>.npz` (`evdg.evaluation.results`). With
+`--window_ms=W` the sequences are re-cut into windows of W ms and an S5
+backbone's step is scaled by W / the trained window
+(`evdg.evaluation.window_length` has the protocol); the results go to
+`results_windowWms.json/.md` and `matches/windowWms_<split>_<config>.npz`,
+beside the default ones. With `--score=S` other than the run's `eval.score` the
+detections are ranked by S (`class`: RVT's class confidence, the papers'
+protocol; `obj_class`: YOLOX's objectness x class confidence) and the results go
+to `results_score-S.json/.md` and `matches/score-S_<split>_<config>.npz`. The
+second prints the paper's Tables 2 and 3 with one column per workdir.
 
-This module is wiring only; the evaluation itself is `evdg.evaluation.streaming`.
+This module is wiring only; the evaluation itself is
+`evdg.evaluation.streaming`.
 """
 
 from __future__ import annotations
 
 import pathlib
 
+from absl import flags
+
 from data_pipeline import sources
+from evdg.core import command_line as cli
+from evdg.core import errors
 from evdg.core import sensors
 from evdg.data import input_pipeline
 from evdg.evaluation import results as results_lib
@@ -46,11 +51,12 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   configuration in `configs` (names or 'all'; for recordings, the run's
   sources); writes the results files and returns the results dict.
 
-  `window_ms`: evaluate on windows of that many ms (`evdg.evaluation.window_length`);
-  None = the dataset's own windows. `data`: a dataset ready to use (an
-  `input_pipeline.Dataset`); default the run's `config.data` source, its
-  missing configurations built first. `score`: rank the detections by this
-  score (`models.postprocess.SCORES`); None = the run's `eval.score`.
+  `window_ms`: evaluate on windows of that many ms
+  (`evdg.evaluation.window_length`); None = the dataset's own windows. `data`: a
+  dataset ready to use (an `input_pipeline.Dataset`); default the run's
+  `config.data` source, its missing configurations built first. `score`: rank
+  the detections by this score (`models.postprocess.SCORES`); None = the run's
+  `eval.score`.
 
   Raises:
     ValueError: an unknown `score`.
@@ -68,8 +74,11 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
   from_run = data is None
   if from_run:
     data = sources.from_config(config)
-  names = (sensors.parse_names(configs) if data.names_are_sensors
-           else evaluation.config_names(config, sensor_names=False))
+  try:
+    names = (sensors.parse_names(configs) if data.names_are_sensors
+             else evaluation.config_names(config, sensor_names=False))
+  except ValueError as e:
+    raise errors.ConfigError(f"--configs={configs!r}: {e}") from None
   if from_run:
     # Only the split evaluated: a configuration built with test only (as
     # the default run builds its evaluation-only ones) serves --split=test,
@@ -99,56 +108,51 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
       **({"rescore": rescore} if rescore else {})})
 
 
-_FLAGS = None
+PROG = "python -m evdg.evaluate"
+FLAGS = flags.FlagValues()
+cli.define_workdir(FLAGS, "A training workdir to evaluate.")
+cli.define_checkpoint(FLAGS)
+flags.DEFINE_string("configs", "all",
+                    "all, or comma-separated names (base,e1,...)",
+                    flag_values=FLAGS)
+cli.define_split(FLAGS, "test", "Dataset split to evaluate on.")
+flags.DEFINE_integer("window_ms", None, "Evaluate on windows of this "
+                     "many ms (e.g. 10, 25, 100; "
+                     "evdg.evaluation.window_length); results go to "
+                     "results_window<W>ms.json.", flag_values=FLAGS)
+flags.DEFINE_bool("compare", False, "Render the tables of the evaluated "
+                  "workdirs given as arguments side by side.",
+                  flag_values=FLAGS)
+flags.DEFINE_enum("score", None, list(post_lib.SCORES), "Rank the "
+                  "detections by this score instead of the run's "
+                  "eval.score (class: RVT's class confidence; obj_class: "
+                  "objectness x class confidence); the results go to "
+                  "results_score-<s>.json.", flag_values=FLAGS)
+flags.DEFINE_string("out", None, "With --compare: also write the markdown "
+                    "to this file.", flag_values=FLAGS)
+cli.define_verbosity(FLAGS)
 
 
-def _define_flags():
-  from absl import flags  # pylint: disable=g-import-not-at-top
-  flags.DEFINE_string("workdir", None, "A training workdir to evaluate.")
-  flags.DEFINE_string("checkpoint", "best", "best | last | STEP")
-  flags.DEFINE_string("configs", "all",
-                      "all, or comma-separated names (base,e1,...)")
-  flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
-                    "Dataset split to evaluate on.")
-  flags.DEFINE_integer("window_ms", None, "Evaluate on windows of this "
-                       "many ms (e.g. 10, 25, 100; evdg.evaluation.window_length); "
-                       "results go to results_window<W>ms.json.")
-  flags.DEFINE_bool("compare", False, "Render the tables of the evaluated "
-                    "workdirs given as arguments side by side.")
-  flags.DEFINE_enum("score", None, list(post_lib.SCORES), "Rank the "
-                    "detections by this score instead of the run's "
-                    "eval.score (class: RVT's class confidence; obj_class: "
-                    "objectness x class confidence); the results go to "
-                    "results_score-<s>.json.")
-  flags.DEFINE_string("out", None, "With --compare: also write the markdown "
-                      "to this file.")
-  return flags.FLAGS
-
-
-def main(argv) -> None:
-  from absl import logging  # pylint: disable=g-import-not-at-top
-  flags = _FLAGS
-  if not flags["verbosity"].present:
-    # orbax and TFDS log every file they touch at INFO; keep the console to
-    # the results unless -v is given (as evdg.main does).
-    logging.set_verbosity(logging.WARNING)
-  from evdg.core import errors  # pylint: disable=g-import-not-at-top
+def main(argv=None) -> None:
+  """The command: `argv` without the program name (None: sys.argv[1:])."""
+  workdirs = cli.parse(FLAGS, argv, prog=PROG, doc=__doc__)
+  cli.apply_verbosity(FLAGS)
   try:
-    if flags.compare:
-      if len(argv) < 2:
-        raise SystemExit("--compare needs at least one workdir")
-      md = results_lib.compare(argv[1:])
-      if flags.out:
-        pathlib.Path(flags.out).write_text(md)
+    if FLAGS.compare:
+      if not workdirs:
+        cli.usage_error(PROG, "--compare needs at least one workdir")
+      md = results_lib.compare(workdirs)
+      if FLAGS.out:
+        pathlib.Path(FLAGS.out).write_text(md)
       print(md)
       return
-    if len(argv) > 1:
-      raise SystemExit(f"unexpected arguments: {argv[1:]}")
-    if not flags.workdir:
-      raise SystemExit("--workdir (or --compare DIR ...) is required")
-    res = evaluate_workdir(flags.workdir, flags.checkpoint, flags.configs,
-                           flags.split, window_ms=flags.window_ms,
-                           score=flags.score)
+    if workdirs:
+      cli.usage_error(PROG, f"unexpected arguments: {workdirs}")
+    if not FLAGS.workdir:
+      cli.usage_error(PROG, "--workdir (or --compare DIR ...) is required")
+    res = evaluate_workdir(FLAGS.workdir, FLAGS.checkpoint, FLAGS.configs,
+                           FLAGS.split, window_ms=FLAGS.window_ms,
+                           score=FLAGS.score)
   except errors.EvdgError as e:
     # A damaged checkpoint or data file: the one-line message names it and
     # the fix (as evdg.main reports them).
@@ -158,6 +162,4 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
-  from absl import app  # pylint: disable=g-import-not-at-top
-  _FLAGS = _define_flags()
-  app.run(main)
+  main()

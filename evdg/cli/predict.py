@@ -7,13 +7,13 @@
 Restores the run (`data_pipeline.sources.load_for_window`: the input size
 from its `config.json`, S5 steps scaled to the window), streams the
 Prophesee DAT recording through it window by window with the recurrent
-state carried (`evdg.applications.recording`), and writes the detections in Prophesee's
-box layout (`evdg.events.io.BBOX_DTYPE`: t = window end in us, x, y, w, h
-in pixels, class_id, class_confidence, track_id 0), readable with
-`evdg.events.read_boxes_npy`. Each window keeps the evaluation's
-detections (objectness x class confidence >= `config.eval.conf_threshold`
-or --conf_threshold, then NMS), then those whose score (the run's
-`eval.score`: class confidence, or objectness x class confidence) is >=
+state carried (`evdg.applications.recording`), and writes the detections in
+Prophesee's box layout (`evdg.events.io.BBOX_DTYPE`: t = window end in us, x, y,
+w, h in pixels, class_id, class_confidence, track_id 0), readable with
+`evdg.events.read_boxes_npy`. Each window keeps the evaluation's detections
+(objectness x class confidence >= `config.eval.conf_threshold` or
+--conf_threshold, then NMS), then those whose score (the run's `eval.score`:
+class confidence, or objectness x class confidence) is >=
 --score_threshold, at most --max_detections (the highest).
 Prints the throughput (windows/s, events/s, with and without the first,
 compiling, chunk).
@@ -27,6 +27,7 @@ This module is wiring only; the work is `evdg.applications.recording`.
 
 from __future__ import annotations
 
+import math
 import pathlib
 import sys
 from typing import Sequence
@@ -42,9 +43,8 @@ from evdg.core import command_line as cli
 from evdg.core import errors
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
+cli.define_workdir(FLAGS)
+cli.define_checkpoint(FLAGS)
 flags.DEFINE_string("dat", None, "The Prophesee recording (*_td.dat).",
                     flag_values=FLAGS)
 flags.DEFINE_float("window_ms", 50.0, "Event window length in ms (whole "
@@ -73,11 +73,38 @@ PROG = "python -m evdg.predict"
 
 def window_us(window_ms: float) -> int:
   """--window_ms as whole microseconds (> 0), or a usage error."""
+  if not math.isfinite(window_ms) or window_ms <= 0:
+    cli.usage_error(PROG, f"--window_ms={window_ms:g} must be a positive "
+                    "number of milliseconds, e.g. --window_ms=50")
   us = round(window_ms * 1000)
   if us <= 0 or abs(us - window_ms * 1000) > 1e-6:
     cli.usage_error(PROG, f"--window_ms={window_ms:g} must be a positive "
                     "whole number of microseconds")
   return int(us)
+
+
+def check_flags(f) -> None:
+  """Refuses, as a usage error naming the flag, values no run can use."""
+  for name in ("conf_threshold", "score_threshold"):
+    v = getattr(f, name)
+    if v is not None and not (math.isfinite(v) and 0.0 <= v <= 1.0):
+      cli.usage_error(PROG, f"--{name}={v:g} must be a score in [0, 1]")
+  if f.max_detections is not None and f.max_detections < 1:
+    cli.usage_error(PROG, f"--max_detections={f.max_detections} must be "
+                    ">= 1 (leave it out for the run's eval.max_detections)")
+  if f.chunk_events < 1:
+    cli.usage_error(PROG, f"--chunk_events={f.chunk_events} must be >= 1 "
+                    "(records read from the file at a time)")
+  rec = pathlib.Path(f.dat)
+  if rec.is_dir():
+    cli.usage_error(PROG, f"--dat={f.dat} is a directory; give one "
+                    "recording file (e.g. FILE_td.dat)")
+  if f.out and pathlib.Path(f.out).suffix != ".npy":
+    cli.usage_error(PROG, f"--out={f.out} must end in .npy (the boxes are "
+                    "written as a NumPy array)")
+  if f.out and pathlib.Path(f.out).is_dir():
+    cli.usage_error(PROG, f"--out={f.out} is a directory; give a file "
+                    "name ending in .npy")
 
 
 def default_out(dat_path) -> pathlib.Path:
@@ -137,12 +164,14 @@ def main(argv: Sequence[str] | None = None) -> int:
   f = FLAGS
   if not f.workdir or not f.dat:
     cli.usage_error(PROG, "--workdir and --dat are required")
+  check_flags(f)
   us = window_us(f.window_ms)
   out = pathlib.Path(f.out) if f.out else default_out(f.dat)
   try:
     boxes, stats = predict_file(
         f.workdir, f.dat, window_us=us, checkpoint=f.checkpoint,
-        conf_threshold=f.conf_threshold, score_threshold=f.score_threshold, max_detections=f.max_detections,
+        conf_threshold=f.conf_threshold, score_threshold=f.score_threshold,
+        max_detections=f.max_detections,
         crop=f.crop, truncate=f.truncate, chunk_events=f.chunk_events,
         progress=f.progress)
   except (errors.EvdgError, FileNotFoundError) as e:

@@ -39,12 +39,9 @@ from evdg.core import errors
 from evdg.training import checkpoint as ckpt_lib
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
-flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
-                  "Dataset split whose sequences are evaluated.",
-                  flag_values=FLAGS)
+cli.define_workdir(FLAGS)
+cli.define_checkpoint(FLAGS)
+cli.define_split(FLAGS, "test", "Dataset split whose sequences are evaluated.")
 flags.DEFINE_string("grid", "default", "default (5 x 5 per map) | small "
                     "(2 x 2: tests, quick looks): the values not given by "
                     "--thresholds / --refractory_us.", flag_values=FLAGS)
@@ -57,8 +54,7 @@ flags.DEFINE_string("fovs", "stored", "FoVs (deg) of the th x T_r maps: "
                     flag_values=FLAGS)
 flags.DEFINE_string("maps", "th_tr,thp_thn", "Which maps: th_tr, thp_thn.",
                     flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None, "Dataset root (default: the run's "
-                    "data.data_dir).", flag_values=FLAGS)
+cli.define_data_dir(FLAGS, of_run=True)
 flags.DEFINE_bool("compare", False, "Draw the sensitivity maps of the "
                   "workdirs given as arguments side by side.",
                   flag_values=FLAGS)

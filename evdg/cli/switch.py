@@ -39,18 +39,14 @@ from evdg.core import errors
 from evdg.training import checkpoint as ckpt_lib
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
+cli.define_workdir(FLAGS)
 flags.DEFINE_string("schedule", None, "';'-separated SETTING@SECONDS, the "
                     "first at 0, e.g. 'base@0;e3@0.25'.", flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
-flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
-                  "Dataset split whose sequences are streamed.",
-                  flag_values=FLAGS)
+cli.define_checkpoint(FLAGS)
+cli.define_split(FLAGS, "test", "Dataset split whose sequences are streamed.")
 flags.DEFINE_float("bin_ms", 50.0, "Bin width of the time since a switch, "
                    "ms.", flag_values=FLAGS)
-flags.DEFINE_string("data_dir", None, "Dataset root (default: the run's "
-                    "data.data_dir).", flag_values=FLAGS)
+cli.define_data_dir(FLAGS, of_run=True)
 flags.DEFINE_string("name", None, "Output name (default: from the "
                     "schedule, e.g. base_0s-e3_0.25s).", flag_values=FLAGS)
 

@@ -26,37 +26,44 @@ line naming the file and the fix (evdg.core.errors).
 """
 
 import os
+import sys
 
-from absl import app
 from absl import flags
 from absl import logging
 from ml_collections import config_flags
 
+from evdg.core import command_line as cli
 from evdg.core import errors
 from evdg.training import config_check
 
-FLAGS = flags.FLAGS
+PROG = "python -m evdg.main"
+FLAGS = flags.FlagValues()
 config_flags.DEFINE_config_file(
     "config", None, "Training config file (configs/*.py[:arg]).",
-    lock_config=True)
-flags.DEFINE_string("workdir", None, "Where checkpoints, metrics and results "
-                    "are written; default workdirs/<config.name>.")
-flags.DEFINE_string("platform", None, "Force a JAX platform (cpu, gpu, tpu).")
+    lock_config=True, flag_values=FLAGS)
+cli.define_workdir(FLAGS, "Where checkpoints, metrics and results are "
+                   "written; default workdirs/<config.name>.")
+flags.DEFINE_string("platform", None, "Force a JAX platform (cpu, gpu, tpu).",
+                    flag_values=FLAGS)
 flags.DEFINE_string("compilation_cache", ".cache/jax",
-                    "Persistent XLA compilation cache dir ('' to disable).")
+                    "Persistent XLA compilation cache dir ('' to disable).",
+                    flag_values=FLAGS)
 flags.DEFINE_string(
     "distributed", "",
     "Multi-process training: '' = when --coordinator_address (or "
     "$JAX_COORDINATOR_ADDRESS) is given; 'auto' = always, JAX detects the "
-    "cluster (SLURM, Open MPI, ...) for what is not given; 'off' = never.")
+    "cluster (SLURM, Open MPI, ...) for what is not given; 'off' = never.",
+    flag_values=FLAGS)
 flags.DEFINE_string("coordinator_address", None,
                     "host:port of process 0's coordinator (default "
-                    "$JAX_COORDINATOR_ADDRESS).")
+                    "$JAX_COORDINATOR_ADDRESS).", flag_values=FLAGS)
 flags.DEFINE_integer("num_processes", None,
-                     "Processes in the job (default $JAX_NUM_PROCESSES).")
+                     "Processes in the job (default $JAX_NUM_PROCESSES).",
+                     flag_values=FLAGS)
 flags.DEFINE_integer("process_id", None,
                      "This process's index, 0..num_processes-1 (default "
-                     "$JAX_PROCESS_ID).")
+                     "$JAX_PROCESS_ID).", flag_values=FLAGS)
+cli.define_verbosity(FLAGS)
 
 
 def fail(message: str) -> None:
@@ -64,8 +71,9 @@ def fail(message: str) -> None:
   raise SystemExit(f"error: {message}")
 
 
-def parse_flags(argv):
-  """absl's flag parsing, with config faults reported in one line.
+def parse_flags(argv=None) -> None:
+  """Parses the command line (`argv` without the program name; None:
+  sys.argv[1:]), with config faults reported in one line.
 
   ml_collections raises from inside the parse for an unknown --config.<key>
   (an AttributeError) or a `get_config` argument the file rejects (a
@@ -73,13 +81,18 @@ def parse_flags(argv):
   first used (two chained tracebacks); `config_check.diagnose_argv` says
   which it was.
   """
-  try:
-    rest = FLAGS(argv)
-    if FLAGS.config is not None:
+  argv = sys.argv[1:] if argv is None else list(argv)
+
+  def explain(e: Exception) -> str:
+    return (config_check.diagnose_argv([PROG, *argv])
+            or errors.brief(e, 300))
+
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__, explain=explain)
+  if FLAGS.config is not None:
+    try:
       FLAGS.config.keys()  # raises here if the file failed to load
-  except Exception as e:  # pylint: disable=broad-except
-    fail(config_check.diagnose_argv(argv) or errors.brief(e, 300))
-  return rest
+    except Exception as e:  # pylint: disable=broad-except
+      fail(explain(e))
 
 
 def prepare_data(config):
@@ -102,17 +115,14 @@ def prepare_data(config):
   return data
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  if not FLAGS["verbosity"].present:
-    # TFDS and orbax log every file they touch at INFO; keep the console to
-    # the progress bar, warnings and the results unless -v is given.
-    logging.set_verbosity(logging.WARNING)
+def run(argv=None) -> None:
+  """The command: parses `argv` (None: sys.argv[1:]), trains, evaluates."""
+  parse_flags(argv)
+  cli.apply_verbosity(FLAGS)
   config = FLAGS.config
   if config is None:
-    raise app.UsageError("--config is required, e.g. "
-                         "--config=configs/joint.py")
+    cli.usage_error(PROG, "--config is required, e.g. "
+                    "--config=configs/joint.py")
   from data_pipeline import sources  # pylint: disable=g-import-not-at-top
   try:
     sources.validate(config)  # before anything is written
@@ -156,4 +166,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main, flags_parser=parse_flags)
+  run()

@@ -10,10 +10,11 @@ none, as `data_pipeline.visualize`), the ground-truth boxes (green), the
 detections with a score (the run's `eval.score`) >= --score_threshold
 (red, with the
 score; after the evaluation's confidence threshold and NMS) and the
-window's end time (`evdg.applications.video`). The first form streams one sequence of
-the run's dataset as the evaluation does (`evdg.evaluation.streaming`); the second a
-recording (`evdg.applications.recording`, as `python -m evdg.predict`), with the boxes
-of a `*_bbox.npy` as ground truth when given.
+window's end time (`evdg.applications.video`). The first form streams one
+sequence of the run's dataset as the evaluation does
+(`evdg.evaluation.streaming`); the second a recording
+(`evdg.applications.recording`, as `python -m evdg.predict`), with the boxes of
+a `*_bbox.npy` as ground truth when given.
 
 --out: `.mp4` needs an `ffmpeg` on PATH; without one (or when it fails)
 the video is written as `.gif` beside it and a line says so. `.gif` is
@@ -43,13 +44,11 @@ from evdg.evaluation import streaming as evaluation
 from evdg.events import io as evio
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("workdir", None, "A training workdir.", flag_values=FLAGS)
-flags.DEFINE_string("checkpoint", "best", "best | last | STEP",
-                    flag_values=FLAGS)
+cli.define_workdir(FLAGS)
+cli.define_checkpoint(FLAGS)
 flags.DEFINE_string("config", None, "Sensor configuration (or recording "
                     "source) of the run's dataset.", flag_values=FLAGS)
-flags.DEFINE_enum("split", "test", ["train", "validation", "test"],
-                  "Dataset split.", flag_values=FLAGS)
+cli.define_split(FLAGS, "test")
 flags.DEFINE_integer("sequence", 0, "Sequence position in the split.",
                      flag_values=FLAGS)
 flags.DEFINE_string("dat", None, "A Prophesee recording instead of the "

@@ -43,8 +43,8 @@ UNSEEN_FOVS: tuple[float, ...] = tuple(
 # The default FoV weights: S_train's own shares of its FoVs (45 : 90 : 160
 # deg = 1 : 5 : 1), so a randomized run differs from the joint one in its
 # thresholds and refractory periods only. Uniform FoVs (1 : 1 : 1) train
-# the 90 deg settings on a third of the draws and lost 2.9 validation AP
-# points against these shares (benchmarks/RESULTS.md, 2026-12-22).
+# the 90 deg settings on a third of the draws and did worse on validation
+# (benchmarks/RESULTS.md, 2026-12-22).
 TRAIN_FOV_SHARES: dict[float, float] = {
     f: float(sum(sensors.get(n).fov_deg == f for n in sensors.TRAIN_SET))
     for f in TRAIN_FOVS}

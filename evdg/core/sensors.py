@@ -23,6 +23,8 @@ from typing import Mapping, Sequence
 import ml_collections
 import numpy as np
 
+from evdg.core import name_list
+
 
 @dataclasses.dataclass(frozen=True)
 class SensorConfig:
@@ -194,15 +196,7 @@ def parse_names(spec: str | Sequence[str]) -> list[str]:
     ValueError: an empty list or name, an unknown name, or a name given
       twice.
   """
-  if isinstance(spec, str):
-    if spec.strip().lower() == "all":
-      return list(ALL_CONFIGS)
-    names = [s.strip() for s in spec.split(",")]
-  else:
-    names = list(spec)
-  if not names or any(not n for n in names):
-    raise ValueError("a configuration list must be 'all' or comma-separated "
-                     f"configuration names, got {spec!r}")
+  names = name_list.parse_name_list(spec, ALL_CONFIGS, "configuration")
   out = [get(n).name for n in names]  # raises on unknown names
   dup = sorted({n for n in out if out.count(n) > 1})
   if dup:

@@ -19,8 +19,8 @@ identical numbers (tested) and is several times faster. pycocotools stays
 the reference.
 
 `coco_metrics_and_matches` also returns the evaluation's per-image match
-records (`evdg.evaluation.matches`), from which the AP of any subset or bootstrap
-multiset of the frames is recomputed without pycocotools (pycocotools
+records (`evdg.evaluation.matches`), from which the AP of any subset or
+bootstrap multiset of the frames is recomputed without pycocotools (pycocotools
 engine only).
 """
 

@@ -10,7 +10,8 @@ Files in a workdir: `results.json` / `results.md` for the test split
 of each configuration in `matches/<split>_<config>.npz`
 (`evdg.evaluation.matches`: the AP of any resampled set of sequences, for the
 study's bootstrap intervals). An evaluation at another window length
-(`meta['window_ms']`, `evdg.evaluation.window_length`) writes beside them, never over
+(`meta['window_ms']`, `evdg.evaluation.window_length`) writes beside them, never
+over
 them: `results_window25ms.json`, `results_validation_window25ms.json`,
 `matches/window25ms_<split>_<config>.npz`. So does an evaluation that ranks
 detections by another score than the run's `eval.score` (`meta['rescore']`,
@@ -26,6 +27,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from evdg.core import errors
 from evdg.core import sensors
 from evdg.evaluation import matches as coco_matches
 
@@ -245,8 +247,9 @@ def load_columns(workdirs: Sequence[str]) -> dict[str, dict[str, Any]]:
   if len(set(names)) < len(names):  # e.g. sweep runs of one config
     names = [p.name for p, _ in loaded]
   if len(set(names)) < len(names):
-    raise ValueError(f"workdirs with the same name cannot be compared: "
-                     f"{[str(p) for p, _ in loaded]}")
+    raise errors.ConfigError(
+        f"workdirs with the same name cannot be compared: "
+        f"{[str(p) for p, _ in loaded]} (give each workdir once)")
   return dict(zip(names, (r for _, r in loaded)))
 
 

@@ -3,8 +3,9 @@
 For every sensor configuration, each sequence of the split is streamed
 whole in chunks of L frames with the recurrent state carried (reset at the
 sequence start), predictions are made at every label frame, and COCO
-metrics are computed over all frames of the configuration (`evdg.evaluation.coco`),
-after the evaluation protocol's box filter (`evdg.evaluation.protocol`).
+metrics are computed over all frames of the configuration
+(`evdg.evaluation.coco`), after the evaluation protocol's box filter
+(`evdg.evaluation.protocol`).
 
 Detections as RVT evaluates them: the candidates above `eval.conf_threshold`
 (the top `PRE_NMS_TOPK` by objectness x class confidence, a static cap for
@@ -14,8 +15,8 @@ highest by the detection score it ranks by: `eval.score`, RVT's class
 confidence ("class", the papers' protocol) or YOLOX's objectness x class
 confidence ("obj_class"; `models.postprocess.detection_scores`).
 
-The tables and result files built from these numbers are `evdg.evaluation.results`;
-the command line is `python -m evdg.evaluate`.
+The tables and result files built from these numbers are
+`evdg.evaluation.results`; the command line is `python -m evdg.evaluate`.
 """
 
 from __future__ import annotations
@@ -172,8 +173,8 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
 
   Every frame of the source is a step of the recurrent model; a frame
   marked `scored=False` (a window that does not end at a label time, from
-  `evdg.evaluation.window_length`) is run but not returned, and `label_index`, where a
-  frame has it, is the label frame it is scored as.
+  `evdg.evaluation.window_length`) is run but not returned, and `label_index`,
+  where a frame has it, is the label frame it is scored as.
 
   Returns:
     (frames, eval_step): frames is a list of dicts with `sequence_id`,
@@ -266,10 +267,10 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
     return_matches: also return the evaluation's per-image match records.
 
   Returns:
-    {AP, AP50, ...} as `evdg.evaluation.coco.coco_metrics`; with `return_matches`,
-    (metrics, records): records an `evdg.evaluation.matches.MatchRecords` over the
-    evaluated frames, each image tagged with its `sequence_id` and
-    `frame_index` (None with engine='faster').
+    {AP, AP50, ...} as `evdg.evaluation.coco.coco_metrics`; with
+    `return_matches`, (metrics, records): records an
+    `evdg.evaluation.matches.MatchRecords` over the evaluated frames, each image
+    tagged with its `sequence_id` and `frame_index` (None with engine='faster').
   """
   gt, det, seqs, idx = [], [], [], []
   for f in frames:

@@ -54,8 +54,8 @@ MAX_ABS_REL_US = padding.MAX_ABS_REL_US
 _MAX_SPAN_TIMES_BINS = (1 << 31) - 1
 
 
-def _floor_div_bins(num_dt: jax.Array, span: jax.Array,
-                    n_bins: int) -> jax.Array:
+def floor_div_bins(num_dt: jax.Array, span: jax.Array,
+                   n_bins: int) -> jax.Array:
   """Exact `floor(num_dt * n_bins / span)` for int32 inputs, span >= 1.
 
   A float32 estimate (at most one off) is corrected by exact int32
@@ -104,7 +104,7 @@ def stacked_histogram_jax(t: jax.Array, x: jax.Array, y: jax.Array,
   Returns:
     uint8 [2 * n_bins, H, W], channel `p * n_bins + bin`.
   """
-  _check_static(height, width, n_bins, clip, binning)
+  check_static(height, width, n_bins, clip, binning)
   if accumulate not in ACCUMULATE:
     raise ValueError(f"accumulate must be one of {ACCUMULATE}, got "
                      f"{accumulate!r}")
@@ -135,7 +135,7 @@ def _event_channels(dt: jax.Array, x: jax.Array, y: jax.Array,
           & ((p == 0) | (p == 1)))
 
   if binning == "window":
-    b = _floor_div_bins(dt, jnp.maximum(span, 1), n_bins)
+    b = floor_div_bins(dt, jnp.maximum(span, 1), n_bins)
   else:
     # RVT normalises by the first and last event of the window (it assumes
     # sorted times, so min/max are the same thing); at least 1 us.
@@ -147,7 +147,7 @@ def _event_channels(dt: jax.Array, x: jax.Array, y: jax.Array,
     any_kept = jnp.isfinite(ends[1])
     ends = jnp.where(any_kept, ends, 0.0).astype(jnp.int32)
     t0, t1 = -ends[0], ends[1]
-    b = _floor_div_bins(dt - t0, jnp.maximum(t1 - t0, 1), n_bins)
+    b = floor_div_bins(dt - t0, jnp.maximum(t1 - t0, 1), n_bins)
   b = jnp.clip(b, 0, n_bins - 1)
   return p * n_bins + b, x, y, keep
 
@@ -189,7 +189,10 @@ def _histogram_us(dt: jax.Array, x: jax.Array, y: jax.Array, p: jax.Array,
   return hist.reshape(2 * n_bins, height, width)
 
 
-def _check_static(height, width, n_bins, clip, binning):
+def check_static(height, width, n_bins, clip, binning) -> None:
+  """Raises ValueError unless the static histogram arguments are usable:
+  positive int height / width / n_bins, a clip in [1, 255], a known
+  binning, and few enough cells for int32 flat indices."""
   if not (isinstance(height, (int, np.integer)) and height >= 1 and
           isinstance(width, (int, np.integer)) and width >= 1):
     raise ValueError(f"height and width must be positive ints, got "
@@ -270,7 +273,7 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
       t_end_us <= t_start_us, or a window too long for exact binning.
   """
   padding.check_events(events)
-  _check_static(height, width, n_bins, clip, binning)
+  check_static(height, width, n_bins, clip, binning)
   t_start_us = _whole_us("t_start_us", t_start_us)
   t_end_us = _whole_us("t_end_us", t_end_us)
   span = t_end_us - t_start_us
@@ -331,7 +334,7 @@ def stacked_histogram_batch(events: Mapping[str, jax.Array],
     uint8 [..., 2 * n_bins, H, W], or [..., H, W, 2 * n_bins] with
     `channels_last`.
   """
-  _check_static(height, width, n_bins, clip, binning)
+  check_static(height, width, n_bins, clip, binning)
   lead = events["t"].shape[:-1]
   t_end = jnp.broadcast_to(jnp.asarray(t_end, jnp.int32), lead)
   windows = math.prod(lead)

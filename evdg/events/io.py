@@ -128,11 +128,14 @@ def dat_header(path: PathLike) -> DatHeader:
     decides).
 
   Raises:
-    DataFileError: unknown event type or size, a header without the
-      type/size bytes, or unparsable Width/Height.
+    DataFileError: an empty file, unknown event type or size, a header
+      without the type/size bytes, or unparsable Width/Height.
   """
   path = os.fspath(path)
   file_size = os.path.getsize(path)
+  if file_size == 0:
+    raise DataFileError(f"{path}: empty file (0 bytes, nothing at byte "
+                        "offset 0): not a DAT recording")
   lines = []
   with open(path, "rb") as f:
     while True:

@@ -267,7 +267,7 @@ def _crossing(carry, pix, t_win, span, *, n_bins, cells, clip):
   ref = jnp.where(valid, c, ref)
   # Whole microseconds from the window start (t <= the pair's end).
   dt = (t - t_win.astype(jnp.float64)).astype(jnp.int32)
-  b = histogram._floor_div_bins(dt, span, n_bins)  # pylint: disable=protected-access
+  b = histogram.floor_div_bins(dt, span, n_bins)
   # An event at exactly the window end opens the next window: rows
   # 2 * n_bins (OFF) and 2 * n_bins + 1 (ON).
   ch = jnp.where(dt < span, p * n_bins + jnp.clip(b, 0, n_bins - 1),
@@ -328,11 +328,49 @@ def _compact(flags, size):
   return order, -(-count // size)
 
 
-def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
-          n_bins, clip, scale, grid, width_s, n_pix, tail):
-  """One frame pair of every row: the changed pixels with a crossing are
-  found with one cheap test, then advanced in compacted sets until none
-  has a crossing left.
+class _RowsLayout(NamedTuple):
+  """The static layout of a `simulate_rows` call: the histogram's bins per
+  polarity and clip, the sensor scale, the stored grid (height x width),
+  the sensor's width and pixels per row (Ws, N = Hs * Ws), and the pixels
+  a crossing round advances together (`tail`)."""
+  n_bins: int
+  clip: int
+  scale: int
+  height: int
+  width: int
+  width_s: int
+  n_pix: int
+  tail: int
+
+
+class _FramePair(NamedTuple):
+  """One frame pair of every row: the changed entries and the pair's times.
+
+  idx: int32 [M] flat entries b * N + pixel whose gray level changes
+    (B * N: padding); val: uint8 [M] their new gray levels; t0, t1: int32
+  [B] each row's frame times (the pair's start and end).
+  """
+  idx: jax.Array
+  val: jax.Array
+  t0: jax.Array
+  t1: jax.Array
+
+
+class _WindowContext(NamedTuple):
+  """What a window's frame pairs share: setting (cp, cn, tr) float64 [B]
+  each, table float32 [256] log levels, t_win int32 [B] each row's window
+  start, span the window length (int32 µs)."""
+  setting: tuple[jax.Array, jax.Array, jax.Array]
+  table: jax.Array
+  t_win: jax.Array
+  span: jax.Array
+
+
+def _advance_frame_pair(state, counts, pair: _FramePair,
+                        ctx: _WindowContext, layout: _RowsLayout):
+  """Advances every row's pixels over one frame pair: the changed pixels
+  with a crossing are found with one cheap test, then advanced in
+  compacted sets until none has a crossing left.
 
   The rows are one flat sensor of B * N pixels (row b's pixel i is entry
   b * N + i), so a batch costs the sum of its rows' changes, not B times
@@ -341,23 +379,23 @@ def _pair(state, idx, val, t0, t1, setting, table, counts, t_win, span, *,
   Args:
     state: (prev uint8 [B*N], ref f64 [B*N], last f64 [B*N], near f32
       [B*N] = ref rounded to float32, for the cheap test).
-    idx: int32 [M] flat entries b * N + pixel whose gray level changes
-      (B * N: padding).
-    val: uint8 [M] their new gray levels.
-    t0, t1: int32 [B] each row's frame times (the pair's start and end).
-    setting: (cp, cn, tr) float64 [B] each.
     counts: uint8 [2 * n_bins + 2, B * cells] the windows' counts.
-    t_win: int32 [B] each row's window start; the rest as
-      `simulate_windows` (n_pix = N, one row's sensor pixels).
+    pair: the frame pair (`_FramePair`).
+    ctx: the window's setting, levels and start (`_WindowContext`).
+    layout: the call's static layout (`_RowsLayout`).
 
   Returns:
     ((prev, ref, last, near), counts) after the pair.
   """
+  idx, val, t0, t1 = pair
+  setting, table, t_win, span = ctx
+  n_bins, clip, scale = layout.n_bins, layout.clip, layout.scale
+  h, w = layout.height, layout.width
+  width_s, n_pix, tail = layout.width_s, layout.n_pix, layout.tail
   prev, ref, last, near = state
   total = prev.shape[0]
   m = idx.shape[0]
   f64 = jnp.float64
-  h, w = grid
   cp, cn, tr = setting
   def levels(i, v, dtype):
     # The frame pair's levels of entries i (new gray levels v) in dtype:
@@ -437,8 +475,8 @@ def change_bucket(n: int, minimum: int = 1 << 16) -> int:
   Every full pass of `simulate_rows` scales with the padded length: a
   power of two pads up to 2x the changes, these steps at most 1.25x. Each
   length compiles the simulation once (seconds; in training it is a
-  function of its own, `evdg.training.step.make_sim_fn`), ~4 lengths per doubling of
-  the count.
+  function of its own, `evdg.training.step.make_sim_fn`), ~4 lengths per
+  doubling of the count.
 
   Raises:
     ValueError: a minimum that is not a positive multiple of BLOCK.
@@ -628,7 +666,7 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
     raise ValueError(f"a {n_pix}-pixel state is not Hs x {ws} with both "
                      f"sides multiples of scale={scale}")
   h, w = n_pix // ws // scale, ws // scale
-  histogram._check_static(h, w, n_bins, clip, "window")  # pylint: disable=protected-access
+  histogram.check_static(h, w, n_bins, clip, "window")
   if times.shape[0] != b or idx.shape[:2] != times.shape[1:]:
     raise ValueError(f"times [B, Wn, P] = {times.shape} does not match "
                      f"{b} states and idx [Wn, P, M] = {idx.shape}")
@@ -642,9 +680,8 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
   if tail_size is None:
     tail_size = TAIL_SIZE
   tail = int(max(1, min(int(tail_size), m)))
-  pair = functools.partial(_pair, n_bins=n_bins, clip=clip, scale=scale,
-                           grid=(h, w), width_s=ws, n_pix=n_pix,
-                           tail=tail)
+  layout = _RowsLayout(n_bins=n_bins, clip=clip, scale=scale, height=h,
+                       width=w, width_s=ws, n_pix=n_pix, tail=tail)
   with jax.enable_x64(True):
     span = jnp.int32(window_us)
     setting = tuple(_to_f64(a).reshape(b) for a in settings)  # float64 [B]
@@ -660,11 +697,14 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
       counts = counts.at[0].set(spill[:, 0].reshape(-1))
       counts = counts.at[n_bins].set(spill[:, 1].reshape(-1))
 
+      ctx = _WindowContext(setting, table, t_win, span)
+
       def one(c, xs):
         sim, t0, counts = c
         i, v, t1 = xs
-        sim, counts = pair(sim, i, v, t0, t1, setting, table, counts, t_win,
-                           span)
+        sim, counts = _advance_frame_pair(sim, counts,
+                                          _FramePair(i, v, t0, t1), ctx,
+                                          layout)
         return (sim, t1, counts), None
 
       (sim, t, counts), _ = jax.lax.scan(one, (sim, t, counts), (ix, vl, ts))

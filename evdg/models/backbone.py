@@ -195,8 +195,9 @@ class RecurrentStage(nn.Module):
     layer = make_temporal(self.temporal, self.dim, lstm_scan=self.lstm_scan,
                           s5_kwargs=self.s5_kwargs, name="temporal")
     out, new_state = layer(y, state, reset)
-    # Under mixed precision (evdg.training.precision) the temporal layer computes in
-    # float32 (its state is float32); the next stage goes on in y's dtype.
+    # Under mixed precision (evdg.training.precision) the temporal layer
+    # computes in float32 (its state is float32); the next stage goes on in y's
+    # dtype.
     return out.astype(y.dtype), new_state
 
 

@@ -68,9 +68,8 @@ def split_gates(gates: jax.Array) -> Tuple[jax.Array, ...]:
   gradient is built differently: one concatenate of the four cotangents,
   where autodiff of the slices pads each back to 4C and adds the four.
   XLA:CPU emits each padded operand with a per-element bounds branch, and
-  those add-of-pad fusions made most of the LSTM's backward pass (a
-  stage-1 LSTM fwd + bwd 1.2-1.3x faster this way; benchmarks/RESULTS.md,
-  2026-12-17).
+  those add-of-pad fusions made most of the LSTM's backward pass (measured:
+  benchmarks/RESULTS.md, 2026-12-17, "the default training step").
 
   Args:
     gates: [..., 4C].

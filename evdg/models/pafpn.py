@@ -37,10 +37,9 @@ class PointwiseConv(nn.Module):
   `bias` [features]: same names, order and initialisers, hence the same
   initial values) and so is the result, up to float32 rounding. Why: the
   weight gradient of a convolution is itself a convolution, which XLA:CPU
-  runs on transposed activations ([C_in, H, W, N] with an H x W window);
-  in the default training step the 1x1 layers' weight gradients took
-  10-15 % of the step, a matrix product over the N * H * W rows a small
-  fraction of that (benchmarks/RESULTS.md, 2026-12-17).
+  runs on transposed activations ([C_in, H, W, N] with an H x W window),
+  slowly; a matrix product over the N * H * W rows is much cheaper (measured:
+  benchmarks/RESULTS.md, 2026-12-17, "the default training step").
 
   Attributes:
     features: output channels.

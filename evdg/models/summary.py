@@ -13,21 +13,29 @@ import collections
 import json
 from typing import Any, Dict
 
-from absl import app
 from absl import flags
 import jax
 import numpy as np
 
+from evdg.core import command_line as cli
 from evdg.models import detector as det
 from evdg.models import presets
 
-_MODEL = flags.DEFINE_enum("model", "rvt_b", presets.PRESETS, "Model preset.")
-_HEIGHT = flags.DEFINE_integer("height", 256, "Input height in pixels.")
-_WIDTH = flags.DEFINE_integer("width", 320, "Input width in pixels.")
-_NUM_CLASSES = flags.DEFINE_integer("num_classes", 2, "Object classes.")
+PROG = "python -m evdg.models.summary"
+FLAGS = flags.FlagValues()
+_MODEL = flags.DEFINE_enum("model", "rvt_b", presets.PRESETS, "Model preset.",
+                           flag_values=FLAGS)
+_HEIGHT = flags.DEFINE_integer("height", 256, "Input height in pixels.",
+                               flag_values=FLAGS)
+_WIDTH = flags.DEFINE_integer("width", 320, "Input width in pixels.",
+                              flag_values=FLAGS)
+_NUM_CLASSES = flags.DEFINE_integer("num_classes", 2, "Object classes.",
+                                    flag_values=FLAGS)
 _SPLIT = flags.DEFINE_integer("partition_split", 1,
-                              "Stage-4 partitions per axis.")
-_DEPTH = flags.DEFINE_integer("depth", 3, "Module-path depth of the table.")
+                              "Stage-4 partitions per axis.",
+                              flag_values=FLAGS)
+_DEPTH = flags.DEFINE_integer("depth", 3, "Module-path depth of the table.",
+                              flag_values=FLAGS)
 
 
 def module_table(params: Any, depth: int) -> Dict[str, int]:
@@ -75,9 +83,9 @@ def summarise(name: str, height: int, width: int, num_classes: int,
   }
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+def main(argv=None) -> None:
+  """The command: `argv` without the program name (None: sys.argv[1:])."""
+  cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
   s = summarise(_MODEL.value, _HEIGHT.value, _WIDTH.value,
                 _NUM_CLASSES.value, _SPLIT.value, _DEPTH.value)
   total = s["params"]
@@ -91,4 +99,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  main()

@@ -5,8 +5,8 @@ See docs/models.md, "Neck and head".
 Raw head outputs are [N, A, 5 + C] in the channel order of YOLOX,
 [t_x, t_y, t_w, t_h, obj_logit, cls_logit_0..C-1], with the A anchors ordered
 level by level (strides 8, 16, 32) and row-major (y, then x) within a level.
-The loss (`evdg.training.losses`) takes them undecoded; inference decodes them with
-`decode_outputs` and post-processes with `evdg.models.postprocess`.
+The loss (`evdg.training.losses`) takes them undecoded; inference decodes them
+with `decode_outputs` and post-processes with `evdg.models.postprocess`.
 """
 
 import math

@@ -2,11 +2,11 @@
 
 Layout: `<workdir>/checkpoints/<step>/{state, meta}` (orbax
 `CheckpointManager`, V0 API). `state` holds the train state packed into one
-flat array per dtype (`evdg.training.checkpoint_packing`; orbax's cost is per array,
-~6 ms each on a 2-core CPU), `meta` the packing's layout with the rest;
-checkpoints of one array per leaf (older runs) still restore. Preservation keeps the last `keep` checkpoints
-and the best one by validation AP; `best.json` beside them names the best
-step so evaluation can load it without re-ranking.
+flat array per dtype (`evdg.training.checkpoint_packing`; orbax's cost is per
+array, ~6 ms each on a 2-core CPU), `meta` the packing's layout with the rest;
+checkpoints of one array per leaf (older runs) still restore. Preservation keeps
+the last `keep` checkpoints and the best one by validation AP; `best.json`
+beside them names the best step so evaluation can load it without re-ranking.
 
 A resumed run restores the state (params, batch stats, optimiser state, step,
 RNG, recurrent stream states) and `meta` (the data sampler's position), so it

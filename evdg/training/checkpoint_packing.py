@@ -1,10 +1,9 @@
 """A pytree's leaves packed into one flat array per dtype, for checkpoints.
 
-orbax (through TensorStore) pays a fixed cost per array it writes or reads:
-on the 2-core CPU machines ~6 ms, whatever the array's size. A train state
-has ~870 leaves (parameters, Adam's two moments, batch statistics), so a
-save took 5-7 s and a restore 3-5 s for 3.5 MB, while the same bytes in ten
-arrays take 0.15 / 0.1 s (benchmarks/RESULTS.md, 2026-12-17). `pack` turns
+orbax (through TensorStore) pays a fixed cost per array it writes or reads,
+whatever the array's size, and a train state has ~870 leaves (parameters,
+Adam's two moments, batch statistics): packed, a save or restore costs a
+few arrays' worth (measured: benchmarks/RESULTS.md, 2026-12-17). `pack` turns
 the leaves that every process holds whole (replicated, or on one device)
 into one 1-D array per dtype, in tree order; leaves split over devices or
 processes (the recurrent stream states, sharded by batch row) stay arrays

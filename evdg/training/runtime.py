@@ -3,20 +3,19 @@ the XLA:CPU options of the training step.
 
 XLA:CPU allocates and frees the training step's large activation buffers
 every step. glibc's malloc hands such buffers back to the operating system
-each time, so every step pays ~10^6 page faults to get them back; a caching
+each time, so every step pays page faults to get them back; a caching
 allocator (tcmalloc, mimalloc) keeps them, which makes a CPU training step
-~1.5x faster and leaves the numbers unchanged. `run.sh` preloads one
-(`EVDG_ALLOCATOR`); this module tells which one the process actually got,
-so logs and benchmark headers can say it.
+faster and leaves the numbers unchanged (measured: benchmarks/RESULTS.md,
+2026-12-16, "Allocator"). `run.sh` preloads one (`EVDG_ALLOCATOR`); this
+module tells which one the process actually got, so logs and benchmark
+headers can say it.
 
 XLA:CPU (jax 0.10.2) hands matrix products, reductions and convolutions to
-YNNPACK. Its convolutions are the slow ones on the 2-core CPU machines: in
-the default training step the backbone's stride-4 7x7 stem and the 3x3
-layers (and the weight gradients, convolutions over an H x W window) ran
-faster as XLA's own (Eigen) convolutions. `train_compiler_options` keeps
-YNNPACK for products and reductions and leaves convolutions to XLA; the
-numbers change only by float32 rounding (benchmarks/RESULTS.md,
-2026-12-17).
+YNNPACK, whose convolutions (most of all their weight gradients) are slower
+on the 2-core CPU machines than XLA's own (Eigen) ones.
+`train_compiler_options` keeps YNNPACK for products and reductions and
+leaves convolutions to XLA; the numbers change only by float32 rounding
+(measured: benchmarks/RESULTS.md, 2026-12-17, "the default training step").
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The training state: what a checkpoint holds, and how a fresh one starts.
 
-Training (`evdg.training.loop`) steps it; `evdg.training.checkpoint` saves it and restores a
-trained model from it. Both build it through `create_train_state`, so a
-restore knows the exact tree structure to read into.
+Training (`evdg.training.loop`) steps it; `evdg.training.checkpoint` saves it
+and restores a trained model from it. Both build it through
+`create_train_state`, so a restore knows the exact tree structure to read into.
 """
 
 from __future__ import annotations

@@ -43,8 +43,8 @@ def make_train_step(config, model, tx, schedule, height, width):
   aug_stream = augment_lib.AugmentConfig.from_dict(
       config.augment.stream.to_dict())
   use_h2 = lc.h2_weight > 0 and detector.uses_s5(config.model)
-  # Mixed precision (evdg.training.precision): float32 masters, the detector run on
-  # a copy of the parameters and input in the compute dtype.
+  # Mixed precision (evdg.training.precision): float32 masters, the detector run
+  # on a copy of the parameters and input in the compute dtype.
   compute = precision.compute_dtype(config.train.get("compute_dtype",
                                                      "float32"))
   decay = train_state_lib.ema_decay(config)

@@ -154,7 +154,7 @@ def test_training_in_the_step_equals_training_on_simulated_events(
   the step give the losses of the run whose events were simulated ahead
   (the same histograms); a run killed after its step-2 checkpoint resumes
   with the simulator state it saved and ends with the same loss."""
-  from evdg.training import step as step_lib  # pylint: disable=g-import-not-at-top
+  from evdg.training import loop as train  # pylint: disable=g-import-not-at-top
   import shutil  # pylint: disable=g-import-not-at-top
   out = {}
   # Compiled without most optimisations (both runs alike): a third of the

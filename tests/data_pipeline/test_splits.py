@@ -38,8 +38,8 @@ def _quiet(line):
 @pytest.fixture
 def fake_build(monkeypatch):
   """Builds started by `sources` (no world argument) use the fakes."""
-  monkeypatch.setattr(generate, "_default_world", fakes.World)
-  monkeypatch.setattr(generate, "_default_simulator", lambda: fakes.simulator)
+  monkeypatch.setattr(generate, "default_world", fakes.World)
+  monkeypatch.setattr(generate, "default_simulator", lambda: fakes.simulator)
 
 
 def _split_files(data_dir, config):
