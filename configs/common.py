@@ -154,6 +154,8 @@ def base_config(arg: str | None, mixture_name: str,
   c.seed = 0
   c.num_devices = 0  # 0 = all of jax.devices()
   c.progress = True
+  # Scalars to <workdir>/tensorboard/ beside metrics.jsonl.
+  c.log = ml_collections.ConfigDict({"tensorboard": True})
   c.data = _data(m, a.preset)
   c.mixture = mixture(mixture_name)
   c.model = _model(a.backbone, a.size or m["size"], mode)
@@ -250,9 +252,14 @@ def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   t.eval_every = m["eval_every"]
   t.checkpoint_every = m["checkpoint_every"]
   t.keep_checkpoints = 2
+  # A multi-process run: a process whose peer is silent this long (seconds)
+  # stops with a line naming it (evdg.training.peers).
+  t.peer_timeout_s = 30.0
+  # Batches made ahead in a thread while the device trains (0: in step).
+  t.prefetch = 2
   # "bfloat16": mixed precision for accelerators (float32 parameters,
   # optimizer and recurrent state; the detector computes in bfloat16; see
-  # evdg/precision.py). Emulated, so slower, on CPUs.
+  # evdg/training/precision.py). Emulated, so slower, on CPUs.
   t.compute_dtype = "float32"
   return t
 

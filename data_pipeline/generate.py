@@ -91,7 +91,9 @@ from data_pipeline import presets as presets_lib
 from data_pipeline import schema
 from data_pipeline import workers as workers_lib
 from evdg.core import command_line as cli
+from evdg.core import errors
 from evdg.core import sensors as sensors_lib
+from evdg.core import workdir_lock
 from evdg.events.types import empty_events
 
 # Bump when the world renders differently (textures, shading, traffic): raw
@@ -785,55 +787,60 @@ def run(preset: str | presets_lib.Preset,
   frames_dir = layout.frames_dir(data_dir) if keep_frames else None
   t0 = time.perf_counter()
   os.makedirs(data_dir, exist_ok=True)
-  _clean_stale(raw_dir, p.name, data_dir)
-  targets, rebuilt = build_targets(p.name, needs, data_dir, log)
-  built = [n for n in names if n not in targets]
-  units = plan(p, names, raw_dir, built, frames_dir,
-               splits={**needs, **targets})
-  todo = list(targets)
-  remaining = {n: sum(n in u.configs for u in units) for n in todo}
-  # Progress in cost units: a label frame costs one render + one simulation
-  # per configuration sharing it.
-  total = sum(p.frames_per_sequence * (1 + len(u.configs)) for u in units)
-  summary = {"built": [], "skipped": built, "rebuilt": rebuilt,
-             "splits": {n: layout.built_splits(p.name, n, data_dir)
-                        for n in built},
-             "pack_seconds": {}, "unit_seconds": [], "timings": {}}
-
-  def finish(n):
-    summary["pack_seconds"][n] = _pack_and_clean(p, n, data_dir, raw_dir,
-                                                 keep_raw, targets[n])
-    summary["built"].append(n)
-    summary["splits"][n] = targets[n]
-
-  bar = _progress_bar(total, progress, f"{p.name} x {len(todo)} configs")
+  # One build per data dir: two would delete each other's partial files.
+  workdir_lock.acquire(data_dir, f"building the {p.name} dataset")
   try:
-    for n in todo:  # configurations whose shards all exist already
-      if remaining[n] == 0:
-        finish(n)
-    if beam_runner:
-      done = _units_in_beam(p, units, raw_dir, beam_runner, beam_options,
-                            bar, frames_dir)
-    elif workers == 1:
-      done = _units_in_process(p, units, raw_dir, world, simulator, bar,
-                               frames_dir)
-    else:
-      done = _units_in_workers(p, units, raw_dir, workers, bar, frames_dir)
-    for u, sec, tim in done:
-      summary["unit_seconds"].append((u, sec))
-      for k, v in tim.items():
-        summary["timings"][k] = summary["timings"].get(k, 0.0) + v
-      if after_unit is not None:
-        after_unit(u)
-      for n in u.configs:
-        remaining[n] -= 1
+    _clean_stale(raw_dir, p.name, data_dir)
+    targets, rebuilt = build_targets(p.name, needs, data_dir, log)
+    built = [n for n in names if n not in targets]
+    units = plan(p, names, raw_dir, built, frames_dir,
+                 splits={**needs, **targets})
+    todo = list(targets)
+    remaining = {n: sum(n in u.configs for u in units) for n in todo}
+    # Progress in cost units: a label frame costs one render + one simulation
+    # per configuration sharing it.
+    total = sum(p.frames_per_sequence * (1 + len(u.configs)) for u in units)
+    summary = {"built": [], "skipped": built, "rebuilt": rebuilt,
+               "splits": {n: layout.built_splits(p.name, n, data_dir)
+                          for n in built},
+               "pack_seconds": {}, "unit_seconds": [], "timings": {}}
+
+    def finish(n):
+      summary["pack_seconds"][n] = _pack_and_clean(p, n, data_dir, raw_dir,
+                                                   keep_raw, targets[n])
+      summary["built"].append(n)
+      summary["splits"][n] = targets[n]
+
+    bar = _progress_bar(total, progress, f"{p.name} x {len(todo)} configs")
+    try:
+      for n in todo:  # configurations whose shards all exist already
         if remaining[n] == 0:
-          bar.set_postfix_str(f"packing {n}")
           finish(n)
+      if beam_runner:
+        done = _units_in_beam(p, units, raw_dir, beam_runner, beam_options,
+                              bar, frames_dir)
+      elif workers == 1:
+        done = _units_in_process(p, units, raw_dir, world, simulator, bar,
+                                 frames_dir)
+      else:
+        done = _units_in_workers(p, units, raw_dir, workers, bar, frames_dir)
+      for u, sec, tim in done:
+        summary["unit_seconds"].append((u, sec))
+        for k, v in tim.items():
+          summary["timings"][k] = summary["timings"].get(k, 0.0) + v
+        if after_unit is not None:
+          after_unit(u)
+        for n in u.configs:
+          remaining[n] -= 1
+          if remaining[n] == 0:
+            bar.set_postfix_str(f"packing {n}")
+            finish(n)
+    finally:
+      bar.close()
+    summary["seconds"] = time.perf_counter() - t0
+    return summary
   finally:
-    bar.close()
-  summary["seconds"] = time.perf_counter() - t0
-  return summary
+    workdir_lock.release(data_dir)
 
 
 def build_targets(preset: str, needs: Mapping[str, Sequence[str]],
@@ -949,10 +956,14 @@ def main(argv: Sequence[str] | None = None) -> int:
   # The importable module's `run`: under `python -m` this file is __main__,
   # whose functions Beam workers cannot look up by name when unpickling.
   gen = importlib.import_module("data_pipeline.generate")
-  s = gen.run(f.preset, f.configs, f.data_dir, splits=f.splits,
-              keep_raw=f.keep_raw, keep_frames=f.keep_frames,
-              progress=not f.no_progress, workers=f.workers,
-              beam_runner=f.beam_runner, beam_options=beam_options)
+  try:
+    s = gen.run(f.preset, f.configs, f.data_dir, splits=f.splits,
+                keep_raw=f.keep_raw, keep_frames=f.keep_frames,
+                progress=not f.no_progress, workers=f.workers,
+                beam_runner=f.beam_runner, beam_options=beam_options)
+  except errors.EvdgError as e:  # a busy data dir, a full disk: one line
+    print(f"error: {e}", file=sys.stderr)
+    return 1
   print(f"built {len(s['built'])} configuration(s) "
         f"{_with_splits(s['built'], s['splits']) or '-'}; already built: "
         f"{_with_splits(s['skipped'], s['splits']) or '-'}; "

@@ -43,11 +43,14 @@ Presets (the config argument after the colon, plus field overrides):
 
 from __future__ import annotations
 
+import ctypes
 import functools
+import importlib.util
 import json
 import os
 import pathlib
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -56,6 +59,8 @@ from typing import Any, Sequence
 from absl import flags
 
 from evdg.core import command_line as cli
+from evdg.core import errors
+from evdg.core import workdir_lock
 from experiments import study_stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -235,6 +240,60 @@ def _write_record(workdir, wall_s: float, invocations: int,
   tmp.replace(wd / RUN_TIME_FILE)  # atomic: a kill never leaves half a file
 
 
+def _die_with_parent() -> None:
+  """In a run's child process, before it starts: the kernel kills it when
+  the study's process dies, however it dies (kill -9 included), so no
+  trainer outlives its study (Linux; elsewhere a no-op)."""
+  try:
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+  except (OSError, AttributeError):
+    pass
+
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def trained_steps(workdir) -> int | None:
+  """train.steps of the run a workdir holds (its config.json), or None for
+  a workdir that has not started."""
+  try:
+    return int(json.loads((pathlib.Path(workdir) / "config.json")
+                          .read_text())["train"]["steps"])
+  except (OSError, ValueError, KeyError, TypeError):
+    return None
+
+
+def intended_steps(run: dict[str, Any]) -> int:
+  """train.steps that a run of `study_runs` trains for."""
+  if "train.steps" in run["overrides"]:
+    return int(run["overrides"]["train.steps"])
+  spec = importlib.util.spec_from_file_location(
+      "study_config", REPO / run["config"])
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return int(module.get_config(run["arg"] or None).train.steps)
+
+
+def check_steps(runs: Sequence[dict[str, Any]], base) -> None:
+  """Raises StudyError when a run's workdir was trained (or started) for
+  another step count than the study asks: its results would not be the
+  study's, and resuming it would change its schedule."""
+  for r in runs:
+    wd = pathlib.Path(base) / r["name"]
+    have, want = trained_steps(wd), intended_steps(r)
+    if have is not None and have != want:
+      raise StudyError(
+          f"run {r['name']} in {wd} was trained for {have} steps "
+          f"(config.json), this study asks for {want}: rerun with "
+          f"--steps={have}, or move {wd} away to train it for {want}")
+
+
+class StudyError(Exception):
+  """A study that cannot go on as asked; the message says why and what to
+  do."""
+
+
 def _run_timed(cmd, workdir, env, heartbeat_s: float = HEARTBEAT_S) -> float:
   """Runs `cmd` to completion, keeping `workdir`'s time record current.
 
@@ -247,7 +306,8 @@ def _run_timed(cmd, workdir, env, heartbeat_s: float = HEARTBEAT_S) -> float:
   """
   earlier, n = _earlier_seconds(workdir)
   t0 = time.perf_counter()
-  proc = subprocess.Popen(cmd, cwd=REPO, env=env)
+  proc = subprocess.Popen(cmd, cwd=REPO, env=env,
+                          preexec_fn=_die_with_parent)
   try:
     while True:
       try:
@@ -282,9 +342,11 @@ def run_all(runs: Sequence[dict[str, Any]], base, log=print
   Raises:
     subprocess.CalledProcessError: a run failed (the finished ones stay;
       re-running the study resumes the failed one).
+    StudyError: a run's workdir holds a run of another step count.
   """
   base = pathlib.Path(base)
   base.mkdir(parents=True, exist_ok=True)
+  check_steps(runs, base)
   env = dict(os.environ)
   env["PYTHONPATH"] = os.pathsep.join(
       [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
@@ -611,7 +673,18 @@ def main(argv=None) -> None:
     for r in runs:
       print(" ".join(command(r, base)))
     return
-  times = run_all(runs, base)
+  try:
+    with workdir_lock.hold(base, "study"):
+      times = run_all(runs, base)
+  except (StudyError, errors.EvdgError) as e:
+    raise SystemExit(f"error: {e}") from None
+  except subprocess.CalledProcessError as e:
+    run = next(pathlib.Path(a.split("=", 1)[1]).name for a in e.cmd
+               if a.startswith("--workdir="))
+    raise SystemExit(
+        f"error: run {run} failed (exit status {e.returncode}; its own "
+        "message is above); the finished runs are kept: fix it and rerun "
+        "the same command to resume") from None
   md = write_study([str(base / r["name"]) for r in runs], base, f.preset,
                    times, figures=f.figures, n_boot=f.n_boot,
                    boot_seed=f.boot_seed, flat_tolerance=f.flat_tolerance)

@@ -10,6 +10,10 @@ is gone. The number in a test's name is the fault it covers:
   2 a damaged dataset shard is not named         6 box values converted
   3 config values and keys not validated         7 make_events wraps
   4 resume is silent                             8 np.float32 / float edges
+  9 the newer commands' bad flags and files (predict, evaluate, DAT)
+
+The faults of long, parallel and shared runs (a dead peer, a full disk,
+two writers, a study rerun) are tests/test_faults_at_scale.py.
 
 Everything here is small: checkpoints of a toy train state, a dataset built
 with the fake world of tests/data_pipeline/fakes.py, and command lines that
@@ -558,3 +562,115 @@ def test_new_data_and_eval_fields_are_validated():
     bad[section][key] = value
     with pytest.raises(errors_lib.ConfigError, match=field.replace(".", r"\.")):
       config_check.validate(bad)
+
+
+# ---------------------------------------------------------------------------
+# 9: the newer commands' bad inputs: one line naming the flag or file.
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--window_ms=nan"], "--window_ms=nan must be a positive number"),
+    (["--window_ms=inf"], "--window_ms=inf must be a positive number"),
+    (["--window_ms=-5"], "--window_ms=-5 must be a positive number"),
+    (["--chunk_events=0"], "--chunk_events=0 must be >= 1"),
+    (["--max_detections=-1"], "--max_detections=-1 must be >= 1"),
+    (["--max_detections=0"], "--max_detections=0 must be >= 1"),
+    (["--conf_threshold=-1"], "--conf_threshold=-1 must be a score in [0, 1]"),
+    (["--score_threshold=2"], "--score_threshold=2 must be a score in [0, 1]"),
+    (["--out=x.txt"], "--out=x.txt must end in .npy"),
+])
+def test_9_predict_refuses_bad_flags_in_one_line(tmp_path, capsys, args,
+                                                 message):
+  from evdg.cli import predict  # pylint: disable=g-import-not-at-top
+  dat = tmp_path / "rec_td.dat"
+  evio.write_dat(dat, make_events([1], [1], [1], [1]), width=8, height=8)
+  with pytest.raises(SystemExit) as e:
+    predict.main([f"--workdir={tmp_path}", f"--dat={dat}", *args])
+  assert e.value.code == 2
+  err = capsys.readouterr().err.strip().splitlines()
+  assert err[-1] == f"python -m evdg.predict: error: {message}" or (
+      err[-1].startswith(f"python -m evdg.predict: error: {message}")), err
+
+
+def test_9_predict_refuses_a_directory_as_the_recording(tmp_path, capsys):
+  from evdg.cli import predict  # pylint: disable=g-import-not-at-top
+  with pytest.raises(SystemExit) as e:
+    predict.main([f"--workdir={tmp_path}", f"--dat={tmp_path}"])
+  assert e.value.code == 2
+  assert "is a directory; give one recording file" in capsys.readouterr().err
+
+
+def test_9_a_zero_byte_dat_is_refused(tmp_path):
+  empty = tmp_path / "empty_td.dat"
+  empty.write_bytes(b"")
+  with pytest.raises(ValueError, match=rf"^{empty}: empty file \(0 bytes"):
+    evio.DatFile(empty)
+  with pytest.raises(ValueError) as e:
+    evio.read_dat(empty)
+  _user_error(e.value, "DataFileError")
+
+
+def test_9_select_refuses_a_negative_cap():
+  from evdg.applications import recording  # pylint: disable=g-import-not-at-top
+  pred = {"det_scores": np.array([0.9, 0.5]),
+          "det_boxes": np.zeros((2, 4)), "det_labels": np.zeros(2, int)}
+  assert len(recording.select(pred, 0.0, 1)["det_scores"]) == 1
+  with pytest.raises(ValueError, match="max_detections must be >= 1"):
+    recording.select(pred, 0.0, -1)
+
+
+@pytest.mark.parametrize("configs", ["nosuch", ""])
+def test_9_evaluate_refuses_unknown_configs_in_one_line(smoke_workdir,
+                                                        configs):
+  """`evdg.evaluate --configs=nosuch` (or empty) on a trained workdir."""
+  from evdg.cli import evaluate  # pylint: disable=g-import-not-at-top
+  from tests import in_memory_data  # pylint: disable=g-import-not-at-top
+  from tests.test_train import SMOKE_CONFIGS  # pylint: disable=g-import-not-at-top
+  wd = smoke_workdir
+  with pytest.raises(ValueError) as e:
+    evaluate.evaluate_workdir(str(wd), "last", configs, "test",
+                              log=lambda *_: 0,
+                              data=in_memory_data.dataset(SMOKE_CONFIGS))
+  _user_error(e.value, "ConfigError")
+  assert str(e.value).startswith(f"--configs={configs!r}: "), str(e.value)
+
+
+def test_9_compare_of_one_workdir_twice_is_one_line(tmp_path):
+  wd = tmp_path / "run"
+  wd.mkdir()
+  (wd / "results.json").write_text(json.dumps(
+      {"meta": {"name": "a"}, "per_config": {}, "test_sets": {}}))
+  p = subprocess.run([sys.executable, "-m", "evdg.evaluate", "--compare",
+                      str(wd), str(wd)], cwd=REPO, capture_output=True,
+                     text=True, env=dict(os.environ, PYTHONPATH=str(REPO)),
+                     timeout=120)
+  assert p.returncode == 1, p.stderr[-2000:]
+  assert p.stderr.strip().splitlines() == [
+      f"error: workdirs with the same name cannot be compared: "
+      f"{[str(wd), str(wd)]} (give each workdir once)"]
+
+
+def test_9_the_overfit_check_has_a_workdir_of_its_own():
+  from configs import overfit, static  # pylint: disable=g-import-not-at-top
+  assert overfit.get_config().name == "rvt_overfit"
+  assert static.get_config().name == "rvt_static"
+  assert overfit.get_config("backbone=ssms,smoke").name == (
+      "ssms_overfit_smoke")
+
+
+@pytest.fixture(scope="module")
+def smoke_workdir(tmp_path_factory) -> pathlib.Path:
+  """A 1-step smoke run on in-memory data (its last checkpoint)."""
+  tmp_path = tmp_path_factory.mktemp("smoke")
+  from configs import joint  # pylint: disable=g-import-not-at-top
+  from tests import in_memory_data  # pylint: disable=g-import-not-at-top
+  from tests.test_train import SMOKE_CONFIGS  # pylint: disable=g-import-not-at-top
+  c = joint.get_config("smoke")
+  c.progress = False
+  c.train.steps = 1
+  c.train.eval_every = 0
+  c.eval.at_end = False
+  c.data.build_if_missing = False
+  wd = tmp_path / "smoke"
+  train.train_and_evaluate(c, str(wd), in_memory_data.dataset(SMOKE_CONFIGS))
+  return wd

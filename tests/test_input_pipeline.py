@@ -1,6 +1,7 @@
 """Tests for the [B, L] mixture sampler and the collate step."""
 
 import collections
+import time
 
 import numpy as np
 import pytest
@@ -137,3 +138,59 @@ def test_bad_source_and_mode(source):
     ip.MixtureSampler(source, ["base"], [1], 2, 20)
   with pytest.raises(ValueError, match="unknown sampling mode"):
     ip.MixtureSampler(source, ["base"], [1], 2, 2, mode="bogus")
+
+
+def _iterator(source, seed=7):
+  smp = ip.MixtureSampler(source, ["base", "e1"], [1, 1], batch_size=3,
+                          seq_len=3, mode="mixed", seed=seed)
+  return ip.BatchIterator(source, smp, max_boxes=2, min_events=16)
+
+
+def test_prefetcher_gives_the_iterators_batches_and_the_consumed_state(
+    source):
+  """The batches made in the thread are the plain iterator's, and the
+  state to checkpoint is the one after the batches taken, not the
+  producer's (which runs up to depth + 1 batches ahead): a sampler
+  restored from it continues with the next batch the loop would get."""
+  plain = _iterator(source)
+  want = [next(plain) for _ in range(6)]
+  ahead = ip.Prefetcher(_iterator(source), depth=2)
+  try:
+    got = [next(ahead) for _ in range(3)]
+    saved = ahead.consumed_state()
+    time.sleep(0.2)  # the producer fills its queue meanwhile
+    assert ahead.batches.sampler.state()["step"] > saved["step"] == 3
+    for (s1, b1), (s2, b2) in zip(got, want):
+      assert s1 == s2
+      np.testing.assert_array_equal(b1["events"]["t"], b2["events"]["t"])
+      np.testing.assert_array_equal(b1["boxes"], b2["boxes"])
+  finally:
+    ahead.close()
+  resumed = _iterator(source)
+  resumed.sampler.restore(saved)
+  assert [next(resumed)[0] for _ in range(3)] == [s for s, _ in want[3:]]
+
+
+def test_prefetcher_raises_the_producers_error_at_its_batch(source):
+  class Failing:
+    sampler = _iterator(source).sampler
+
+    def __init__(self):
+      self.n = 0
+
+    def __next__(self):
+      self.n += 1
+      if self.n == 3:
+        raise OSError("disk gone")
+      self.sampler.next_slots()
+      return [], {"n": self.n}
+
+  ahead = ip.Prefetcher(Failing(), depth=1)
+  try:
+    assert [next(ahead)[1]["n"] for _ in range(2)] == [1, 2]
+    with pytest.raises(OSError, match="disk gone"):
+      next(ahead)
+  finally:
+    ahead.close()
+  with pytest.raises(ValueError, match="depth must be >= 1"):
+    ip.Prefetcher(_iterator(source), depth=0)

@@ -97,6 +97,25 @@ def joint_run(smoke_data, tmp_path_factory):
   return wd, out
 
 
+def test_training_curves_go_to_tensorboard(joint_run, tmp_path):
+  """The smoke run's scalars are in <workdir>/tensorboard/ as event files,
+  the same values as metrics.jsonl (losses, learning rate, validation AP
+  per configuration); log.tensorboard=False writes none."""
+  from evdg.training import tensorboard  # pylint: disable=g-import-not-at-top
+  wd, _ = joint_run
+  assert list((wd / "tensorboard").glob("events.out.tfevents.*"))
+  scalars = tensorboard.read_scalars(wd / "tensorboard")
+  rows = metrics_log.read_metrics(wd / "metrics.jsonl")
+  for key in ("train/total_loss", "train/lr", "val/AP"):
+    want = [(r["step"], r[key]) for r in rows if key in r]
+    assert want and scalars[key] == pytest.approx(want, rel=1e-6), key
+  assert any(k.startswith("val/AP/") for k in scalars), sorted(scalars)
+  quiet = metrics_log.MetricsWriter(tmp_path, tensorboard=False)
+  quiet.write(1, {"train/loss": 1.0})
+  quiet.close()
+  assert not (tmp_path / "tensorboard").exists()
+
+
 def _train_losses(workdir) -> list[float]:
   rows = metrics_log.read_metrics(pathlib.Path(workdir) / "metrics.jsonl")
   return [r["train/total_loss"] for r in rows if "train/total_loss" in r]
@@ -182,8 +201,10 @@ def test_killed_run_resumes_to_the_same_numbers(smoke_data, joint_run,
   assert [r["step"] for r in rows if "train/loss" in r] == [1, 2, 3]
 
 
+@pytest.mark.parametrize("key,what", [("train/total_loss", "loss"),
+                                      ("train/l2_grads", "gradient norm")])
 def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
-                                                   monkeypatch):
+                                                   monkeypatch, key, what):
   orig = step_lib.jit_train_step
 
   def poisoned(*a, **k):
@@ -195,14 +216,20 @@ def test_non_finite_loss_stops_and_keeps_last_good(smoke_data, tmp_path,
       poison = int(state.step) >= 2  # read before the state is donated
       new, m = compiled(state, batch)
       if poison:
-        m = dict(m, **{"train/total_loss": jnp.float32(jnp.nan)})
+        m = dict(m, **{key: jnp.float32(jnp.nan)})
       return new, m
     return fn
 
   monkeypatch.setattr(step_lib, "jit_train_step", poisoned)
   cfg = _config(joint, "smoke", smoke_data, **{"train.eval_every": 0})
-  with pytest.raises(train.NonFiniteLossError, match="step 2"):
+  with pytest.raises(train.NonFiniteLossError) as e:
     train.train_and_evaluate(cfg, str(tmp_path), smoke_data)
+  # The update that made state step 3 diverged; step 2 is the last good
+  # checkpoint, named once, with the batch and the setting to lower.
+  msg = str(e.value)
+  assert f"non-finite {what} nan at training step 3 (batch: " in msg, msg
+  assert "the last checkpoint, step 2 in " in msg, msg
+  assert "--config.optim.lr=" in msg and len(msg.splitlines()) == 1, msg
   ck = sorted(p.name for p in (tmp_path / "checkpoints").iterdir()
               if p.name.isdigit())
   assert ck == ["2"]

@@ -36,6 +36,7 @@ from data_pipeline import sources
 from evdg.core import command_line as cli
 from evdg.core import errors
 from evdg.core import sensors
+from evdg.core import workdir_lock
 from evdg.data import input_pipeline
 from evdg.evaluation import results as results_lib
 from evdg.evaluation import streaming as evaluation
@@ -60,7 +61,16 @@ def evaluate_workdir(workdir, checkpoint="best", configs="all",
 
   Raises:
     ValueError: an unknown `score`.
+    WorkdirBusyError: a live process (a training run) owns the workdir.
   """
+  with workdir_lock.hold(workdir, "evaluation", create=False):
+    return _evaluate_workdir(workdir, checkpoint, configs, split, log,
+                             window_ms, data, score)
+
+
+def _evaluate_workdir(workdir, checkpoint, configs, split, log, window_ms,
+                      data, score) -> dict:
+  """`evaluate_workdir` while this process holds the workdir."""
   config, model, variables, step, (h, w) = sources.load_trained(
       workdir, checkpoint)
   own = evaluation.score_of(config.eval)

@@ -34,6 +34,7 @@ from ml_collections import config_flags
 
 from evdg.core import command_line as cli
 from evdg.core import errors
+from evdg.core import workdir_lock
 from evdg.training import config_check
 
 PROG = "python -m evdg.main"
@@ -153,15 +154,22 @@ def run(argv=None) -> None:
   workdir = FLAGS.workdir or os.path.join("workdirs", config.name)
   logging.info("workdir: %s", workdir)
   try:
+    if jax.process_index() == 0:  # before any build: refuse a busy workdir
+      workdir_lock.acquire(workdir, "training")
     data = prepare_data(config)
     if hasattr(data, "write_draws") and jax.process_index() == 0:
       # A randomized run: the settings it trains on, beside its config.
       os.makedirs(workdir, exist_ok=True)
       data.write_draws(os.path.join(workdir, "draws.json"))
     train.train_and_evaluate(config, workdir, data)
-  except (errors.EvdgError, train.NonFiniteLossError) as e:
+  except errors.EvdgError as e:
     # The message is the whole story (file, step, fix); the traceback of a
     # damaged file adds nothing.
+    if jax.process_count() > 1:
+      # The peers have stopped (told by the watch); JAX's shutdown barrier
+      # would wait for them until its own timeout aborts the process.
+      print(f"error: {e}", file=sys.stderr, flush=True)
+      os._exit(1)  # pylint: disable=protected-access
     fail(str(e))
 
 

@@ -35,6 +35,22 @@ class CheckpointError(EvdgError, ValueError):
   asked for is missing or damaged)."""
 
 
+class StorageError(EvdgError, OSError):
+  """A write that the disk refused (full, quota, I/O error); the message
+  names the directory and the space left. What was written before stays
+  usable."""
+
+
+class WorkdirBusyError(EvdgError, RuntimeError):
+  """A directory that a live process owns (a training run, a study, a
+  dataset build); the message names the owner's process id."""
+
+
+class PeerLostError(EvdgError, RuntimeError):
+  """A process of a multi-process run stopped; the message names it and
+  the last checkpoint every process committed."""
+
+
 def brief(e: BaseException, limit: int = 160) -> str:
   """`TypeName: first line of the message`, cut to about `limit` chars.
 

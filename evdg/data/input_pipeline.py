@@ -367,6 +367,81 @@ class BatchIterator:
     return all_slots, batch
 
 
+class Prefetcher:
+  """Prepares the next batches in a background thread while the device
+  trains on the current one.
+
+  A bounded queue of `depth` batches sits between the producer (the
+  `BatchIterator`: sampling, reading, collating) and the training loop.
+  The sampler runs ahead of training by up to `depth + 1` batches, so what
+  a checkpoint must save is `consumed_state()`: the sampler's state right
+  after the last batch the loop took, which resumes exactly where training
+  stopped (the producer's own position is further on). The batches, and so
+  every number of a run, are those of the iterator alone.
+
+  Args:
+    batches: a `BatchIterator` (or any iterator of (slots, batch) whose
+      `sampler.state()` is the position after the batch just made).
+    depth: batches kept ready (>= 1).
+  """
+
+  def __init__(self, batches: BatchIterator, depth: int = 2):
+    import queue  # pylint: disable=g-import-not-at-top
+    import threading  # pylint: disable=g-import-not-at-top
+    if depth < 1:
+      raise ValueError(f"depth must be >= 1, got {depth}")
+    self.batches = batches
+    self._queue = queue.Queue(maxsize=depth)
+    self._stop = threading.Event()
+    self._consumed = _copy_state(batches.sampler.state())
+    self._thread = threading.Thread(target=self._produce, daemon=True,
+                                    name="evdg-prefetch")
+    self._thread.start()
+
+  def _produce(self) -> None:
+    import queue  # pylint: disable=g-import-not-at-top
+    while not self._stop.is_set():
+      try:
+        slots, batch = next(self.batches)
+        item = (slots, batch, _copy_state(self.batches.sampler.state()))
+      except BaseException as e:  # pylint: disable=broad-except
+        item = e  # raised in the consumer, at the batch it belongs to
+      while not self._stop.is_set():
+        try:
+          self._queue.put(item, timeout=0.1)
+          break
+        except queue.Full:
+          continue
+      if isinstance(item, BaseException):
+        return
+
+  def __iter__(self):
+    return self
+
+  def __next__(self) -> tuple[list[Slot], dict[str, Any]]:
+    item = self._queue.get()
+    if isinstance(item, BaseException):
+      raise item
+    slots, batch, self._consumed = item
+    return slots, batch
+
+  def consumed_state(self) -> dict:
+    """The sampler state after the last batch `__next__` returned."""
+    return _copy_state(self._consumed)
+
+  def close(self) -> None:
+    """Stops the producer (a batch it is making is finished, then
+    dropped)."""
+    self._stop.set()
+    self._thread.join()
+
+
+def _copy_state(state: dict) -> dict:
+  """A sampler state that later sampling cannot change."""
+  import copy  # pylint: disable=g-import-not-at-top
+  return copy.deepcopy(state)
+
+
 class InMemorySource:
   """A `FrameSource` over a list of schema examples held in memory.
 

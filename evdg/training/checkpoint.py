@@ -44,6 +44,7 @@ import copy
 import json
 import os
 import pathlib
+import shutil
 from typing import Any
 import zlib
 
@@ -56,6 +57,7 @@ from orbax.checkpoint import multihost
 from orbax.checkpoint.checkpoint_managers import preservation_policy as pp
 
 from evdg.core import errors
+from evdg.core import storage
 from evdg.models import detector
 from evdg.training import checkpoint_packing as packing
 from evdg.training import optim
@@ -102,6 +104,17 @@ def _sync(name: str) -> None:
 
 class _Unreadable(Exception):
   """A step that fails to restore or verify; the message is the reason."""
+
+
+def _write_atomic(path: pathlib.Path, text: str) -> None:
+  """Writes `text` to `path` through a temporary file and a rename, so a
+  failed write leaves the old file whole."""
+  tmp = path.with_name(path.name + ".tmp")
+  try:
+    tmp.write_text(text)
+    os.replace(tmp, path)
+  finally:
+    tmp.unlink(missing_ok=True)
 
 
 class Checkpointer:
@@ -154,22 +167,47 @@ class Checkpointer:
     # A few large arrays, not one per leaf: orbax's cost is per array.
     packed, layout = packing.pack(state)
     meta = dict(meta, **{_PACKING_KEY: layout})
-    self.manager.save(
-        step, args=ocp.args.Composite(state=ocp.args.StandardSave(packed),
-                                      meta=ocp.args.JsonSave(meta)),
-        force=True, **kwargs)
-    self.manager.wait_until_finished()
-    if metrics is not None and jax.process_index() == 0:
-      value = float(metrics[self.best_metric])
-      best = (json.loads(self.best_path.read_text())
-              if self.best_path.exists() else None)
-      if best is None or value > best["value"] or best["step"] not in (
-          self.all_steps()):
-        self.best_path.write_text(json.dumps(
-            {"step": int(step), "metric": self.best_metric, "value": value}))
+    previous = self.latest_step()
+    try:
+      self.manager.save(
+          step, args=ocp.args.Composite(state=ocp.args.StandardSave(packed),
+                                        meta=ocp.args.JsonSave(meta)),
+          force=True, **kwargs)
+      self.manager.wait_until_finished()
+      if metrics is not None and jax.process_index() == 0:
+        value = float(metrics[self.best_metric])
+        best = (json.loads(self.best_path.read_text())
+                if self.best_path.exists() else None)
+        if best is None or value > best["value"] or best["step"] not in (
+            self.all_steps()):
+          _write_atomic(self.best_path, json.dumps(
+              {"step": int(step), "metric": self.best_metric,
+               "value": value}))
+    except Exception as e:  # pylint: disable=broad-except
+      reason = storage.disk_fault(e)
+      if reason is None:
+        raise
+      self._drop_partial(step)
+      raise storage.storage_error(
+          f"saving checkpoint step {step}", self.directory, reason,
+          f"step {previous} stays restorable. Free space (or train in a "
+          "--workdir on another disk) and rerun the same command to resume "
+          f"from step {previous}" if previous is not None else
+          "no checkpoint was kept yet. Free space (or train in a --workdir "
+          "on another disk) and rerun the same command") from None
     if metrics is not None:
       # Nobody resolves `best` before process 0 has written it.
       _sync(f"evdg_best_json_{step}")
+
+  def _drop_partial(self, step: int) -> None:
+    """Removes what a failed save of `step` left (orbax's temporary folder,
+    a step folder without its commit marker), freeing the disk it holds."""
+    if jax.process_index() != 0:
+      return
+    for p in self.directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+      shutil.rmtree(p, ignore_errors=True)
+    if step not in self.all_steps():
+      shutil.rmtree(self.directory / str(step), ignore_errors=True)
 
   def _read(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
     """(state, meta) at `step`, verified; raises `_Unreadable(reason)`."""

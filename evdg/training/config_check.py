@@ -140,6 +140,7 @@ RULES: dict[str, Rule] = {
     "seed": integer(),
     "num_devices": integer(0),
     "progress": boolean,
+    "log.tensorboard": boolean,
     # Which sources exist is data_pipeline.sources' business (`extra`).
     "data.source": text,
     "data.npz_dir": text,
@@ -164,6 +165,8 @@ RULES: dict[str, Rule] = {
     "train.eval_every": integer(0),
     "train.checkpoint_every": integer(1),
     "train.keep_checkpoints": integer(1),
+    "train.peer_timeout_s": real(0.0, lo_open=True),
+    "train.prefetch": integer(0),
     "train.compute_dtype": one_of("float32", "bfloat16"),
     "optim.lr": real(0.0, lo_open=True),
     "optim.warmup_steps": integer(0),

@@ -26,7 +26,9 @@ import ml_collections
 import numpy as np
 import tqdm
 
+from evdg.core import errors
 from evdg.core import sensors
+from evdg.core import workdir_lock
 from evdg.data import input_pipeline
 from evdg.evaluation import results as results_lib
 from evdg.evaluation import streaming as evaluation
@@ -36,13 +38,15 @@ from evdg.training import checkpoint as ckpt_lib
 from evdg.training import config_check
 from evdg.training import metrics_log
 from evdg.training import optim
+from evdg.training import peers
 from evdg.training import sharding
 from evdg.training import state as train_state_lib
 from evdg.training import step as step_lib
 
 
-class NonFiniteLossError(RuntimeError):
-  """Training produced a non-finite loss; the last good checkpoint stays."""
+class NonFiniteLossError(errors.EvdgError, RuntimeError):
+  """Training produced a non-finite loss or gradient; the last good
+  checkpoint stays."""
 
 
 def mixture_of(config, sensor_names: bool = True
@@ -84,28 +88,46 @@ def restore_or_init(config, model, tx, height, width, ckpt, sampler,
 
 
 class _LossCheck:
-  """The losses of the steps since the last check, still on the device.
+  """The losses and gradient norms of the steps since the last check, still
+  on the device, with the sequences each step trained on.
 
   Reading a loss back waits for its step; collecting them and reading them
   all at a log or save point lets the host prepare the next batches while
   the device computes.
   """
 
-  def __init__(self):
-    self.pending: list[tuple[int, jax.Array]] = []
+  def __init__(self, optim_config):
+    self.optim = optim_config
+    self.pending: list[tuple[int, Any, list[str]]] = []
 
-  def add(self, step: int, loss: jax.Array) -> None:
-    self.pending.append((step, loss))
+  def add(self, step: int, metrics: dict, sequences: list[str]) -> None:
+    """Step `step` (1-based: the update that made state step `step`)
+    trained on `sequences` and gave `metrics`."""
+    self.pending.append((step, (metrics["train/total_loss"],
+                                metrics.get("train/l2_grads")), sequences))
 
   def check(self, ckpt: ckpt_lib.Checkpointer) -> None:
-    """Raises NonFiniteLossError for the first non-finite pending loss."""
-    values = jax.device_get([loss for _, loss in self.pending])
-    for (step, _), v in zip(self.pending, values):
-      if not math.isfinite(float(v)):
+    """Raises NonFiniteLossError for the first step whose loss or gradient
+    is not finite."""
+    values = jax.device_get([v for _, v, _ in self.pending])
+    for (step, _, seqs), (loss, grads) in zip(self.pending, values):
+      bad = [f"{name} {float(v)}" for name, v in (("loss", loss),
+                                                   ("gradient norm", grads))
+             if v is not None and not math.isfinite(float(v))]
+      if bad:
+        last = ckpt.latest_step()
+        lr = float(self.optim.lr)
+        clip = self.optim.get("clip_value", 0.0)
+        shown = ", ".join(seqs[:8]) + (", ..." if len(seqs) > 8 else "")
+        kept = (f"the last checkpoint, step {last} in {ckpt.directory}, is "
+                "from before it and stays" if last is not None else
+                "no checkpoint was saved yet")
         raise NonFiniteLossError(
-            f"non-finite loss {float(v)} at step {step}; stopping. The last "
-            f"good checkpoint is step {ckpt.latest_step()} in "
-            f"{ckpt.directory}.")
+            f"non-finite {' and '.join(bad)} at training step {step} "
+            f"(batch: {shown}); stopping before anything of it is "
+            f"written: {kept}. Lower the learning rate (optim.lr={lr:g}, "
+            f"e.g. --config.optim.lr={lr / 10:g}) or the gradient clip "
+            f"(optim.clip_value={clip:g}) and rerun to resume")
     self.pending = []
 
 
@@ -125,13 +147,18 @@ class _Run:
   batches: input_pipeline.BatchIterator
   writer: metrics_log.MetricsWriter
   log: Callable[..., Any]
+  watch: peers.PeerWatch
   # The in-step simulation (`make_sim_fn`) for a source of frames.
   sim_fn: Callable[..., Any] | None = None
   _val_src: Any = None
 
   def meta(self) -> dict:
-    """What a checkpoint stores beside the state."""
-    return {"sampler": self.sampler.state(), "mixture": list(self.names)}
+    """What a checkpoint stores beside the state: the sampler's position
+    after the batches trained on (a prefetcher's producer is further on)."""
+    sampler = (self.batches.consumed_state()
+               if isinstance(self.batches, input_pipeline.Prefetcher)
+               else self.sampler.state())
+    return {"sampler": sampler, "mixture": list(self.names)}
 
   def loop(self, state, start: int, step_fn) -> tuple[Any, dict]:
     """Steps `start`..`train.steps`; logs, validates and saves on the way.
@@ -140,7 +167,7 @@ class _Run:
       (final state, the last logged metrics).
     """
     tc = self.config.train
-    losses_seen = _LossCheck()
+    losses_seen = _LossCheck(self.config.optim)
     t_data, t_mark, last = 0.0, None, {}
     bar = tqdm.tqdm(total=tc.steps, initial=start,
                     disable=not self.config.progress, desc="train",
@@ -148,7 +175,7 @@ class _Run:
     try:
       for step in range(start, tc.steps):
         t0 = time.perf_counter()
-        _, host_batch = next(self.batches)
+        slots, host_batch = next(self.batches)
         batch = sharding.shard_batch(host_batch, self.mesh, tc.batch_size)
         if t_mark is not None:  # the first step includes compilation
           t_data += time.perf_counter() - t0
@@ -156,12 +183,15 @@ class _Run:
           sim, batch = self.sim_fn(state.sim, batch)
           state = state.replace(sim=sim)
         state, metrics = step_fn(state, batch)
-        losses_seen.add(step, metrics["train/total_loss"])
+        losses_seen.add(step + 1, metrics,
+                        [f"{s.config}/{s.sequence_id}@{s.start}"
+                         for s in slots])
         if t_mark is None:
           # Wait for the first step once: timing starts after the compile.
           jax.block_until_ready(metrics["train/total_loss"])
           t_mark = time.perf_counter()
         done = step + 1
+        self.watch.note_step(done)
         log_now = done % tc.log_every == 0 or done == tc.steps
         val_now = bool(tc.eval_every) and (done % tc.eval_every == 0
                                            or done == tc.steps)
@@ -191,7 +221,8 @@ class _Run:
     return state, last
 
   def validate(self, state) -> dict[str, float]:
-    """val/AP: the mean AP over the mixture's configurations (validation)."""
+    """val/AP: the mean AP over the mixture's configurations (validation),
+    and val/AP/<name> per configuration when there are several."""
     # A dataset may validate a mixture name on others ("randomized" draws
     # have no validation split: it is validated on S_train).
     names = tuple(getattr(self.data, "validation_names",
@@ -217,7 +248,9 @@ class _Run:
       ap = [got[i % n_proc, i] for i in range(len(names))]
       ap = [None if np.isnan(a) else float(a) for a in ap]
     aps = [a for a in ap if a is not None]
-    return {"val/AP": float(np.mean(aps)) if aps else 0.0}
+    per_config = {f"val/AP/{n}": a for n, a in zip(names, ap)
+                  if a is not None and len(names) > 1}
+    return {"val/AP": float(np.mean(aps)) if aps else 0.0, **per_config}
 
   def evaluate_at_end(self, state) -> dict | None:
     """The final evaluation on `eval.split` of the evaluated configurations;
@@ -285,6 +318,33 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   config_check.validate(config, sensor_names=data.names_are_sensors)
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
+  # One writer per workdir; a multi-process job's processes share it, and
+  # process 0 holds it for them.
+  owner = jax.process_index() == 0
+  if owner:
+    workdir_lock.acquire(workdir, "training")
+  watch = peers.PeerWatch(
+      workdir / "checkpoints",
+      timeout_s=config.train.get("peer_timeout_s", peers.TIMEOUT_S)).start()
+  try:
+    res = _train_and_evaluate(config, workdir, data, watch)
+  except BaseException as e:
+    # A collective that failed because a peer died raises here first: the
+    # watch then names that peer (and ends the process) instead.
+    watch.await_verdict()
+    watch.finish(error=e)
+    raise
+  finally:
+    if owner:
+      workdir_lock.release(workdir)
+  watch.finish()
+  return res
+
+
+def _train_and_evaluate(config, workdir: pathlib.Path, data,
+                        watch: peers.PeerWatch):
+  """`train_and_evaluate` once the config is checked and the workdir is
+  this process's."""
   names, weights = mixture_of(config, data.names_are_sensors)
   height, width = data.frame_size()
   # The input size is saved with the config: a restore needs no dataset.
@@ -312,9 +372,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   tx, schedule = optim.make_optimizer(config.optim, tc.steps)
   ckpt = ckpt_lib.Checkpointer(workdir, keep=tc.keep_checkpoints)
   run = _Run(config=config, workdir=workdir, data=data, names=names,
+             watch=watch,
              height=height, width=width, mesh=mesh, model=model, ckpt=ckpt,
              sampler=sampler, batches=batches,
-             writer=metrics_log.MetricsWriter(workdir),
+             writer=metrics_log.MetricsWriter(
+                 workdir, tensorboard=config.get("log", {}).get(
+                     "tensorboard", False)),
              log=logging.info if not config.progress else print,
              sim_fn=(step_lib.make_sim_fn(sim_geometry, config.data)
                      if sim_geometry is not None else None))
@@ -322,11 +385,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
     state, start = restore_or_init(config, model, tx, height, width, ckpt,
                                    sampler, mesh, sim_geometry)
     run.writer.truncate_after(start)
+    depth = int(tc.get("prefetch", 0))
+    if depth and jax.process_count() == 1:
+      # Batches are made in a thread while the device trains. Multi-process
+      # runs make them in step: `agree` is a collective of its own.
+      run.batches = input_pipeline.Prefetcher(batches, depth)
     step_fn = step_lib.jit_train_step(
         step_lib.make_train_step(config, model, tx, schedule, height, width), mesh,
         step_lib.state_shardings(state, mesh))
     state, last = run.loop(state, start, step_fn)
     res = run.evaluate_at_end(state) if config.eval.at_end else None
   finally:
+    if isinstance(run.batches, input_pipeline.Prefetcher):
+      run.batches.close()
     ckpt.close()
+    run.writer.close()
   return {"final_step": tc.steps, "train": last, "results": res}

@@ -1,8 +1,10 @@
 """Metrics as JSON lines in the workdir, plus the resolved config dump.
 
 One JSON object per logged step is appended to `workdir/metrics.jsonl`, e.g.
-`{"step": 100, "train/loss": 3.2, "train/lr": 1e-4}`. Plotting scripts and
-tests read it back with `read_metrics`.
+`{"step": 100, "train/loss": 3.2, "train/lr": 1e-4}`, and, with
+`tensorboard`, the same scalars to `workdir/tensorboard/`
+(`evdg.training.tensorboard`). Plotting scripts and tests read them back
+with `read_metrics` and `tensorboard.read_scalars`.
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ from typing import Any, Mapping
 
 import jax
 import numpy as np
+
+from evdg.core import storage
+from evdg.training import tensorboard as tb_lib
 
 
 def _plain(v):
@@ -31,18 +36,57 @@ class MetricsWriter:
   Only process 0 writes under multi-host training.
   """
 
-  def __init__(self, workdir: str | os.PathLike, filename="metrics.jsonl"):
+  def __init__(self, workdir: str | os.PathLike, filename="metrics.jsonl",
+               tensorboard: bool = False):
     self.path = pathlib.Path(workdir) / filename
     self.enabled = jax.process_index() == 0
+    self.tensorboard = None
     if self.enabled:
       self.path.parent.mkdir(parents=True, exist_ok=True)
+      if tensorboard:
+        self.tensorboard = tb_lib.ScalarWriter(workdir)
 
   def write(self, step: int, metrics: Mapping[str, Any]) -> None:
+    """Appends `{"step": step, **metrics}` (and the scalars to TensorBoard
+    when on)."""
     if not self.enabled:
       return
     row = {"step": int(step), **{k: _plain(v) for k, v in metrics.items()}}
-    with self.path.open("a") as f:
-      f.write(json.dumps(row) + "\n")
+    if self.tensorboard is not None:
+      self.tensorboard.write(step, {k: v for k, v in row.items()
+                                    if k != "step"})
+    line = (json.dumps(row) + "\n").encode()
+    size = self.path.stat().st_size if self.path.exists() else 0
+    try:
+      with self.path.open("ab") as f:
+        f.write(line)
+        f.flush()
+    except OSError as e:
+      reason = storage.disk_fault(e)
+      if reason is None:
+        raise
+      self._cut_to(size)
+      raise storage.storage_error(
+          f"writing step {step}'s metrics to {self.path.name}",
+          self.path.parent, reason,
+          f"{self.path.name} keeps its rows up to the step before. Free "
+          "space and rerun the same command to resume from the last "
+          "checkpoint") from None
+
+  def close(self) -> None:
+    """Flushes and closes the TensorBoard file (the JSON lines are written
+    whole at each call)."""
+    if self.tensorboard is not None:
+      self.tensorboard.close()
+      self.tensorboard = None
+
+  def _cut_to(self, size: int) -> None:
+    """Truncates the file back to `size` bytes (drops a partial row)."""
+    try:
+      with self.path.open("r+b") as f:
+        f.truncate(size)
+    except OSError:
+      pass  # read_metrics skips a partial trailing line anyway
 
   def truncate_after(self, step: int) -> None:
     """Drops rows with a step > `step` (after resuming from a checkpoint the
@@ -50,10 +94,22 @@ class MetricsWriter:
     if not self.enabled or not self.path.exists():
       return
     rows = read_metrics(self.path)
-    with self.path.open("w") as f:
-      for r in rows:
-        if r["step"] <= step:
-          f.write(json.dumps(r) + "\n")
+    keep = "".join(json.dumps(r) + "\n" for r in rows if r["step"] <= step)
+    # Through a temporary file: a failed write leaves the old rows whole.
+    tmp = self.path.with_name(self.path.name + ".tmp")
+    try:
+      tmp.write_text(keep)
+      os.replace(tmp, self.path)
+    except OSError as e:
+      reason = storage.disk_fault(e)
+      if reason is None:
+        raise
+      raise storage.storage_error(
+          f"rewriting {self.path.name}", self.path.parent, reason,
+          "the file is unchanged. Free space and rerun the same "
+          "command") from None
+    finally:
+      tmp.unlink(missing_ok=True)
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict]:

@@ -251,3 +251,72 @@ def test_in_step_needs_the_randomized_mixture_alone_and_one_device(kept):
     step_lib.check_in_step_devices(g, 2, 1)
   with pytest.raises(errors.ConfigError, match="one device"):
     step_lib.check_in_step_devices(g, 1, 2)
+
+
+# An in-step training run of `_config` in a process of its own: argv =
+# KEPT WORKDIR STEP_DELAY_S (each step waits that long first, so that a
+# test can kill the run while its prefetched batches wait in the queue).
+_IN_STEP_RUN = r"""
+import os, sys, time
+sys.path.insert(0, os.getcwd())
+import jax
+jax.config.update("jax_platforms", "cpu")
+jax.config.update("jax_disable_most_optimizations", True)
+from data_pipeline import sources
+from evdg.training import loop as train
+from evdg.training import step as step_lib
+from tests.data_pipeline.test_in_step import _config
+delay = float(sys.argv[3])
+jit_step = step_lib.jit_train_step
+def slow_step(*a, **k):
+  fn = jit_step(*a, **k)
+  def run(state, batch):
+    time.sleep(delay)
+    return fn(state, batch)
+  return run
+step_lib.jit_train_step = slow_step
+c = _config(sys.argv[1], True)
+c.train.steps = 8
+c.train.prefetch = 2
+train.train_and_evaluate(c, sys.argv[2], sources.from_config(c))
+"""
+
+
+# ~2-3 min on 2 cores (three runs in processes of their own): slow.
+@pytest.mark.slow
+def test_an_in_step_run_killed_mid_queue_resumes_to_the_same_losses(
+    kept, tmp_path):
+  """kill -9 of an in-step run after its step-4 checkpoint, with batches 5
+  to 7 made ahead in the prefetch queue: the checkpoint holds the sampler
+  state of the batches trained on, so the resumed run trains on batch 5
+  next and ends with the uninterrupted run's losses to the last digit."""
+  import signal  # pylint: disable=g-import-not-at-top
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  import time  # pylint: disable=g-import-not-at-top
+  from tests import processes  # pylint: disable=g-import-not-at-top
+
+  def start(wd, delay):
+    return subprocess.Popen(
+        [sys.executable, "-c", _IN_STEP_RUN, kept, str(wd), str(delay)],
+        cwd=processes.REPO, env=dict(processes.env(1),
+                                     JAX_COMPILATION_CACHE_DIR=str(
+                                         tmp_path / "cache")),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+  ref = start(tmp_path / "ref", 0.0)
+  processes.wait([ref], 600)
+  run = start(tmp_path / "run", 1.0)
+  ck = tmp_path / "run" / "checkpoints"
+  deadline = time.monotonic() + 600
+  while not (ck / "4").is_dir():
+    assert run.poll() is None, run.communicate()[1][-3000:]
+    assert time.monotonic() < deadline
+    time.sleep(0.05)
+  run.send_signal(signal.SIGKILL)
+  run.wait()
+  done = [int(p.name) for p in ck.iterdir() if p.name.isdigit()]
+  assert max(done) == 4, done  # killed before the run ended
+  processes.wait([start(tmp_path / "run", 0.0)], 600)
+  assert [s for s, _ in _losses(tmp_path / "run")] == list(range(1, 9))
+  assert _losses(tmp_path / "run") == _losses(tmp_path / "ref")
