@@ -16,7 +16,8 @@ faster than it) are printed next to each figure.
 
   ./run.sh bench models            # all rows
   ./run.sh bench models --quick    # RVT-T only, 2 repeats: checks it works
-  ./run.sh bench models --json     # + one JSON line: infer_ms, train_ms
+  ./run.sh bench models --json     # + one JSON line: infer_ms, train_ms,
+                                   # torch_reference_date
   ./run.sh bench models --platform=gpu
 """
 
@@ -196,7 +197,9 @@ def main(argv=None):
         f"after warm-up, allocator {runtime.active_allocator()}")
   infer = ["rvt_t"] if args.quick else list(INFER_REF)
   trains = ([("rvt_t", 128, 160)] if args.quick else list(TRAIN_REF))
-  out = {"infer_ms": {}, "train_ms": {}}
+  # The date of the PyTorch figures the printed targets come from: a
+  # reference from another sitting, not a same-sitting comparison.
+  out = {"infer_ms": {}, "train_ms": {}, "torch_reference_date": REF_DATE}
   for name in infer:
     ms, c = bench_inference(name, repeats)
     _row(f"inference {name} 256x320 b1", ms, c, INFER_REF[name])

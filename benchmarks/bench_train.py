@@ -12,12 +12,23 @@ preset's 90x160 (datasets 1.6.0 and 1.7.0) and at 180x320 (the size of datasets 
 
   ./run.sh bench train            # all rows, 6 timed steps each
   ./run.sh bench train --quick    # the default config, 2 timed steps
+  ./run.sh bench train --json     # stored events against in-step simulation
+
+--json times whole training runs instead (`python -m evdg.main`, the default
+CPU model, the smoke preset's data at the same 90x160, built once with kept
+frames under .cache/bench_data): the joint run on stored events and the
+randomized run that simulates its input in the step (`in_step`), in
+alternating rounds so that the machine's drift reaches both alike. Each
+run's frames/s is its own `perf/frames_per_s` (after the compiling step).
+It prints, last, {"joint_frames_per_s", "in_step_frames_per_s", "ratio",
+"step_ms": {"joint", "in_step"}, "rounds", "steps"} (medians over rounds).
 """
 
 from __future__ import annotations
 
 import statistics
 import time
+from typing import Any
 
 from absl import flags
 import jax
@@ -117,15 +128,80 @@ def time_row(arg, height, width, steps):
           "batch": f"{tc.batch_size}x{tc.seq_len}"}
 
 
+LOOP_RUNS = {
+    "joint": ["configs/joint.py:preset=smoke"],
+    "in_step": ["configs/randomized.py:preset=smoke,in_step",
+                "--config.randomize.validate_on=base"],
+}
+
+
+def loop_runs(steps: int, rounds: int, data_dir: str, log=print
+              ) -> dict[str, Any]:
+  """Times the joint and the in-step training runs, `rounds` times each in
+  alternation, `steps` steps a run; returns the --json record."""
+  import json  # pylint: disable=g-import-not-at-top
+  import os  # pylint: disable=g-import-not-at-top
+  import subprocess  # pylint: disable=g-import-not-at-top
+  import sys  # pylint: disable=g-import-not-at-top
+  import tempfile  # pylint: disable=g-import-not-at-top
+  from data_pipeline import generate  # pylint: disable=g-import-not-at-top
+  from evdg.core import sensors  # pylint: disable=g-import-not-at-top
+  generate.run("smoke", list(sensors.TRAIN_SET), data_dir,
+               progress=False, keep_frames=True)
+  fps: dict[str, list[float]] = {k: [] for k in LOOP_RUNS}
+  batch = None
+  with tempfile.TemporaryDirectory() as tmp:
+    for r in range(rounds):
+      for name, args in LOOP_RUNS.items():
+        wd = os.path.join(tmp, f"{name}_{r}")
+        cmd = [sys.executable, "-m", "evdg.main", f"--config={args[0]}",
+               *args[1:], f"--workdir={wd}", f"--config.train.steps={steps}",
+               f"--config.data.data_dir={data_dir}",
+               "--config.data.build_if_missing=false",
+               "--config.train.eval_every=0", "--config.eval.at_end=false",
+               f"--config.train.checkpoint_every={steps}",
+               f"--config.train.log_every={steps}", "--config.progress=false"]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        with open(os.path.join(wd, "metrics.jsonl")) as f:
+          last = [json.loads(line) for line in f][-1]
+        with open(os.path.join(wd, "config.json")) as f:
+          tc = json.load(f)["train"]
+        batch = tc["batch_size"] * tc["seq_len"]
+        fps[name].append(last["perf/frames_per_s"])
+        log(f"round {r + 1}/{rounds} {name:>8}: "
+            f"{fps[name][-1]:6.1f} frames/s", flush=True)
+  med = {k: statistics.median(v) for k, v in fps.items()}
+  return {"joint_frames_per_s": med["joint"],
+          "in_step_frames_per_s": med["in_step"],
+          "ratio": med["in_step"] / med["joint"],
+          "step_ms": {k: 1e3 * batch / v for k, v in med.items()},
+          "rounds": rounds, "steps": steps,
+          "allocator": runtime.active_allocator(),
+          "all_frames_per_s": fps}
+
+
 FLAGS = flags.FlagValues()
 flags.DEFINE_bool("quick", False, "the first row, 2 steps", flag_values=FLAGS)
-flags.DEFINE_integer("steps", 0, "timed steps (default 6, 2 with --quick)",
+flags.DEFINE_integer("steps", 0, "timed steps (default 6, 2 with --quick; "
+                     "with --json: steps per run, default 150)",
                      flag_values=FLAGS)
+flags.DEFINE_bool("json", False, "time the joint and in-step training runs "
+                  "instead; print their JSON record last", flag_values=FLAGS)
+flags.DEFINE_integer("rounds", 2, "with --json: runs of each kind",
+                     flag_values=FLAGS)
+flags.DEFINE_string("data_dir", ".cache/bench_data", "with --json: where "
+                    "the smoke dataset (with kept frames) is built once",
+                    flag_values=FLAGS)
 
 
 def main(argv=None):
   cli.parse(FLAGS, argv, prog="benchmarks/bench_train.py", doc=__doc__)
   args = FLAGS
+  if args.json:
+    import json  # pylint: disable=g-import-not-at-top
+    rec = loop_runs(args.steps or 150, args.rounds, args.data_dir)
+    print(json.dumps(rec))
+    return
   steps = args.steps or (2 if args.quick else 6)
   rows = ROWS[:1] if args.quick else ROWS
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}, median of "

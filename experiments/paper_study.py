@@ -236,7 +236,7 @@ def _write_record(workdir, wall_s: float, invocations: int,
       "wall_s": wall_s, "complete": complete, "invocations": invocations,
       "finished" if complete else "updated":
           time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-      "cpu": _cpu_name(), "cores": os.cpu_count()}))
+      "cpu": _cpu_name(), "isa": _cpu_isa(), "cores": os.cpu_count()}))
   tmp.replace(wd / RUN_TIME_FILE)  # atomic: a kill never leaves half a file
 
 
@@ -376,6 +376,18 @@ def _cpu_name() -> str:
     pass
   import platform  # pylint: disable=g-import-not-at-top
   return platform.processor() or "unknown"
+
+
+@functools.cache
+def _cpu_isa() -> str:
+  """"AVX-512" or "AVX2" (or "other"): the vector instructions XLA compiles
+  for here, which move a run's numbers by about a point."""
+  try:
+    flags = pathlib.Path("/proc/cpuinfo").read_text().split()
+  except OSError:
+    return "other"
+  return ("AVX-512" if "avx512f" in flags else
+          "AVX2" if "avx2" in flags else "other")
 
 
 def time_summary(times: dict[str, float | None]) -> str:
@@ -528,15 +540,51 @@ def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
       md += (f"\n### {a.capitalize()} − {b}, set-average AP (points; mean "
              "± sample std over seeds)\n\n"
              + study_stats.versus_table(vrows, a, b) + "\n")
-  part = {"units": "AP points (COCO AP x 100)",
+  differences, found = study_stats.record_rows(rows)
+  part = {"units": "AP points (COCO AP x 100) in differences, findings "
+                   "and summary; AP as fractions in runs",
           "bootstrap": {"n_boot": n_boot, "seed": boot_seed,
                         "level": study_stats.LEVEL,
                         "resampled": boot.resampled, "note": boot.note},
           "flat_tolerance": tolerance,
           "summary": study_stats.seed_summary(ap),
-          "differences": diffs, "findings": rows,
+          "differences": differences, "findings": found,
+          "verdicts": {v: sum(r["verdict"] == v for r in found
+                              if r["paper"] is not None)
+                       for v in study_stats.VERDICTS},
+          "joint_static": diffs, "finding_rows": rows,
           **{k: v for k, v in versus.items() if v}}
   return md, part
+
+
+def run_records(groups: dict[str, dict[int, str]]) -> list[dict[str, Any]]:
+  """One record per run: model, seed, steps, the CPU it trained on, and
+  per configuration its AP and AP50 (fractions, from results.json)."""
+  from evdg.evaluation import results as results_lib  # pylint: disable=g-import-not-at-top
+  out = []
+  for model, by_seed in groups.items():
+    for seed, wd in sorted(by_seed.items()):
+      res = results_lib.load_results(wd)
+      rec = _read_record(wd) or {}
+      out.append({
+          "model": model, "seed": int(seed), "workdir": str(wd),
+          "steps": res.get("meta", {}).get("steps"),
+          "cpu": rec.get("cpu"), "isa": rec.get("isa"),
+          "per_config": {c: {"AP": m.get("AP"), "AP50": m.get("AP50")}
+                         for c, m in res["per_config"].items()}})
+  return out
+
+
+def test_scenes(records) -> int | None:
+  """The number of test scenes the runs were evaluated on: the distinct
+  scenes of the first run's E_base records (None without records)."""
+  for by_seed in (records or {}).values():
+    for per_config in by_seed.values():
+      rec = per_config.get("base")
+      if rec is not None:
+        return len({study_stats.scene_key(sid, "base")
+                    for sid in rec.sequence_id})
+  return None
 
 
 def write_study(workdirs: Sequence[str], base, preset: str,
@@ -606,15 +654,12 @@ def write_study(workdirs: Sequence[str], base, preset: str,
                f"![{pathlib.Path(p).stem}](figures/{pathlib.Path(p).name})"
                for p in pngs) + "\n")
   (base / "study.md").write_text(md)
-  runs = {m: {str(k): {"workdir": wd,
-                       "AP": {c: None if v is None else 100 * v
-                              for c, v in ap[m][k].items()}}
-              for k, wd in sorted(by_seed.items())}
-          for m, by_seed in groups.items()}
   (base / "study.json").write_text(json.dumps(dict({
-      "preset": preset, "workdirs": [str(w) for w in workdirs],
+      "preset": preset, "test_scenes": test_scenes(records),
+      "workdirs": [str(w) for w in workdirs],
       "seeds": n_seeds, "run_seconds": times or {},
-      "figures": [str(p) for p in pngs], "runs": runs}, **stats), indent=2))
+      "figures": [str(p) for p in pngs], "runs": run_records(groups)},
+                                                 **stats), indent=2))
   return md
 
 

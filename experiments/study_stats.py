@@ -419,12 +419,14 @@ def findings(ap, boot: Bootstrap | None, tolerance: float = FLAT_TOLERANCE,
   """
   rows = []
 
-  def add(finding, label, stat, paper, paper_text, verdict_fn, configs):
-    # paper: the paper's difference, None for models the paper lacks.
+  def add(finding, label, stat, paper, paper_text, verdict_fn, configs,
+          **which):
+    # paper: the paper's difference, None for models the paper lacks;
+    # which: the models compared (a - b) and the test set, for pairs.
     e = estimate(stat, ap, boot, level)
     rows.append(dict(finding=finding, label=label, paper=paper,
                      paper_text=paper_text, configs=list(configs),
-                     verdict=verdict_fn(e["lo"], e["hi"]), **e))
+                     verdict=verdict_fn(e["lo"], e["hi"]), **e, **which))
 
   for bb in ("rvt", "ssms"):
     st = f"{bb}_static"
@@ -472,8 +474,45 @@ def findings(ap, boot: Bootstrap | None, tolerance: float = FLAT_TOLERANCE,
         paper, text = None, "not in the paper"
       add(finding, f"{what}: S_test^{k} average{part}",
           set_average(a, cfgs) - set_average(b, cfgs), paper, text,
-          lambda lo, hi: sign_verdict(lo, hi, 1), cfgs)
+          lambda lo, hi: sign_verdict(lo, hi, 1), cfgs, a=a, b=b,
+          test_set=str(k))
   return rows
+
+
+def difference_kind(a: str, b: str) -> dict[str, str]:
+  """The record's name of the difference a - b of two study models:
+  {"kind": "joint-static", "backbone": "rvt"}, {"kind": "ssms-rvt",
+  "training": "joint"}, {"kind": "randomized-joint", "backbone": ...}."""
+  (ba, ta), (bb, tb) = a.split("_", 1), b.split("_", 1)
+  if ba == bb:
+    return {"kind": f"{ta}-{tb}", "backbone": ba}
+  return {"kind": f"{ba}-{bb}", "training": ta}
+
+
+def record_rows(rows: Sequence[Mapping[str, Any]]
+                ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+  """(differences, findings) of the study's machine-readable record from
+  `findings` rows: every set-average difference of two models as
+  {kind, backbone | training, test_set, mean, ci: [lo, hi], paper}, and
+  every finding as {finding, paper, verdict, mean, ci, label} (points;
+  `paper` None where the paper has no such models)."""
+  diffs, found = [], []
+  for r in rows:
+    ci = [r["lo"], r["hi"]]
+    if "a" in r:
+      diffs.append({**difference_kind(r["a"], r["b"]),
+                    "test_set": r["test_set"], "mean": r["value"], "ci": ci,
+                    "paper": r["paper"], "configs": r["configs"]})
+    found.append({"finding": r["label"], "kind": r["finding"],
+                  "paper": r["paper"], "verdict": r["verdict"],
+                  "mean": r["value"], "ci": ci})
+  return diffs, found
+
+
+def half_width(ci: Sequence[float | None]) -> float | None:
+  """Half the width of an interval [lo, hi] (None if either is None)."""
+  lo, hi = ci
+  return None if lo is None or hi is None else (hi - lo) / 2
 
 
 def versus(ap, boot: Bootstrap | None, a: str, b: str,

@@ -364,18 +364,28 @@ def test_study_with_seeds_reports_error_bars(tmp_path):
   meta = json.loads((tmp_path / "study.json").read_text())
   assert meta["seeds"] == 2 and meta["units"].startswith("AP points")
   assert meta["bootstrap"]["resampled"] == "sequences+seeds"
-  assert set(meta["runs"]) == set(paper_study_models())
-  assert set(meta["runs"]["rvt_joint"]) == {"0", "1"}
-  assert meta["runs"]["rvt_joint"]["1"]["AP"]["base"] == pytest.approx(
-      100 * results.load_results(wds[3])["per_config"]["base"]["AP"])
-  rows = {r["label"]: r for r in meta["findings"]}
+  # The machine-readable record: runs (AP as fractions), differences and
+  # findings (points) with intervals.
+  runs = {(r["model"], r["seed"]): r for r in meta["runs"]}
+  assert {m for m, _ in runs} == set(paper_study_models())
+  assert {k for m, k in runs if m == "rvt_joint"} == {0, 1}
+  assert runs["rvt_joint", 1]["per_config"]["base"]["AP"] == pytest.approx(
+      results.load_results(wds[3])["per_config"]["base"]["AP"])
+  assert set(runs["rvt_joint", 1]["per_config"]["base"]) == {"AP", "AP50"}
+  assert meta["test_scenes"] == 8
+  rows = {r["finding"]: r for r in meta["findings"]}
   # Joint finds one more sequence everywhere: joint > static agrees
   # wherever the interval clears 0.
   j4 = rows["RVT joint > static: S_test^4 average, ours over E12"]
-  assert j4["value"] > 0 and j4["verdict"] in ("agrees", "inconclusive")
+  assert j4["mean"] > 0 and j4["verdict"] in ("agrees", "inconclusive")
+  assert j4["ci"][0] <= j4["mean"] <= j4["ci"][1] and j4["paper"] is not None
   assert {r["verdict"] for r in meta["findings"]} <= set(
       ("agrees", "disagrees", "inconclusive"))
-  d = meta["differences"][0]
+  kinds = {(d["kind"], d.get("backbone", d.get("training")), d["test_set"])
+           for d in meta["differences"]}
+  assert ("joint-static", "rvt", "4") in kinds
+  assert ("ssms-rvt", "joint", "1") in kinds
+  d = meta["joint_static"][0]
   assert d["backbone"] == "rvt" and d["test_set"] == "1"
   assert d["difference"]["lo"] <= d["difference"]["value"] <= (
       d["difference"]["hi"])
@@ -499,7 +509,10 @@ def test_study_with_randomized_models_compares_them(tmp_path):
   assert "| not in the paper |" in md
   meta = json.loads((tmp_path / "study.json").read_text())
   assert [r["a"] for r in meta["randomized_vs_joint"]] == ["rvt_randomized"] * 2
-  assert "rvt_randomized" in meta["runs"]
+  assert "rvt_randomized" in {r["model"] for r in meta["runs"]}
+  assert ("randomized-joint", "rvt", "1") in {
+      (d["kind"], d["backbone"], d["test_set"]) for d in meta["differences"]
+      if "backbone" in d}
 
 
 def test_verdict_counts_keep_rows_without_a_paper_figure_apart():

@@ -26,7 +26,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 # of a 2-process job: argv = WORKDIR ADDRESS PROCESS_ID STEP_DELAY_S. Each
 # step waits STEP_DELAY_S first, so that a test can kill a process mid-run.
 _PEER = r"""
-import os, sys, time
+import os, sys
 sys.path.insert(0, os.getcwd())
 import jax
 jax.config.update("jax_platforms", "cpu")
@@ -34,19 +34,11 @@ jax.config.update("jax_disable_most_optimizations", True)
 from configs import joint
 from evdg.training import loop as train
 from evdg.training import sharding
-from evdg.training import step as step_lib
 from tests import in_memory_data
 from tests.test_train import SMOKE_CONFIGS
 assert sharding.initialize_distributed("", sys.argv[2], 2, int(sys.argv[3]))
-delay = float(sys.argv[4])
-jit_step = step_lib.jit_train_step
-def slow_step(*a, **k):
-  fn = jit_step(*a, **k)
-  def run(state, batch):
-    time.sleep(delay)
-    return fn(state, batch)
-  return run
-step_lib.jit_train_step = slow_step
+from tests import slow_steps
+slow_steps.install(float(sys.argv[4]))
 data = in_memory_data.dataset(SMOKE_CONFIGS)
 c = joint.get_config("smoke")
 c.data.build_if_missing = False
@@ -282,7 +274,7 @@ def test_a_live_owner_is_refused_and_a_dead_ones_lock_taken_over(tmp_path):
     msg = str(e.value)
     assert "\n" not in msg
     assert f"{tmp_path} is in use by process {holder.pid} on " in msg, msg
-    assert f"(training since " in msg and f"kill {holder.pid}" in msg, msg
+    assert "(training since " in msg and f"kill {holder.pid}" in msg, msg
   finally:
     holder.kill()  # SIGKILL: no cleanup runs; the kernel drops the lock
     holder.wait()

@@ -257,24 +257,16 @@ def test_in_step_needs_the_randomized_mixture_alone_and_one_device(kept):
 # KEPT WORKDIR STEP_DELAY_S (each step waits that long first, so that a
 # test can kill the run while its prefetched batches wait in the queue).
 _IN_STEP_RUN = r"""
-import os, sys, time
+import os, sys
 sys.path.insert(0, os.getcwd())
 import jax
 jax.config.update("jax_platforms", "cpu")
 jax.config.update("jax_disable_most_optimizations", True)
 from data_pipeline import sources
 from evdg.training import loop as train
-from evdg.training import step as step_lib
 from tests.data_pipeline.test_in_step import _config
-delay = float(sys.argv[3])
-jit_step = step_lib.jit_train_step
-def slow_step(*a, **k):
-  fn = jit_step(*a, **k)
-  def run(state, batch):
-    time.sleep(delay)
-    return fn(state, batch)
-  return run
-step_lib.jit_train_step = slow_step
+from tests import slow_steps
+slow_steps.install(float(sys.argv[3]))
 c = _config(sys.argv[1], True)
 c.train.steps = 8
 c.train.prefetch = 2
