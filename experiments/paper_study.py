@@ -541,6 +541,14 @@ def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
              "± sample std over seeds)\n\n"
              + study_stats.versus_table(vrows, a, b) + "\n")
   differences, found = study_stats.record_rows(rows)
+  parts = (study_stats.decomposition(ap, records, rows, n_boot, boot_seed,
+                                     log=log)
+           if boot.resampled == "sequences+seeds" else [])
+  if parts:
+    md += ("\n### Where the interval width comes from (half-widths, AP "
+           "points)\n\nThe same bootstrap with the test scenes held fixed "
+           "(seeds alone) and with every seed kept once (scenes alone).\n\n"
+           + study_stats.decomposition_table(parts) + "\n")
   part = {"units": "AP points (COCO AP x 100) in differences, findings "
                    "and summary; AP as fractions in runs",
           "bootstrap": {"n_boot": n_boot, "seed": boot_seed,
@@ -553,6 +561,7 @@ def error_bars(ap, records, n_boot: int = 1000, boot_seed: int = 0,
                               if r["paper"] is not None)
                        for v in study_stats.VERDICTS},
           "joint_static": diffs, "finding_rows": rows,
+          "decomposition": parts,
           **{k: v for k, v in versus.items() if v}}
   return md, part
 

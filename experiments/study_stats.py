@@ -60,6 +60,7 @@ DROP_CONFIGS = ("e3", "e7", "e9")  # threshold 1.0, FoV 45 deg, FoV 160 deg
 FLAT_CONFIGS = ("e4", "e5", "e6")  # refractory 10 / 25 / 50 ms
 FLAT_TOLERANCE = 2.0  # AP points: "flat" = the interval inside +-this
 LEVEL = 0.95
+RESAMPLE = ("both", "seeds", "scenes")
 VERDICTS = ("agrees", "disagrees", "inconclusive")
 
 
@@ -238,7 +239,7 @@ def check_records(ap, records) -> str:
 def bootstrap_ap(ap: Mapping[str, Mapping[Any, Mapping[str, Any]]],
                  records: Mapping[str, Mapping[Any, Mapping[str, Any]]]
                  | None = None, n_boot: int = 1000, seed: int = 0,
-                 log=lambda *_: None) -> Bootstrap:
+                 log=lambda *_: None, resample: str = "both") -> Bootstrap:
   """Bootstrap resamples of every model's per-configuration AP.
 
   Args:
@@ -252,16 +253,23 @@ def bootstrap_ap(ap: Mapping[str, Mapping[Any, Mapping[str, Any]]],
     seed: generator seed (the result is a deterministic function of the
       inputs and this seed).
     log: progress messages.
+    resample: "both" (test scenes and seeds), "seeds" (every scene kept
+      once) or "scenes" (every seed kept once): the last two split an
+      interval into what each source of variation contributes.
 
   Returns:
     A Bootstrap over each model's `common_configs`.
   """
   if n_boot < 1:
     raise ValueError(f"n_boot must be >= 1, got {n_boot}")
+  if resample not in RESAMPLE:
+    raise ValueError(f"resample must be one of {RESAMPLE}, got {resample!r}")
   rng = np.random.default_rng(seed)
   models = list(ap)
   configs = {m: common_configs(ap, m) for m in models}
   note = check_records(ap, records)
+  if resample == "seeds":
+    note = note or "scenes held fixed (the seed part of the interval)"
   use_records = not note
   counts = seq_ids = None
   paired = True
@@ -287,7 +295,9 @@ def bootstrap_ap(ap: Mapping[str, Mapping[Any, Mapping[str, Any]]],
   out = {}
   for m in models:
     seeds = sorted(ap[m])
-    draws = rng.integers(0, len(seeds), (n_boot, len(seeds)))
+    draws = (np.tile(np.arange(len(seeds)), (n_boot, 1))
+             if resample == "scenes" else
+             rng.integers(0, len(seeds), (n_boot, len(seeds))))
     seed_counts = np.stack([np.bincount(d, minlength=len(seeds))
                             for d in draws])  # [B, n_seeds]
     per_seed = np.zeros((len(seeds), n_boot, len(configs[m])))
@@ -305,7 +315,8 @@ def bootstrap_ap(ap: Mapping[str, Mapping[Any, Mapping[str, Any]]],
     w = seed_counts.T[:, :, None].astype(np.float64)  # [n_seeds, B, 1]
     total = np.where(w > 0, w * per_seed, 0.0).sum(axis=0)
     out[m] = 100 * total / len(seeds)
-  several_seeds = max((len(ap[m]) for m in models), default=1) > 1
+  several_seeds = (max((len(ap[m]) for m in models), default=1) > 1
+                   and resample != "scenes")
   resampled = "+".join(x for x, on in (("sequences", use_records),
                                        ("seeds", several_seeds)) if on)
   return Bootstrap(ap=out, configs=configs, resampled=resampled or "none",
@@ -513,6 +524,56 @@ def half_width(ci: Sequence[float | None]) -> float | None:
   """Half the width of an interval [lo, hi] (None if either is None)."""
   lo, hi = ci
   return None if lo is None or hi is None else (hi - lo) / 2
+
+
+def decomposition(ap, records, rows, n_boot: int = 1000, seed: int = 0,
+                  level: float = LEVEL, log=lambda *_: None
+                  ) -> list[dict[str, Any]]:
+  """How much of each difference's interval the seeds and the test scenes
+  make: the half-width with both resampled (`rows`, from `findings`), with
+  the seeds alone (scenes fixed) and with the scenes alone (seeds fixed),
+  and the seeds' share of the two parts' variance (half-width squared).
+
+  Returns:
+    One row per difference row of `findings`: its record name
+    (`difference_kind`), test_set, and half-widths `both`, `seeds`,
+    `scenes` (points; None where undefined) and `seed_share` in [0, 1].
+  """
+  parts = {}
+  for mode in ("seeds", "scenes"):
+    boot = bootstrap_ap(ap, records, n_boot, seed, log=log, resample=mode)
+    parts[mode] = {r["label"]: r for r in findings(ap, boot, level=level)
+                   if "a" in r}
+  out = []
+  for r in rows:
+    if "a" not in r:
+      continue
+    hw = {"both": half_width([r["lo"], r["hi"]])}
+    for mode, by_label in parts.items():
+      q = by_label.get(r["label"])
+      hw[mode] = None if q is None else half_width([q["lo"], q["hi"]])
+    share = None
+    if hw["seeds"] is not None and hw["scenes"] is not None and (
+        hw["seeds"] + hw["scenes"] > 0):
+      share = hw["seeds"] ** 2 / (hw["seeds"] ** 2 + hw["scenes"] ** 2)
+    out.append({**difference_kind(r["a"], r["b"]), "test_set": r["test_set"],
+                **hw, "seed_share": share})
+  return out
+
+
+def decomposition_table(rows: list[dict[str, Any]]) -> str:
+  """Markdown of `decomposition`."""
+  def f(v):
+    return "–" if v is None else f"±{v:.2f}"
+  lines = ["| difference | test set | interval | seeds alone | scenes alone "
+           "| seeds' share of the variance |", "|---|---|---|---|---|---|"]
+  for r in rows:
+    who = r.get("backbone", r.get("training"))
+    share = "–" if r["seed_share"] is None else f"{100 * r['seed_share']:.0f} %"
+    lines.append(f"| {r['kind']} ({who}) | S_test^{r['test_set']} | "
+                 f"{f(r['both'])} | {f(r['seeds'])} | {f(r['scenes'])} | "
+                 f"{share} |")
+  return "\n".join(lines)
 
 
 def versus(ap, boot: Bootstrap | None, a: str, b: str,

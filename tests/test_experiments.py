@@ -385,6 +385,13 @@ def test_study_with_seeds_reports_error_bars(tmp_path):
            for d in meta["differences"]}
   assert ("joint-static", "rvt", "4") in kinds
   assert ("ssms-rvt", "joint", "1") in kinds
+  # Each interval split into its seed and scene parts.
+  assert "### Where the interval width comes from" in md
+  parts = meta["decomposition"]
+  assert len(parts) == len(meta["differences"])
+  for r in parts:
+    assert r["both"] is not None and r["seeds"] is not None
+    assert r["scenes"] is not None and 0 <= r["seed_share"] <= 1
   d = meta["joint_static"][0]
   assert d["backbone"] == "rvt" and d["test_set"] == "1"
   assert d["difference"]["lo"] <= d["difference"]["value"] <= (

@@ -350,3 +350,28 @@ def test_randomized_models_are_compared_with_joint_and_static():
   for r in found:
     assert r["paper"] is None and r["paper_text"] == "not in the paper"
     assert r["verdict"] == "agrees"
+
+
+def test_the_interval_splits_into_its_seed_and_scene_parts():
+  """resample='seeds' holds the scenes fixed (the AP of each seed as
+  evaluated), 'scenes' keeps every seed once: two seeds that differ while
+  their scenes agree leave all the width to the seeds, and the reverse."""
+  n_seq, fps = 4, 3
+  ap_good, good = _records(n_seq, fps, lambda s: True)
+  ap_half, half = _records(n_seq, fps, lambda s: s < 2)
+  ap = {"m": {0: {"base": ap_good}, 1: {"base": ap_half}}}
+  recs = {"m": {0: {"base": good}, 1: {"base": half}}}
+  both = st.bootstrap_ap(ap, recs, n_boot=400, seed=0)
+  seeds = st.bootstrap_ap(ap, recs, n_boot=400, seed=0, resample="seeds")
+  scenes = st.bootstrap_ap(ap, recs, n_boot=400, seed=0, resample="scenes")
+  assert (both.resampled, seeds.resampled, scenes.resampled) == (
+      "sequences+seeds", "seeds", "sequences")
+  assert "scenes held fixed" in seeds.note
+  # Seeds alone: each draw is a mean of the two seeds' own APs.
+  assert set(np.round(seeds.ap["m"][:, 0], 6)) <= {
+      round(100 * ap_good, 6), round(100 * ap_half, 6),
+      round(50 * (ap_good + ap_half), 6)}
+  # Scenes alone: both seeds in every draw, only the scenes vary.
+  assert np.ptp(scenes.ap["m"][:, 0]) > 0
+  with pytest.raises(ValueError, match="resample must be one of"):
+    st.bootstrap_ap(ap, recs, n_boot=5, resample="configs")
