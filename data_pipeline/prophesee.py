@@ -1,5 +1,12 @@
 """Prophesee Gen1 / 1 Mpx (`*_td.dat` + `*_bbox.npy`) -> dataset examples.
 
+The event file may be of any format `evdg.events.io.open_events` reads:
+`FILE_td.dat`, or the same recording as `FILE_td.raw` (EVT 2.0 / 3.0),
+`FILE_td.h5` / `.hdf5` or `FILE_td.aedat4` next to `FILE_bbox.npy`; the
+same events give the same examples. DAT files are read as before
+(memory-mapped, `repair='clip_time'` available); the others in one
+streaming pass over the file, the label windows cut from it in order.
+
 One example per label frame (`data_pipeline/schema.py`): the events of the
 50 ms window ending at the label time and the boxes of that time, after RVT's
 label filters (docs/events.md, "Real data formats"):
@@ -228,13 +235,37 @@ def downsample_events(ev: np.ndarray, mode: str = "decimate") -> np.ndarray:
   return out
 
 
+# Event file suffixes of a recording (`<name>_td<suffix>`).
+EVENT_SUFFIXES = (".dat", ".raw", ".h5", ".hdf5", ".aedat4")
+
+
 def sequence_name(dat_path: os.PathLike | str) -> str:
-  """`.../<name>_td.dat` -> `<name>`."""
+  """`.../<name>_td.dat` (or `.raw`, `.h5`, `.hdf5`, `.aedat4`) ->
+  `<name>`."""
   stem = pathlib.Path(dat_path).name
-  for suffix in ("_td.dat", ".dat"):
-    if stem.endswith(suffix):
-      return stem[: -len(suffix)]
+  for ext in EVENT_SUFFIXES:
+    for suffix in ("_td" + ext, ext):
+      if stem.endswith(suffix):
+        return stem[: -len(suffix)]
   return stem
+
+
+def _label_windows(events_file, t0s: np.ndarray, t1s: np.ndarray):
+  """The events of windows [t0s[k], t1s[k]) (both non-decreasing) from one
+  front-to-back pass over an `EventFile`; yields EVENT_DTYPE per window."""
+  blocks = events_file.chunks()
+  buf = np.zeros(0, EVENT_DTYPE)
+  done = False
+  for t0, t1 in zip(t0s, t1s):
+    buf = buf[int(np.searchsorted(buf["t"], t0, "left")):]
+    while not done and (not buf.size or buf["t"][-1] < t1):
+      nxt = next(blocks, None)
+      if nxt is None:
+        done = True
+      else:
+        nxt = nxt[int(np.searchsorted(nxt["t"], t0, "left")):]
+        buf = np.concatenate([buf, nxt]) if buf.size else nxt
+    yield buf[:int(np.searchsorted(buf["t"], t1, "left"))].copy()
 
 
 def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
@@ -248,7 +279,7 @@ def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
   """Converts one (`*_td.dat`, `*_bbox.npy`) pair into schema examples.
 
   Args:
-    dat_path: the event file.
+    dat_path: the event file: DAT, or any format `evio.open_events` reads.
     bbox_path: the box file (either field spelling).
     spec: a `DatasetSpec` or 'gen1' / 'gen4'.
     split: 'train' | 'val' | 'test' (train enables the huge-box filter).
@@ -257,7 +288,8 @@ def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
     downsample: halve the resolution (1 Mpx as RVT trains it).
     downsample_mode: 'decimate' | 'pool' (module docstring).
     inclusive_end: RVT's inclusive window end (module docstring).
-    repair: passed to `read_dat` ('clip_time' = RVT's running max).
+    repair: passed to `read_dat` ('clip_time' = RVT's running max; DAT
+      files only).
     sequence_id: default: `<dataset>/<name>`.
 
   Returns:
@@ -280,11 +312,21 @@ def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
   label_t = np.unique(boxes["t"])
   if frames == "rvt":
     label_t = rvt_label_times(label_t, spec)
+  if repair not in (None, "clip_time"):
+    raise ValueError(f"repair must be None or 'clip_time', got {repair!r}")
+  if evio.detect_format(dat_path) != "dat":
+    if repair is not None:
+      raise ValueError(f"{dat_path}: repair='clip_time' is for DAT files; "
+                       "other formats are read strictly")
+    with evio.open_events(dat_path, width=spec.width,
+                          height=spec.height) as f:
+      return _examples(f, dat_path, boxes, label_t, spec, split=split,
+                       window_us=window_us, downsample=downsample,
+                       downsample_mode=downsample_mode,
+                       inclusive_end=inclusive_end, sequence_id=sequence_id)
   dat = evio.DatFile(dat_path, width=spec.width, height=spec.height)
   if repair == "clip_time":
     t_all = np.maximum.accumulate(dat.times())
-  elif repair is not None:
-    raise ValueError(f"repair must be None or 'clip_time', got {repair!r}")
   name = sequence_name(dat_path)
   seq_id = sequence_id or f"{spec.name}/{name}"
   h, w = spec.height, spec.width
@@ -305,16 +347,47 @@ def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
       ev = dat.decode(i0, i1)
       if 0 < i1 < dat.num_events:
         dat.check_times(dat.times(i1 - 1, i1 + 1), i1 - 1)
-    fb = filtered[f_lo[k]:f_hi[k]]
-    xywh = np.stack([fb[c] for c in "xywh"], -1).astype(np.float32)
-    if downsample:
-      ev = downsample_events(ev, downsample_mode)
-      xywh = xywh * np.float32(0.5)
-    examples.append(schema.make_example(
-        events=ev, boxes=xywh, labels=fb["class_id"].astype(np.int32),
-        track_ids=fb["track_id"].astype(np.int32), config=spec.name,
-        town=-1, route=-1, sequence_id=seq_id, frame_index=k,
-        t_start_us=t0, t_end_us=t1, height=h, width=w))
+    examples.append(_example(ev, filtered[f_lo[k]:f_hi[k]], spec, seq_id,
+                             k, t0, t1, (h, w), downsample, downsample_mode))
+  return examples
+
+
+def _example(ev, fb, spec: DatasetSpec, seq_id: str, k: int, t0: int,
+             t1: int, hw: tuple[int, int], downsample: bool,
+             downsample_mode: str) -> dict[str, Any]:
+  """One label window as a schema example: its events `ev`, its filtered
+  boxes `fb` (BBOX_DTYPE), both halved with `downsample`."""
+  xywh = np.stack([fb[c] for c in "xywh"], -1).astype(np.float32)
+  if downsample:
+    ev = downsample_events(ev, downsample_mode)
+    xywh = xywh * np.float32(0.5)
+  return schema.make_example(
+      events=ev, boxes=xywh, labels=fb["class_id"].astype(np.int32),
+      track_ids=fb["track_id"].astype(np.int32), config=spec.name,
+      town=-1, route=-1, sequence_id=seq_id, frame_index=k,
+      t_start_us=int(t0), t_end_us=int(t1), height=hw[0], width=hw[1])
+
+
+def _examples(events_file, path, boxes, label_t, spec: DatasetSpec, *,
+              split, window_us, downsample, downsample_mode, inclusive_end,
+              sequence_id) -> list[dict[str, Any]]:
+  """`convert_sequence`'s examples from an `EventFile` of any format (its
+  label windows cut in one pass, `_label_windows`)."""
+  name = sequence_name(path)
+  seq_id = sequence_id or f"{spec.name}/{name}"
+  h, w = spec.height, spec.width
+  if downsample:
+    h, w = h // 2, w // 2
+  filtered = rvt_label_filter(boxes, spec, split)
+  f_lo = np.searchsorted(filtered["t"], label_t, "left")
+  f_hi = np.searchsorted(filtered["t"], label_t, "right")
+  t0s = label_t.astype(np.int64) - window_us
+  t1s = label_t.astype(np.int64) + (1 if inclusive_end else 0)
+  examples = []
+  for k, ev in enumerate(_label_windows(events_file, t0s, t1s)):
+    examples.append(_example(ev, filtered[f_lo[k]:f_hi[k]], spec, seq_id,
+                             k, t0s[k], t1s[k], (h, w), downsample,
+                             downsample_mode))
   return examples
 
 
@@ -408,15 +481,25 @@ def _read_sequence_npz(path):
 
 
 def find_pairs(src) -> list[tuple[pathlib.Path, pathlib.Path]]:
-  """All (`*_td.dat`, `*_bbox.npy`) pairs under `src`, sorted by path.
+  """All (`*_td.dat`, `*_bbox.npy`) pairs under `src`, sorted by path; the
+  event file may also be `*_td.raw`, `.h5`, `.hdf5` or `.aedat4`.
 
   Raises:
-    ValueError: no DAT files, or a DAT file without its box file.
+    ValueError: no event files, an event file without its box file, or
+      one recording in two event files.
   """
   src = pathlib.Path(src)
-  dats = sorted(src.rglob("*_td.dat"))
+  dats = sorted(p for ext in EVENT_SUFFIXES for p in src.rglob(f"*_td{ext}"))
   if not dats:
-    raise ValueError(f"no *_td.dat files under {src}")
+    raise ValueError(f"no event files (*_td.dat, *_td.raw, *_td.h5, "
+                     f"*_td.hdf5, *_td.aedat4) under {src}")
+  by_name = {}
+  for d in dats:
+    key = d.with_name(sequence_name(d))
+    if key in by_name:
+      raise ValueError(f"one recording in two event files: {by_name[key]} "
+                       f"and {d}; keep one")
+    by_name[key] = d
   pairs, missing = [], []
   for d in dats:
     b = d.with_name(sequence_name(d) + "_bbox.npy")
@@ -465,7 +548,8 @@ def convert_directory(src, out, dataset: str, *, split: str = "auto",
 
 
 FLAGS = flags.FlagValues()
-flags.DEFINE_string("src", None, "folder of *_td.dat + *_bbox.npy pairs",
+flags.DEFINE_string("src", None, "folder of *_td.dat (or .raw, .h5, "
+                    ".aedat4) + *_bbox.npy pairs",
                     flag_values=FLAGS)
 flags.DEFINE_string("out", None, "output folder (<out>/<split>/*.npz)",
                     flag_values=FLAGS)

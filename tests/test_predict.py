@@ -1,9 +1,10 @@
-"""Detection on recordings: windows of a DAT file, `python -m evdg.predict`.
+"""Detection on recordings: windows of an event file, `python -m evdg.predict`.
 
 The model is the session's 2-step smoke RVT (tests/conftest.py,
 90x160, trained on 50 ms windows). Recordings are synthetic DAT files
-written by `evdg.events.write_dat`, and the real N-CARS sample under
-../shared when it is there.
+written by `evdg.events.write_dat`, the same events in the other
+containers (`evdg.events.io.write_events`: RAW EVT 2.0 / 3.0, HDF5,
+AEDAT4), and the real N-CARS sample under ../shared when it is there.
 """
 
 import numpy as np
@@ -211,3 +212,97 @@ def test_bad_recordings_give_one_line_errors(trained_workdir, dat_file,
                                  width=W)
   with pytest.raises(errors.DataFileError, match="outside the declared"):
     list(windows_lib.dat_windows(dat, 50_000))
+
+
+# The same events in every container evdg reads.
+CONTAINERS = (("evt2", "synthetic_td.raw", {}),
+              ("evt3", "synthetic3_td.raw", {}),
+              ("hdf5", "synthetic_td.h5", {"layout": "metavision"}),
+              ("aedat4", "synthetic_td.aedat4", {"compression": "lz4"}))
+
+
+@pytest.fixture(scope="module")
+def containers(dat_file):
+  path, ev = dat_file
+  out = {"dat": path}
+  for fmt, name, kw in CONTAINERS:
+    evio.write_events(path.with_name(name), ev, W, H, fmt, **kw)
+    out[fmt] = path.with_name(name)
+  return out
+
+
+def test_every_container_gives_the_same_boxes(trained, trained_workdir,
+                                              containers):
+  # Through the command's predict_file, with one restore and one compiled
+  # step for the five files.
+  config, model, variables, (h, w) = trained
+  loaded = (config, model, variables, 2, (h, w), 50_000)
+  step = evaluation.eval_step_from_config(
+      model, eval_cfg=config.eval, data_cfg=config.data, height=h, width=w)
+  results = {}
+  for fmt, path in containers.items():
+    results[fmt] = predict.predict_file(
+        trained_workdir, path, window_us=50_000, conf_threshold=0.0,
+        max_detections=5, progress=False, loaded=loaded, eval_step=step)
+  ref, ref_stats = results.pop("dat")
+  assert len(ref) and ref_stats["windows"] == 12
+  for fmt, (boxes, stats) in results.items():
+    assert stats["format"] == evio.FORMATS[fmt]
+    assert boxes.dtype == ref.dtype
+    np.testing.assert_array_equal(boxes, ref, err_msg=fmt)
+    assert (stats["windows"], stats["events"]) == (12, ref_stats["events"])
+  lat = ref_stats["latency"]
+  # 12 windows in chunks of eval.seq_len 4: the first, compiling, one out.
+  assert (lat["chunks"], lat["timed_windows"], ref_stats["seq_len"]) == (
+      3, 8, 4)
+  assert 0 < lat["model_ms_p50"] <= lat["model_ms_p99"]
+  assert lat["model_ms_p50"] <= lat["e2e_ms_p50"] <= lat["e2e_ms_p99"]
+  assert ref_stats["recording_s"] == 0.6 and ref_stats["realtime_factor"] > 0
+
+
+def test_cli_reads_any_format_and_prints_latency(trained_workdir, containers,
+                                                 tmp_path, capsys):
+  out = tmp_path / "pred3.npy"
+  rc = predict.main([f"--workdir={trained_workdir}",
+                     f"--events={containers['evt3']}", "--window_ms=50",
+                     f"--out={out}", "--noprogress", "--conf_threshold=0",
+                     "--max_detections=5"])
+  assert rc == 0
+  text = capsys.readouterr().out
+  assert "12 windows of 50 ms" in text and len(np.load(out))
+  assert "latency per window (chunks of 4, the first, compiling, one left " \
+         "out): model p50" in text and "real-time factor" in text
+
+
+def test_events_and_dat_flags_are_exclusive(trained_workdir, containers,
+                                            capsys):
+  for args in ([f"--events={containers['dat']}",
+                f"--dat={containers['dat']}"], []):
+    with pytest.raises(SystemExit) as e:
+      predict.main([f"--workdir={trained_workdir}", *args])
+    assert e.value.code == 2
+  assert "--events" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    predict.main([f"--workdir={trained_workdir}",
+                  f"--events={containers['dat'].parent}"])
+  assert "is a directory" in capsys.readouterr().err
+
+
+def test_damaged_containers_fail_before_the_restore(trained_workdir,
+                                                    containers, tmp_path,
+                                                    capsys):
+  for fmt, keep in (("evt3", -1), ("aedat4", 0.5)):
+    data = containers[fmt].read_bytes()
+    cut = tmp_path / f"cut_{containers[fmt].name}"
+    # EVT 3.0: a partial last word; AEDAT4: cut inside a packet.
+    cut.write_bytes(data[:keep] if keep == -1 else data[:len(data) // 2])
+    assert predict.main([f"--workdir={trained_workdir}", f"--events={cut}",
+                         "--noprogress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "byte offset" in err
+    assert err.count("\n") == 1, err
+  junk = tmp_path / "junk.bin"
+  junk.write_bytes(b"GIF89a" + bytes(30))
+  assert predict.main([f"--workdir={trained_workdir}", f"--events={junk}",
+                       "--noprogress"]) == 1
+  assert "unknown event file format" in capsys.readouterr().err

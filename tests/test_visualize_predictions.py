@@ -82,6 +82,20 @@ def test_cli_on_a_recording_with_ground_truth(trained_workdir, tmp_path):
     rgb = np.asarray(im.convert("RGB"))
   assert tuple(rgb[20, 50]) == video.GT_RGB  # top edge of the first box
   assert tuple(rgb[35, 100]) == video.GT_RGB  # left edge of the second
+  # The same events as an EVT 3.0 RAW file (--events): the same video.
+  raw = tmp_path / "rec_td.raw"
+  evio.write_events(raw, ev, W, H, "evt3")
+  out_raw = tmp_path / "rec_raw.gif"
+  assert vp.main([f"--workdir={trained_workdir}", "--checkpoint=last",
+                  f"--events={raw}", f"--bbox={tmp_path / 'rec_bbox.npy'}",
+                  "--scale=1", f"--out={out_raw}"]) == 0
+  with Image.open(out) as a, Image.open(out_raw) as b:
+    assert a.n_frames == b.n_frames
+    for k in range(a.n_frames):
+      a.seek(k)
+      b.seek(k)
+      np.testing.assert_array_equal(np.asarray(a.convert("RGB")),
+                                    np.asarray(b.convert("RGB")))
 
 
 def test_cli_on_a_dataset_sequence(trained_workdir, tmp_path, monkeypatch,

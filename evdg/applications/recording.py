@@ -1,8 +1,9 @@
 """Detection on a recording: its windows streamed through a trained model.
 
-A recording (a Prophesee DAT file, `evdg.events.windows`) is cut into
-consecutive windows of any length; the windows go through the detector in
-chunks of L with the recurrent state carried from chunk to chunk (reset
+A recording (an event file of any format `evdg.events.io.open_events`
+reads: Prophesee DAT or RAW EVT 2.0 / 3.0, HDF5, AEDAT4;
+`evdg.events.windows`) is cut into consecutive windows of any length;
+the windows go through the detector in chunks of L with the recurrent state carried from chunk to chunk (reset
 once, at the start), exactly as the streaming evaluation runs a sequence
 (`evdg.evaluation.streaming.run_chunk`, batch of one). Each window yields every
 detection that survives the evaluation's confidence threshold and NMS;
@@ -21,6 +22,12 @@ top-left H x W pixels) and drops the rest. A recording whose header does
 not declare its size is checked event by event against the trained frame
 (an event outside it raises with its byte offset), or with `crop` cropped.
 
+Latency (`Latency`): per chunk of windows, the jitted step alone (blocked
+until its outputs are ready: histograms, detector, decoding, NMS) and end
+to end (reading the windows' events, the step, the boxes selected), each
+divided by the chunk's windows; p50 / p99 over the chunks after the
+first, which compiles.
+
 Units: times int64 microseconds (absolute, the recording's clock), boxes
 float pixels of the input frame, top-left x, y and size w, h.
 """
@@ -30,11 +37,13 @@ from __future__ import annotations
 import time
 from typing import Callable, Iterable, Iterator, Optional
 
+import jax
 import numpy as np
 
 from evdg.core import errors
 from evdg.evaluation import streaming as evaluation
 from evdg.evaluation import window_length as eval_windows
+from evdg.events import event_file as ef
 from evdg.events import io as evio
 from evdg.events import windows as windows_lib
 from evdg.models import detector
@@ -63,40 +72,40 @@ def step_scaled_model(model_config, scale: float):
 
 
 def open_recording(path, *, height: int, width: int, crop: bool = False,
-                   truncate: bool = False) -> evio.DatFile:
-  """Opens a DAT recording for a model trained at height x width.
+                   truncate: bool = False,
+                   format: Optional[str] = None) -> ef.EventFile:  # pylint: disable=redefined-builtin
+  """Opens a recording of any format for a model trained at height x width.
 
   Args:
-    path: the `*_td.dat` file.
+    path: the event file (DAT, RAW EVT 2.0 / 3.0, HDF5, AEDAT4).
     height, width: the trained input size (pixels).
     crop: accept a larger sensor (the events outside are dropped later by
       `crop_events`).
-    truncate: drop a trailing partial record instead of raising.
+    truncate: drop a trailing partial record / word instead of raising.
+    format: an `evio.FORMATS` key, None / "auto": from the content.
 
   Returns:
-    The `DatFile`; its coordinate check is the header's size, or the
+    The `EventFile`; its coordinate check is the header's size, or the
     trained frame when the header has none (and `crop` is off).
 
   Raises:
-    DataFileError: a damaged file (see `DatFile`), or a sensor larger than
-      the trained frame without `crop`.
+    DataFileError: a damaged file (see `evio.open_events`), or a sensor
+      larger than the trained frame without `crop`.
   """
-  h = evio.dat_header(path)
-  # Headerless files must be given a size; the trained frame is the only
-  # one known here.
-  lenient = crop and h.has_header
-  dat = evio.DatFile(
-      path, truncate=truncate,
-      width=None if h.width is not None or lenient else width,
-      height=None if h.height is not None or lenient else height)
-  over = ((dat.width or 0) > width) or ((dat.height or 0) > height)
+  f = evio.open_events(path, format=format, truncate=truncate,
+                       default_size=(width, height))
+  if crop and not f.size_declared and f.self_describing:
+    # No declared size: the crop drops what lies outside the frame.
+    f.width = f.height = None
+  over = ((f.width or 0) > width) or ((f.height or 0) > height)
   if over and not crop:
+    f.close()
     raise errors.DataFileError(
-        f"{dat.path}: a {dat.width}x{dat.height} recording, but the model "
+        f"{f.path}: a {f.width}x{f.height} recording, but the model "
         f"was trained at {width}x{height} (W x H); pass --crop to keep the "
         "top-left part of the frame, or use a model trained at the "
         "recording's size")
-  return dat
+  return f
 
 
 def crop_events(events: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -105,14 +114,14 @@ def crop_events(events: np.ndarray, height: int, width: int) -> np.ndarray:
   return events if keep.all() else events[keep]
 
 
-def recording_windows(dat: evio.DatFile, window_us: int, *, height: int,
-                      width: int, crop: bool = False,
+def recording_windows(events_file: ef.EventFile, window_us: int, *,
+                      height: int, width: int, crop: bool = False,
                       chunk_events: int = windows_lib.DEFAULT_CHUNK_EVENTS
                       ) -> Iterator[tuple[int, int, np.ndarray]]:
-  """`windows.dat_windows` of a recording, cropped to the trained frame
+  """`windows.event_windows` of a recording, cropped to the trained frame
   with `crop` (otherwise `open_recording` has checked the size)."""
-  for t0, t1, ev in windows_lib.dat_windows(dat, window_us,
-                                            chunk_events=chunk_events):
+  for t0, t1, ev in windows_lib.event_windows(events_file, window_us,
+                                              chunk_events=chunk_events):
     yield t0, t1, crop_events(ev, height, width) if crop else ev
 
 
@@ -120,7 +129,8 @@ def predict_windows(model, variables,
                     windows: Iterable[tuple[int, int, np.ndarray]], *,
                     height: int, width: int, data_cfg, eval_cfg,
                     seq_len: Optional[int] = None,
-                    eval_step=None) -> Iterator[dict]:
+                    eval_step=None,
+                    latency: Optional["Latency"] = None) -> Iterator[dict]:
   """Streams windows through the detector with the state carried.
 
   Args:
@@ -133,6 +143,9 @@ def predict_windows(model, variables,
       last chunk is padded by repeating its last window, whose outputs
       are dropped.
     eval_step: a compiled step to reuse (`evaluation.make_eval_step`).
+    latency: a `Latency` that gets each chunk's times (model only and end
+      to end; the latter includes the caller's work on the yielded
+      windows, done before it asks for the next one).
 
   Yields:
     One dict per window, in order: `t_start_us`, `t_end_us`, `events`
@@ -148,28 +161,46 @@ def predict_windows(model, variables,
   rnn = evaluation.initial_state(model, variables, 1, height, width)
   first, chunk = True, []
   no_boxes = np.zeros((0, 4), np.float32)
+  clock = latency.clock if latency is not None else time.perf_counter
+  step_s = []
+
+  def timed_step(*args):
+    t = clock()
+    out = eval_step(*args)
+    jax.block_until_ready(out)  # the step alone, not the host's copies
+    step_s.append(clock() - t)
+    return out
 
   def flush():
     nonlocal rnn, first
     grid = [chunk + [chunk[-1]] * (seq_len - len(chunk))]
-    dets, rnn = evaluation.run_chunk(eval_step, variables, rnn, grid,
-                                     reset=first,
-                                     min_events=data_cfg.min_events)
+    dets, rnn = evaluation.run_chunk(
+        timed_step if latency is not None else eval_step, variables, rnn,
+        grid, reset=first, min_events=data_cfg.min_events)
     first = False
     for f, (boxes, scores, labels) in zip(chunk, dets[0]):
       yield {"t_start_us": f["t_start_us"], "t_end_us": f["t_end_us"],
              "events": f["events"], "det_boxes": boxes,
              "det_scores": scores, "det_labels": labels}
 
+  def flush_timed(t_chunk):
+    step_s.clear()
+    yield from flush()
+    # The caller has handled every window of the chunk by now.
+    if latency is not None:
+      latency.add_chunk(len(chunk), sum(step_s), clock() - t_chunk)
+
+  t_chunk = clock()
   for k, (t0, t1, ev) in enumerate(windows):
     chunk.append({"events": ev, "t_start_us": int(t0), "t_end_us": int(t1),
                   "config": RECORDING, "frame_index": k, "boxes": no_boxes,
                   "labels": np.zeros((0,), np.int32)})
     if len(chunk) == seq_len:
-      yield from flush()
+      yield from flush_timed(t_chunk)
       chunk = []
+      t_chunk = clock()
   if chunk:
-    yield from flush()
+    yield from flush_timed(t_chunk)
 
 
 def select(pred: dict, score_threshold: float = 0.0,
@@ -274,19 +305,66 @@ class Throughput:
     return out
 
 
-def predict_recording(model, variables, dat: evio.DatFile, window_us: int,
+class Latency:
+  """Per-window latency of a prediction pass, chunk by chunk.
+
+  Each chunk of L windows adds its model-only time (the jitted step,
+  blocked until ready) and its end-to-end time (reading the windows'
+  events, the step, the selection of the boxes), each divided by L. The
+  first chunk compiles the step and is left out of the percentiles.
+  With L > 1 a window's boxes come out with its chunk's, so in a live
+  stream a window also waits for the L - 1 windows after it; L = 1
+  (`--seq_len=1`) measures a live stream's latency.
+  """
+
+  def __init__(self, clock: Callable[[], float] = time.perf_counter):
+    self.clock = clock
+    self._rows: list[tuple[int, float, float]] = []
+
+  def add_chunk(self, n_windows: int, model_s: float, e2e_s: float) -> None:
+    """Records one chunk of `n_windows` windows (times in seconds)."""
+    self._rows.append((int(n_windows), float(model_s), float(e2e_s)))
+
+  def summary(self) -> dict:
+    """{model_ms_p50, model_ms_p99, e2e_ms_p50, e2e_ms_p99} per window
+    over the chunks after the first (None when there is none),
+    `first_chunk_ms` (the compiling one, per window), `chunks`,
+    `timed_windows`."""
+    out = {"chunks": len(self._rows), "timed_windows": 0,
+           "first_chunk_ms": None}
+    for k in ("model_ms_p50", "model_ms_p99", "e2e_ms_p50", "e2e_ms_p99"):
+      out[k] = None
+    if self._rows:
+      n, _, e2e = self._rows[0]
+      out["first_chunk_ms"] = 1e3 * e2e / max(n, 1)
+    rows = self._rows[1:]
+    if rows:
+      n = np.asarray([r[0] for r in rows])
+      # One sample per window: a chunk's per-window time, L times.
+      for name, col in (("model", 1), ("e2e", 2)):
+        per = np.repeat([1e3 * r[col] / max(r[0], 1) for r in rows], n)
+        out[f"{name}_ms_p50"] = float(np.percentile(per, 50))
+        out[f"{name}_ms_p99"] = float(np.percentile(per, 99))
+      out["timed_windows"] = int(n.sum())
+    return out
+
+
+def predict_recording(model, variables, events_file: ef.EventFile,
+                      window_us: int,
                       *, height: int, width: int, data_cfg, eval_cfg,
                       crop: bool = False, score_threshold: float = 0.0,
                       max_detections: Optional[int] = None,
                       chunk_events: int = windows_lib.DEFAULT_CHUNK_EVENTS,
                       progress: bool = True,
-                      eval_step=None) -> tuple[np.ndarray, dict]:
+                      eval_step=None,
+                      seq_len: Optional[int] = None
+                      ) -> tuple[np.ndarray, dict]:
   """Predicts boxes over a whole recording, window by window.
 
   Args:
     model, variables: the trained detector (`step_scaled_model` for the
       window length).
-    dat: `open_recording`'s file.
+    events_file: `open_recording`'s file.
     window_us: window length, microseconds.
     height, width, data_cfg, eval_cfg: as `predict_windows`.
     crop: drop the events outside the trained frame.
@@ -294,23 +372,30 @@ def predict_recording(model, variables, dat: evio.DatFile, window_us: int,
     chunk_events: records per file read.
     progress: a tqdm bar over the windows (stderr).
     eval_step: a compiled step to reuse (`predict_windows`).
+    seq_len: windows per jitted call (default `eval_cfg.seq_len`).
 
   Returns:
     (boxes, stats): `BBOX_DTYPE` [M] (`to_bbox_array`) and
-    `Throughput.summary()`.
+    `Throughput.summary()` with `latency` (`Latency.summary()`, ms per
+    window), `seq_len`, `recording_s` (the windows' span, s),
+    `realtime_factor` (recording_s / wall time) and
+    `steady_realtime_factor` (the same after the first chunk; None
+    without one).
   """
   import tqdm  # pylint: disable=g-import-not-at-top
-  _, n = windows_lib.window_span(dat, window_us)
-  windows = recording_windows(dat, window_us, height=height, width=width,
-                              crop=crop, chunk_events=chunk_events)
-  seq_len = int(eval_cfg.seq_len)
-  meter, boxes = Throughput(), []
+  # From here on the wall clock runs (a RAW file's time range is a pass).
+  meter, latency, boxes = Throughput(), Latency(), []
+  _, n = windows_lib.window_span(events_file, window_us)
+  windows = recording_windows(events_file, window_us, height=height,
+                              width=width, crop=crop,
+                              chunk_events=chunk_events)
+  seq_len = int(seq_len or eval_cfg.seq_len)
   with tqdm.tqdm(total=n, disable=not progress, unit="win",
                  desc="windows") as bar:
     for k, p in enumerate(predict_windows(
         model, variables, windows, height=height, width=width,
         data_cfg=data_cfg, eval_cfg=eval_cfg, seq_len=seq_len,
-        eval_step=eval_step)):
+        eval_step=eval_step, latency=latency)):
       meter.add(len(p["events"]))
       if k == seq_len - 1:
         meter.warm()
@@ -319,4 +404,12 @@ def predict_recording(model, variables, dat: evio.DatFile, window_us: int,
                                          max_detections)]))
       bar.update(1)
   out = np.concatenate(boxes) if boxes else to_bbox_array([])
-  return out, meter.summary()
+  stats = meter.summary()
+  stats["latency"] = latency.summary()
+  stats["seq_len"] = seq_len
+  stats["recording_s"] = stats["windows"] * int(window_us) / 1e6
+  stats["realtime_factor"] = stats["recording_s"] / stats["seconds"]
+  steady = stats["steady_windows_per_s"]
+  stats["steady_realtime_factor"] = (
+      None if steady is None else steady * int(window_us) / 1e6)
+  return out, stats

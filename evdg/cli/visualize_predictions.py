@@ -2,8 +2,8 @@
 
   python -m evdg.visualize_predictions --workdir=DIR --config=e3 \\
       --split=test --sequence=0 --out=run.mp4
-  python -m evdg.visualize_predictions --workdir=DIR --dat=FILE_td.dat \\
-      [--bbox=FILE_bbox.npy] [--window_ms=50] --out=run.gif
+  python -m evdg.visualize_predictions --workdir=DIR --events=FILE \\
+      [--bbox=FILE_bbox.npy] [--window_ms=50] [--format=auto] --out=run.gif
 
 Each frame is one window: its events (white = ON, black = OFF, grey =
 none, as `data_pipeline.visualize`), the ground-truth boxes (green), the
@@ -12,9 +12,10 @@ detections with a score (the run's `eval.score`) >= --score_threshold
 score; after the evaluation's confidence threshold and NMS) and the
 window's end time (`evdg.applications.video`). The first form streams one
 sequence of the run's dataset as the evaluation does
-(`evdg.evaluation.streaming`); the second a recording
-(`evdg.applications.recording`, as `python -m evdg.predict`), with the boxes of
-a `*_bbox.npy` as ground truth when given.
+(`evdg.evaluation.streaming`); the second a recording of any format
+(--events, or its alias --dat: Prophesee DAT or RAW EVT 2.0 / 3.0, HDF5,
+AEDAT4; `evdg.applications.recording`, as `python -m evdg.predict`), with
+the boxes of a `*_bbox.npy` as ground truth when given.
 
 --out: `.mp4` needs an `ffmpeg` on PATH; without one (or when it fails)
 the video is written as `.gif` beside it and a line says so. `.gif` is
@@ -51,13 +52,18 @@ flags.DEFINE_string("config", None, "Sensor configuration (or recording "
 cli.define_split(FLAGS, "test")
 flags.DEFINE_integer("sequence", 0, "Sequence position in the split.",
                      flag_values=FLAGS)
-flags.DEFINE_string("dat", None, "A Prophesee recording instead of the "
-                    "dataset.", flag_values=FLAGS)
-flags.DEFINE_string("bbox", None, "With --dat: its *_bbox.npy (ground "
+flags.DEFINE_string("events", None, "A recording (DAT, RAW EVT 2.0 / 3.0, "
+                    "HDF5, AEDAT4) instead of the dataset.",
+                    flag_values=FLAGS)
+flags.DEFINE_string("dat", None, "Alias of --events.", flag_values=FLAGS)
+flags.DEFINE_enum("format", "auto", list(evio.FORMAT_CHOICES),
+                  "With --events: the file's format (auto: from its "
+                  "content).", flag_values=FLAGS)
+flags.DEFINE_string("bbox", None, "With --events: its *_bbox.npy (ground "
                     "truth).", flag_values=FLAGS)
-flags.DEFINE_float("window_ms", 50.0, "With --dat: window length in ms.",
+flags.DEFINE_float("window_ms", 50.0, "With --events: window length in ms.",
                    flag_values=FLAGS)
-flags.DEFINE_bool("crop", False, "With --dat: drop events outside the "
+flags.DEFINE_bool("crop", False, "With --events: drop events outside the "
                   "trained frame.", flag_values=FLAGS)
 flags.DEFINE_float("score_threshold", 0.3, "Draw detections with class "
                    "confidence >= this.", flag_values=FLAGS)
@@ -90,15 +96,18 @@ def dataset_windows(workdir, checkpoint, config_name, split, position):
   return frames, (h, w), int(window)
 
 
-def dat_windows(workdir, checkpoint, dat_path, bbox_path, window_us, crop,
-                max_frames):
-  """The same for a recording: predicted windows with the `--bbox` ground
-  truth (`recording.boxes_at`)."""
+def recording_frames(workdir, checkpoint, path, bbox_path, window_us, crop,
+                     max_frames, format=None):  # pylint: disable=redefined-builtin
+  """The same for a recording of any format: predicted windows with the
+  `--bbox` ground truth (`recording.boxes_at`)."""
+  h, w = sources.trained_input_size(workdir)
+  # The recording first: a damaged file fails before the restore.
+  rec = recording.open_recording(path, height=h, width=w, crop=crop,
+                                 format=format)
   config, model, variables, _, (h, w), _ = sources.load_for_window(
       workdir, checkpoint, window_us)
-  dat = recording.open_recording(dat_path, height=h, width=w, crop=crop)
   gt = evio.read_boxes_npy(bbox_path) if bbox_path else None
-  windows = recording.recording_windows(dat, window_us, height=h, width=w,
+  windows = recording.recording_windows(rec, window_us, height=h, width=w,
                                         crop=crop)
   if max_frames:
     windows = itertools.islice(windows, max_frames)
@@ -110,7 +119,9 @@ def dat_windows(workdir, checkpoint, dat_path, bbox_path, window_us, crop,
       p["gt_boxes"], p["gt_labels"] = recording.boxes_at(
           gt, p["t_start_us"], p["t_end_us"])
     frames.append(p)
+  rec.close()
   return frames, (h, w), window_us
+
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -118,20 +129,24 @@ def main(argv: Sequence[str] | None = None) -> int:
   cli.parse_flags_only(FLAGS, argv, prog=PROG, doc=__doc__)
   logging.set_verbosity(logging.WARNING)  # orbax logs each file at INFO
   f = FLAGS
-  if not f.workdir or bool(f.dat) == bool(f.config):
+  path = f.events or f.dat
+  if f.events and f.dat:
+    cli.usage_error(PROG, "give the recording with one of --events or --dat "
+                    "(its alias), not both")
+  if not f.workdir or bool(path) == bool(f.config):
     cli.usage_error(PROG, "--workdir and one of --config (the dataset) or "
-                    "--dat (a recording) are required")
+                    "--events (a recording) are required")
   if f.scale < 1:
     cli.usage_error(PROG, f"--scale={f.scale} must be >= 1")
   out = pathlib.Path(f.out)
   if out.suffix.lower() not in (".mp4", ".gif", ".png"):
     cli.usage_error(PROG, f"--out={out} must end in .mp4, .gif or .png")
   try:
-    if f.dat:
+    if path:
       window_us = round(f.window_ms * 1000)
-      frames, (h, w), window_us = dat_windows(
-          f.workdir, f.checkpoint, f.dat, f.bbox, window_us, f.crop,
-          f.max_frames)
+      frames, (h, w), window_us = recording_frames(
+          f.workdir, f.checkpoint, path, f.bbox, window_us, f.crop,
+          f.max_frames, format=f.format)
     else:
       frames, (h, w), window_us = dataset_windows(
           f.workdir, f.checkpoint, f.config.lower(), f.split, f.sequence)

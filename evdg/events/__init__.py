@@ -17,7 +17,11 @@ _LAZY = {
     # histogram.py: stacked histograms inside jit.
     "stacked_histogram": "histogram",
     "stacked_histogram_jax": "histogram",
-    # io.py: real-data formats.
+    # io.py: real-data formats (any event file: read_events / open_events).
+    "read_events": "io",
+    "open_events": "io",
+    "detect_format": "io",
+    "write_events": "io",
     "read_dat": "io",
     "write_dat": "io",
     "dat_header": "io",
@@ -29,8 +33,11 @@ _LAZY = {
     "decode_carla_dvs": "io",
     "encode_carla_dvs": "io",
     # windows.py: a recording streamed as consecutive windows.
+    "event_windows": "windows",
     "dat_windows": "windows",
     "window_span": "windows",
+    # event_file.py: the interface every format implements.
+    "EventFile": "event_file",
     "pad_events": "padding",
     "bucket_size": "padding",
     "stacked_histogram_batch": "histogram",

@@ -1,4 +1,17 @@
-"""Event file formats of real data: Prophesee DAT, box `.npy`, CARLA DVS.
+"""Event file formats of real data: one entry point, DAT, box `.npy`, CARLA.
+
+`read_events(path)` / `open_events(path)` read any event recording evdg
+knows, choosing the decoder by the file's first bytes (the extension
+only breaks ties): Prophesee DAT (below), Prophesee RAW EVT 2.0 / 3.0
+(`evdg.events.evt`), HDF5 in Metavision's or the plain events/{x,y,t,p}
+layout (`evdg.events.hdf5`) and AEDAT4 (`evdg.events.aedat4`). Each is an
+`evdg.events.event_file.EventFile`: the sensor size from the header, the
+first / last event time, checked blocks front to back (`chunks`) and
+time-window reads; events are EVENT_DTYPE (t int64 us, x/y uint16, p uint8
+0 = OFF, 1 = ON). A file of no known format, truncated, without a size
+(unless width / height are given), with coordinates outside the sensor or
+decreasing timestamps raises `DataFileError` with one line naming the file
+and the byte offset (or event index).
 
 Prophesee DAT (docs/events.md, "Real data formats"): text header lines starting with b"% ",
 then (if there was a header) two bytes `ev_type`, `ev_size`, then 8-byte
@@ -36,11 +49,15 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from typing import Optional, Union
+from typing import Iterator, Optional, Union
 
 import numpy as np
 
 from evdg.core import errors
+from evdg.events import aedat4
+from evdg.events import event_file as ef
+from evdg.events import evt
+from evdg.events import hdf5
 from evdg.events.types import EVENT_DTYPE
 
 DataFileError = errors.DataFileError
@@ -211,12 +228,14 @@ def _lower_bound(tcol: np.ndarray, value: int, lo: int, hi: int) -> int:
   return lo
 
 
-class DatFile:
+class DatFile(ef.EventFile):
   """A memory-mapped DAT file: header, time column and slice decoding.
 
   Nothing is read at construction beyond the header; `times()` and
   `decode(i0, i1)` touch only what they return. Use `read_dat` for the common
-  one-shot case.
+  one-shot case. An `EventFile`: `chunks` reads blocks with plain reads
+  (the time order checked across their boundaries), `read` a time window
+  by binary search.
 
   Args:
     path: the `.dat` file.
@@ -231,10 +250,16 @@ class DatFile:
       header (see `dat_header`).
   """
 
+  format = "DAT"
+  size_hint = "no '% Width' / '% Height' lines"
+
   def __init__(self, path: PathLike, *, truncate: bool = False,
                width: Optional[int] = None, height: Optional[int] = None):
+    super().__init__(path)
     self.header = h = dat_header(path)
     self.path = h.path
+    self.self_describing = h.has_header
+    self.size_declared = h.width is not None and h.height is not None
     if not h.has_header and (width is None or height is None):
       raise DataFileError(
           f"{self.path}: no DAT header (the file does not start with '% ' "
@@ -255,7 +280,7 @@ class DatFile:
                             "or none")
     self.width = h.width if h.width is not None else width
     self.height = h.height if h.height is not None else height
-    self.num_events = h.num_events
+    self._num_events = h.num_events
     if self.num_events:
       # Plain uint32 pairs (t, w): slicing copies are then a memcpy, which a
       # structured dtype is not.
@@ -264,6 +289,43 @@ class DatFile:
     else:
       self._rec = np.zeros((0, 2), "<u4")
     self._t = self._rec[:, 0]
+
+  @property
+  def num_events(self) -> int:
+    """Whole records in the file."""
+    return self._num_events
+
+  def time_range(self) -> Optional[tuple[int, int]]:
+    n = self._num_events
+    if not n:
+      return None
+    return int(self._t[0]), int(self._t[n - 1])
+
+  def chunks(self, chunk_events: int = ef.DEFAULT_CHUNK_EVENTS,
+             t_start_us: Optional[int] = None) -> Iterator[np.ndarray]:
+    if chunk_events < 1:
+      raise ValueError(f"chunk_events must be >= 1, got {chunk_events}")
+    i = 0 if t_start_us is None else self.search(t_start_us)
+    while i < self._num_events:
+      j = min(i + int(chunk_events), self._num_events)
+      yield self.decode(i, j, mapped=False)
+      i = j
+
+  def read(self, t_start_us: Optional[int] = None,
+           t_end_us: Optional[int] = None,
+           chunk_events: int = ef.DEFAULT_CHUNK_EVENTS) -> np.ndarray:
+    """Events with t_start_us <= t < t_end_us: the slice found by binary
+    search, its order checked with both neighbours (`read_dat`)."""
+    del chunk_events  # one slice of the map
+    n = self._num_events
+    i0 = 0 if t_start_us is None else self.search(t_start_us)
+    i1 = n if t_end_us is None else self.search(t_end_us)
+    i1 = max(i0, i1)
+    ev = self.decode(i0, i1)  # Checks the slice and its left neighbour.
+    # The right neighbour too: a bisection over unsorted data must not pass.
+    if 0 < i1 < n:
+      self.check_times(self.times(i1 - 1, i1 + 1), i1 - 1)
+    return ev
 
   def offset_of(self, i: int) -> int:
     """Byte offset in the file of record i."""
@@ -276,7 +338,7 @@ class DatFile:
   def search(self, t_us: int) -> int:
     """Index of the first record with t >= t_us (binary search; assumes the
     file's timestamps are non-decreasing, which `decode` verifies locally)."""
-    return _lower_bound(self._t, int(t_us), 0, self.num_events)
+    return _lower_bound(self._t, int(t_us), 0, self._num_events)
 
   def check_times(self, t: np.ndarray, i0: int,
                   t_before: Optional[int] = None) -> None:
@@ -326,21 +388,9 @@ class DatFile:
     left mapped into the process: a pass over a long recording keeps its
     resident memory at one slice.
     """
-    raw = np.empty((max(i1 - i0, 0), 2), "<u4")
-    if raw.size:
-      fd = os.open(self.path, os.O_RDONLY)
-      try:
-        view, done = memoryview(raw).cast("B"), 0
-        while done < view.nbytes:  # pread may return short reads
-          got = os.preadv(fd, [view[done:]], self.offset_of(i0) + done)
-          if got <= 0:
-            raise DataFileError(f"{self.path}: file ended at byte offset "
-                                f"{self.offset_of(i0) + done} while "
-                                "reading (truncated since it was opened)")
-          done += got
-      finally:
-        os.close(fd)
-    return raw
+    n = max(i1 - i0, 0)
+    return ef.pread_array(self.path, self.offset_of(i0), 2 * n,
+                          "<u4").reshape(n, 2)
 
   def decode(self, i0: int, i1: int, t: Optional[np.ndarray] = None, *,
              mapped: bool = True) -> np.ndarray:
@@ -426,14 +476,7 @@ def read_dat(path: PathLike, t_start_us: Optional[int] = None,
         np.searchsorted(t_all, t_end_us, "left"))
     i1 = max(i0, i1)
     return dat.decode(i0, i1, t=t_all[i0:i1])
-  i0 = 0 if t_start_us is None else dat.search(t_start_us)
-  i1 = n if t_end_us is None else dat.search(t_end_us)
-  i1 = max(i0, i1)
-  ev = dat.decode(i0, i1)  # Checks the slice and its left neighbour.
-  # The right neighbour too: a bisection over unsorted data must not pass.
-  if 0 < i1 < n:
-    dat.check_times(dat.times(i1 - 1, i1 + 1), i1 - 1)
-  return ev
+  return dat.read(t_start_us, t_end_us)
 
 
 def write_dat(path: PathLike, events: np.ndarray, width: int, height: int,
@@ -478,6 +521,188 @@ def write_dat(path: PathLike, events: np.ndarray, width: int, height: int,
     f.write(header.encode("latin-1"))
     f.write(bytes([0, DAT_RECORD_SIZE]))
     f.write(rec.tobytes())
+
+
+# ---------------------------------------------------------------------------
+# Any event file: the format from the content.
+
+# --format names -> the formats; "auto" looks at the file.
+FORMATS = {"dat": "DAT", "evt2": evt.EVT2, "evt3": evt.EVT3, "hdf5": "HDF5",
+           "aedat4": "AEDAT4"}
+FORMAT_CHOICES = ("auto", *FORMATS)
+_KNOWN_FORMATS = (
+    "Prophesee DAT ('% ' header lines, .dat), Prophesee RAW EVT 2.0 / 3.0 "
+    "('% evt' / '% format' header, .raw), HDF5 (Metavision /CD/events or "
+    "events/x,y,t,p; .h5, .hdf5), AEDAT4 ('#!AER-DAT4.0', .aedat4)")
+_HDF5_SIGNATURE_AT = (0, 512, 1024, 2048)  # after a user block
+_EXTENSIONS = {".dat": "dat", ".raw": "raw", ".h5": "hdf5", ".hdf5": "hdf5",
+               ".hdf": "hdf5", ".aedat4": "aedat4"}
+
+
+def _first_bytes(head: bytes) -> str:
+  show = head[:16]
+  text = "".join(chr(b) if 32 <= b < 127 else "." for b in show)
+  return f"{show.hex(' ')} '{text}'"
+
+
+def detect_format(path: PathLike) -> str:
+  """The format of an event file, by its first bytes (`FORMATS` key).
+
+  AEDAT4 and HDF5 by their signatures; `% ` header lines naming an EVT
+  format (`% evt 3.0`, `% format EVT3;...`) are RAW, other `% ` headers
+  DAT; a file without a header only by its extension (.dat: a headerless
+  DAT; the reader then wants the sensor size).
+
+  Raises:
+    DataFileError: an empty file, a format evdg does not read (naming its
+      first bytes and the formats known), a RAW header that names no or an
+      undecoded EVT format.
+  """
+  path = os.fspath(path)
+  size = os.path.getsize(path)
+  if size == 0:
+    raise DataFileError(f"{path}: empty file (0 bytes, nothing at byte "
+                        "offset 0): not an event recording")
+  with open(path, "rb") as f:
+    head = f.read(evt.HEADER_LIMIT)
+  ext = _EXTENSIONS.get(os.path.splitext(path)[1].lower())
+  if head.startswith(aedat4.MAGIC):
+    return "aedat4"
+  if head.startswith(b"#!AER-DAT"):
+    version = head[9:12].decode("latin-1", "replace")
+    raise DataFileError(f"{path}: AEDAT {version} file (first bytes "
+                        f"{_first_bytes(head)}); evdg reads AEDAT4 only "
+                        "(convert it with DV)")
+  for at in _HDF5_SIGNATURE_AT:
+    if head[at:at + 8] == hdf5.HDF5_SIGNATURE:
+      return "hdf5"
+  lines, _, _ = evt.header_lines(head)
+  if lines:
+    fmt = evt.format_of(evt.parse_fields(lines), path)
+    if fmt is not None:
+      return {evt.EVT2: "evt2", evt.EVT3: "evt3"}[fmt]
+    if ext == "raw":
+      raise DataFileError(
+          f"{path}: RAW file whose header has no '% evt' or '% format' "
+          "line, so its event format is unknown; pass format='evt3' (or "
+          "'evt2'), --format=evt3 on the command line")
+    return "dat"
+  if ext == "dat":
+    return "dat"  # a headerless DAT: `DatFile` wants the size
+  if ext == "raw":
+    raise DataFileError(
+        f"{path}: RAW file without a '% ' header (first bytes "
+        f"{_first_bytes(head)}); pass format='evt3' (or 'evt2'), "
+        "--format=evt3 on the command line, and the sensor size")
+  raise DataFileError(
+      f"{path}: unknown event file format (first bytes "
+      f"{_first_bytes(head)}); known: {_KNOWN_FORMATS}")
+
+
+def open_events(path: PathLike, *, format: Optional[str] = None,  # pylint: disable=redefined-builtin
+                width: Optional[int] = None, height: Optional[int] = None,
+                default_size: Optional[tuple[int, int]] = None,
+                require_size: bool = True,
+                truncate: bool = False) -> ef.EventFile:
+  """Opens an event recording of any known format (reads its header).
+
+  Args:
+    path: the file.
+    format: a `FORMATS` key, or None / "auto" for `detect_format`.
+    width, height: the sensor size; must agree with a size the header
+      declares, and is the size when it declares none.
+    default_size: (width, height) used only when neither the header nor
+      `width` / `height` give one (e.g. a model's trained frame).
+    require_size: raise when no size is known at all.
+    truncate: drop a trailing partial record (DAT) or word (RAW).
+
+  Returns:
+    The `EventFile` (DatFile, evt.RawFile, hdf5.Hdf5File or
+    aedat4.Aedat4File); `width` / `height` are its coordinate check.
+
+  Raises:
+    DataFileError: see `detect_format` and the format's reader; a header
+      without a size when none is given (with `require_size`).
+  """
+  path = os.fspath(path)
+  kind = detect_format(path) if format in (None, "auto") else format
+  if kind not in FORMATS:
+    raise ValueError(f"format must be one of {FORMAT_CHOICES}, got "
+                     f"{format!r}")
+  w, h = width, height
+  if default_size is not None:
+    w = default_size[0] if w is None else w
+    h = default_size[1] if h is None else h
+  if kind == "dat":
+    hd = dat_header(path)
+    if hd.width is not None or hd.height is not None:
+      w, h = width, height  # the header's size wins over the default
+    f = DatFile(path, truncate=truncate, width=w, height=h)
+  elif kind in ("evt2", "evt3"):
+    f = evt.RawFile(path, truncate=truncate, format=FORMATS[kind],
+                    width=width, height=height, require_size=False)
+  elif kind == "hdf5":
+    f = hdf5.Hdf5File(path, width=width, height=height, require_size=False)
+  else:
+    f = aedat4.Aedat4File(path, width=width, height=height,
+                          require_size=False)
+  if default_size is not None:
+    f.width = default_size[0] if f.width is None else f.width
+    f.height = default_size[1] if f.height is None else f.height
+  if require_size and (f.width is None or f.height is None):
+    f.close()
+    raise DataFileError(
+        f"{path}: {f.format} header without a sensor size "
+        f"({getattr(f, 'size_hint', 'none declared')}); pass width= and "
+        "height= (the sensor's, in pixels) so its events can be checked")
+  return f
+
+
+def read_events(path: PathLike, t_start_us: Optional[int] = None,
+                t_end_us: Optional[int] = None, **kwargs) -> np.ndarray:
+  """The events of any known event file in [t_start_us, t_end_us).
+
+  Args:
+    path: the file (format from its content, `detect_format`).
+    t_start_us, t_end_us: the time window in us (None: unbounded).
+    **kwargs: `open_events`'s (format, width, height, truncate, ...).
+
+  Returns:
+    EVENT_DTYPE [N]: t int64 us, x/y uint16, p uint8 (0 OFF, 1 ON), in
+    file order.
+
+  Raises:
+    DataFileError: as `open_events`, and for the events: coordinates
+      outside the sensor, decreasing timestamps, damaged blocks (one line,
+      the file and the byte offset or event index).
+  """
+  with open_events(path, **kwargs) as f:
+    return f.read(t_start_us, t_end_us)
+
+
+def write_events(path: PathLike, events: np.ndarray, width: int,
+                 height: int, format: str, **kwargs) -> None:  # pylint: disable=redefined-builtin
+  """Writes EVENT_DTYPE events in one of `FORMATS` (tests, benchmarks).
+
+  Args:
+    path: output file.
+    events: EVENT_DTYPE [N], sorted, inside width x height, p 0/1.
+    width, height: the sensor size for the header.
+    format: "dat", "evt2", "evt3", "hdf5" or "aedat4".
+    **kwargs: the format's writer's options (`evt.write_raw`,
+      `hdf5.write_hdf5`, `aedat4.write_aedat4`).
+  """
+  if format == "dat":
+    write_dat(path, events, width, height, **kwargs)
+  elif format in ("evt2", "evt3"):
+    evt.write_raw(path, events, width, height, FORMATS[format], **kwargs)
+  elif format == "hdf5":
+    hdf5.write_hdf5(path, events, width, height, **kwargs)
+  elif format == "aedat4":
+    aedat4.write_aedat4(path, events, width, height, **kwargs)
+  else:
+    raise ValueError(f"format must be one of {list(FORMATS)}, got "
+                     f"{format!r}")
 
 
 # ---------------------------------------------------------------------------

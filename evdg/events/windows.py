@@ -1,14 +1,16 @@
 """A recording cut into consecutive fixed-length event windows, streamed.
 
-`dat_windows` walks a Prophesee DAT file (`evdg.events.io.DatFile`) once,
-front to back, and yields the events of every window [t0 + k w,
-t0 + (k + 1) w) in turn, empty windows included. It reads the records in
-blocks of `chunk_events` with plain file reads, so what it holds at any
-time is one block plus one window, however long the recording: memory
-stays flat (a memory-mapped pass would leave every page it touched mapped
-into the process). The order of timestamps is checked across the whole
-pass, block boundaries included (`DatFile.decode` checks each block with
-its left neighbour).
+`event_windows` walks an event file of any format
+(`evdg.events.event_file.EventFile`: DAT, RAW EVT 2.0 / 3.0, HDF5, AEDAT4;
+`evdg.events.io.open_events` opens one) once, front to back, and yields
+the events of every window [t0 + k w, t0 + (k + 1) w) in turn, empty
+windows included. It takes the file's checked blocks of about
+`chunk_events` events (`EventFile.chunks`: plain reads, the decoder state
+of a RAW file carried from block to block), so what it holds at any time
+is one block plus one window, however long the recording: memory stays
+flat. The order of timestamps is checked across the whole pass, block
+boundaries included. `dat_windows` is the same function under its
+earlier name.
 
 Window grid: by default the windows lie on multiples of `w` from t = 0 us
 (the clock of the recording, as Prophesee's label times use it), starting
@@ -23,20 +25,21 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from evdg.events import io as evio
+from evdg.events import event_file as ef
 from evdg.events.types import empty_events
 
-# Records per read: 8 MiB of raw records, ~15 MiB decoded.
-DEFAULT_CHUNK_EVENTS = 1 << 20
+# Events per read: 8 MiB of raw DAT records, ~15 MiB decoded.
+DEFAULT_CHUNK_EVENTS = ef.DEFAULT_CHUNK_EVENTS
 
 
-def window_span(dat: evio.DatFile, window_us: int,
+def window_span(events_file: ef.EventFile, window_us: int,
                 t_start_us: Optional[int] = None,
                 t_end_us: Optional[int] = None) -> tuple[int, int]:
   """(first window start in us, number of windows) of a recording.
 
   Args:
-    dat: the opened recording.
+    events_file: the opened recording (`EventFile.time_range`; a RAW file
+      is decoded once for it).
     window_us: window length, microseconds (> 0).
     t_start_us: first window start (default: the multiple of window_us at
       or below the first event's time).
@@ -50,30 +53,32 @@ def window_span(dat: evio.DatFile, window_us: int,
   window_us = int(window_us)
   if window_us <= 0:
     raise ValueError(f"window_us must be > 0, got {window_us}")
-  n_ev = dat.num_events
+  span = None
+  if t_start_us is None or t_end_us is None:
+    span = events_file.time_range()
   if t_start_us is None:
-    if not n_ev:
+    if span is None:
       return 0, 0
-    t_start_us = int(dat.times(0, 1)[0]) // window_us * window_us
+    t_start_us = span[0] // window_us * window_us
   if t_end_us is None:
-    t_end_us = int(dat.times(n_ev - 1, n_ev)[0]) + 1 if n_ev else t_start_us
+    t_end_us = span[1] + 1 if span is not None else t_start_us
   n = max(0, math.ceil((int(t_end_us) - int(t_start_us)) / window_us))
   return int(t_start_us), n
 
 
-def dat_windows(dat: evio.DatFile, window_us: int, *,
-                t_start_us: Optional[int] = None,
-                t_end_us: Optional[int] = None,
-                chunk_events: int = DEFAULT_CHUNK_EVENTS
-                ) -> Iterator[tuple[int, int, np.ndarray]]:
+def event_windows(events_file: ef.EventFile, window_us: int, *,
+                  t_start_us: Optional[int] = None,
+                  t_end_us: Optional[int] = None,
+                  chunk_events: int = DEFAULT_CHUNK_EVENTS
+                  ) -> Iterator[tuple[int, int, np.ndarray]]:
   """Yields (t_start_us, t_end_us, events) for consecutive windows.
 
   Args:
-    dat: the opened recording (its coordinate check applies to every
-      block).
+    events_file: the opened recording (its coordinate check applies to
+      every block).
     window_us: window length, microseconds.
     t_start_us, t_end_us: the span (see `window_span`).
-    chunk_events: records per file read (>= 1); any value gives the same
+    chunk_events: events per file read (>= 1); any value gives the same
       windows.
 
   Yields:
@@ -83,23 +88,34 @@ def dat_windows(dat: evio.DatFile, window_us: int, *,
 
   Raises:
     DataFileError: decreasing timestamps or coordinates outside the
-      sensor, at the block where they occur (with the byte offset).
+      sensor, at the block where they occur (with the byte offset or event
+      index).
   """
   if chunk_events < 1:
     raise ValueError(f"chunk_events must be >= 1, got {chunk_events}")
-  t0, n = window_span(dat, window_us, t_start_us, t_end_us)
-  i, n_ev = (dat.search(t0) if n else 0), dat.num_events
-  pending = empty_events()  # decoded events at or after the current window
+  t0, n = window_span(events_file, window_us, t_start_us, t_end_us)
+  blocks = (events_file.chunks(int(chunk_events), t_start_us=t0) if n
+            else iter(()))
+  # The current block, its times as one contiguous column (a search on
+  # the structured array's strided field would copy it every window), and
+  # the first of its events not yet handed out.
+  block, block_t, pos = empty_events(), np.zeros(0, np.int64), 0
+  done = False
   for k in range(n):
     a, b = t0 + k * int(window_us), t0 + (k + 1) * int(window_us)
     parts = []
     while True:
-      cut = int(np.searchsorted(pending["t"], b, "left"))
-      parts.append(pending[:cut])
-      pending = pending[cut:]
-      if pending.size or i >= n_ev:
+      cut = pos + int(np.searchsorted(block_t[pos:], b, "left"))
+      parts.append(block[pos:cut])
+      pos = cut
+      if pos < block.size or done:
         break  # the window ends inside this block, or the file did
-      j = min(i + int(chunk_events), n_ev)
-      pending = dat.decode(i, j, mapped=False)
-      i = j
+      nxt = next(blocks, None)
+      if nxt is None:
+        done = True
+      else:
+        block, block_t, pos = nxt, np.ascontiguousarray(nxt["t"]), 0
     yield a, b, parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+dat_windows = event_windows

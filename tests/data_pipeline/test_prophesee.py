@@ -153,3 +153,43 @@ def test_rvt_label_times():
   np.testing.assert_array_equal(
       prophesee.rvt_label_times(g1, prophesee.GEN1),
       np.arange(100_000, 2_000_001, 250_000))
+
+
+@pytest.mark.parametrize("fmt,suffix,kw", [
+    ("evt2", "_td.raw", {}), ("evt3", "_td.raw", {}),
+    ("hdf5", "_td.h5", {"layout": "plain"}),
+    ("aedat4", "_td.aedat4", {"compression": "lz4"})])
+def test_any_event_format_converts_to_the_same_examples(tmp_path, fmt, suffix,
+                                                        kw):
+  ev = _gen1_pair(tmp_path)
+  other = tmp_path / "other"
+  other.mkdir()
+  evio.write_events(other / f"seq_a{suffix}", ev, 304, 240, fmt, **kw)
+  (other / "seq_a_bbox.npy").write_bytes(
+      (tmp_path / "seq_a_bbox.npy").read_bytes())
+  assert prophesee.find_pairs(other) == [(other / f"seq_a{suffix}",
+                                          other / "seq_a_bbox.npy")]
+  for opts in ({}, {"inclusive_end": True, "frames": "all"}):
+    ref = prophesee.convert_sequence(tmp_path / "seq_a_td.dat",
+                                     tmp_path / "seq_a_bbox.npy", "gen1",
+                                     **opts)
+    got = prophesee.convert_sequence(other / f"seq_a{suffix}",
+                                     other / "seq_a_bbox.npy", "gen1",
+                                     **opts)
+    assert len(got) == len(ref) == len(LABEL_T)
+    for a, b in zip(got, ref):
+      for k in ("events", "boxes", "labels", "track_ids"):
+        np.testing.assert_array_equal(a[k], b[k])
+      for k in schema.SCALAR_FIELDS:
+        assert a[k] == b[k], k
+
+
+def test_one_recording_in_two_formats_is_an_error(tmp_path):
+  ev = _gen1_pair(tmp_path)
+  evio.write_events(tmp_path / "seq_a_td.raw", ev, 304, 240, "evt3")
+  with pytest.raises(ValueError, match="one recording in two event files"):
+    prophesee.find_pairs(tmp_path)
+  with pytest.raises(ValueError, match="for DAT files"):
+    prophesee.convert_sequence(tmp_path / "seq_a_td.raw",
+                               tmp_path / "seq_a_bbox.npy", "gen1",
+                               repair="clip_time")
