@@ -108,7 +108,11 @@ def test_training_curves_go_to_tensorboard(joint_run, tmp_path):
   rows = metrics_log.read_metrics(wd / "metrics.jsonl")
   for key in ("train/total_loss", "train/lr", "val/AP"):
     want = [(r["step"], r[key]) for r in rows if key in r]
-    assert want and scalars[key] == pytest.approx(want, rel=1e-6), key
+    got = scalars[key]
+    assert want and [s for s, _ in got] == [s for s, _ in want], key
+    # TensorBoard keeps float32 values.
+    assert [v for _, v in got] == pytest.approx([v for _, v in want],
+                                                rel=1e-6), key
   assert any(k.startswith("val/AP/") for k in scalars), sorted(scalars)
   quiet = metrics_log.MetricsWriter(tmp_path, tensorboard=False)
   quiet.write(1, {"train/loss": 1.0})
