@@ -15,10 +15,11 @@ preset's 90x160 (datasets 1.6.0 and 1.7.0) and at 180x320 (the size of datasets 
   ./run.sh bench train --json     # stored events against in-step simulation
 
 --json times whole training runs instead (`python -m evdg.main`, the default
-CPU model, the smoke preset's data at the same 90x160, built once with kept
-frames under .cache/bench_data): the joint run on stored events and the
-randomized run that simulates its input in the step (`in_step`), in
-alternating rounds so that the machine's drift reaches both alike. Each
+CPU model on `--preset`'s data, `small` by default, its training
+configurations built with kept frames if missing): the joint run on stored
+events and the randomized run that simulates its input in the step
+(`in_step`), in alternating rounds so that the machine's drift reaches
+both alike. Each
 run's frames/s is its own `perf/frames_per_s` (after the compiling step).
 It prints, last, {"joint_frames_per_s", "in_step_frames_per_s", "ratio",
 "step_ms": {"joint", "in_step"}, "rounds", "steps"} (medians over rounds).
@@ -129,14 +130,14 @@ def time_row(arg, height, width, steps):
 
 
 LOOP_RUNS = {
-    "joint": ["configs/joint.py:preset=smoke"],
-    "in_step": ["configs/randomized.py:preset=smoke,in_step",
+    "joint": ["configs/joint.py:preset={preset}"],
+    "in_step": ["configs/randomized.py:preset={preset},in_step",
                 "--config.randomize.validate_on=base"],
 }
 
 
-def loop_runs(steps: int, rounds: int, data_dir: str, log=print
-              ) -> dict[str, Any]:
+def loop_runs(steps: int, rounds: int, data_dir: str | None,
+              preset: str = "small", log=print) -> dict[str, Any]:
   """Times the joint and the in-step training runs, `rounds` times each in
   alternation, `steps` steps a run; returns the --json record."""
   import json  # pylint: disable=g-import-not-at-top
@@ -146,15 +147,18 @@ def loop_runs(steps: int, rounds: int, data_dir: str, log=print
   import tempfile  # pylint: disable=g-import-not-at-top
   from data_pipeline import generate  # pylint: disable=g-import-not-at-top
   from evdg.core import sensors  # pylint: disable=g-import-not-at-top
-  generate.run("smoke", list(sensors.TRAIN_SET), data_dir,
-               progress=False, keep_frames=True)
+  from data_pipeline import layout  # pylint: disable=g-import-not-at-top
+  data_dir = os.path.abspath(data_dir or layout.default_data_dir())
+  generate.run(preset, list(sensors.TRAIN_SET), data_dir, progress=False,
+               keep_frames=True)
   fps: dict[str, list[float]] = {k: [] for k in LOOP_RUNS}
   batch = None
   with tempfile.TemporaryDirectory() as tmp:
     for r in range(rounds):
       for name, args in LOOP_RUNS.items():
         wd = os.path.join(tmp, f"{name}_{r}")
-        cmd = [sys.executable, "-m", "evdg.main", f"--config={args[0]}",
+        cmd = [sys.executable, "-m", "evdg.main",
+               f"--config={args[0].format(preset=preset)}",
                *args[1:], f"--workdir={wd}", f"--config.train.steps={steps}",
                f"--config.data.data_dir={data_dir}",
                "--config.data.build_if_missing=false",
@@ -175,7 +179,7 @@ def loop_runs(steps: int, rounds: int, data_dir: str, log=print
           "in_step_frames_per_s": med["in_step"],
           "ratio": med["in_step"] / med["joint"],
           "step_ms": {k: 1e3 * batch / v for k, v in med.items()},
-          "rounds": rounds, "steps": steps,
+          "rounds": rounds, "steps": steps, "preset": preset,
           "allocator": runtime.active_allocator(),
           "all_frames_per_s": fps}
 
@@ -189,9 +193,9 @@ flags.DEFINE_bool("json", False, "time the joint and in-step training runs "
                   "instead; print their JSON record last", flag_values=FLAGS)
 flags.DEFINE_integer("rounds", 2, "with --json: runs of each kind",
                      flag_values=FLAGS)
-flags.DEFINE_string("data_dir", ".cache/bench_data", "with --json: where "
-                    "the smoke dataset (with kept frames) is built once",
+flags.DEFINE_string("preset", "small", "with --json: the dataset preset",
                     flag_values=FLAGS)
+cli.define_data_dir(FLAGS)
 
 
 def main(argv=None):
@@ -199,7 +203,8 @@ def main(argv=None):
   args = FLAGS
   if args.json:
     import json  # pylint: disable=g-import-not-at-top
-    rec = loop_runs(args.steps or 150, args.rounds, args.data_dir)
+    rec = loop_runs(args.steps or 150, args.rounds, args.data_dir,
+                    args.preset)
     print(json.dumps(rec))
     return
   steps = args.steps or (2 if args.quick else 6)

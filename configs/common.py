@@ -256,7 +256,9 @@ def _train(m: dict, steps: int) -> ml_collections.ConfigDict:
   # stops with a line naming it (evdg.training.peers).
   t.peer_timeout_s = 30.0
   # Batches made ahead in a thread while the device trains (0: in step).
-  t.prefetch = 2
+  # Off here: on 2 cores the thread's gain on a light loader is inside the
+  # noise (benchmarks/RESULTS.md, 2026-12-25); in-step runs turn it on.
+  t.prefetch = 0
   # "bfloat16": mixed precision for accelerators (float32 parameters,
   # optimizer and recurrent state; the detector computes in bfloat16; see
   # evdg/training/precision.py). Emulated, so slower, on CPUs.

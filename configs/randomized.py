@@ -43,4 +43,7 @@ def get_config(arg=None):
     c.name += "_discrete"
   if own.in_step:
     c.name += "_in_step"
+    # Its loader inflates kept frames and lists their changes (tens of ms
+    # a batch on `small`): made ahead in a thread while the device trains.
+    c.train.prefetch = 2
   return c
