@@ -198,8 +198,10 @@ def test_4_resume_says_from_which_step(tmp_path, monkeypatch, caplog):
     ck, _, start, _ = _resume(tmp_path, monkeypatch)
   ck.close()
   assert start == 4
+  # asyncio may log here a TensorStore future an earlier test's damaged
+  # checkpoint left unread, whenever the garbage collector reaches it.
   assert [r.getMessage() for r in caplog.records
-          if r.levelno >= logging.WARNING] == [
+          if r.levelno >= logging.WARNING and r.name != "asyncio"] == [
               f"resuming from step 4 of {ckdir}"]
 
 
