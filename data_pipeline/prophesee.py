@@ -327,14 +327,8 @@ def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
   dat = evio.DatFile(dat_path, width=spec.width, height=spec.height)
   if repair == "clip_time":
     t_all = np.maximum.accumulate(dat.times())
-  name = sequence_name(dat_path)
-  seq_id = sequence_id or f"{spec.name}/{name}"
-  h, w = spec.height, spec.width
-  if downsample:
-    h, w = h // 2, w // 2
-  filtered = rvt_label_filter(boxes, spec, split)
-  f_lo = np.searchsorted(filtered["t"], label_t, "left")
-  f_hi = np.searchsorted(filtered["t"], label_t, "right")
+  seq_id, (h, w), filtered, f_lo, f_hi = _labels(
+      dat_path, boxes, label_t, spec, split, downsample, sequence_id)
   examples = []
   for k, t in enumerate(label_t):
     t = int(t)
@@ -350,6 +344,21 @@ def convert_sequence(dat_path, bbox_path, spec: DatasetSpec | str, *,
     examples.append(_example(ev, filtered[f_lo[k]:f_hi[k]], spec, seq_id,
                              k, t0, t1, (h, w), downsample, downsample_mode))
   return examples
+
+
+def _labels(path, boxes, label_t, spec: DatasetSpec, split, downsample,
+            sequence_id):
+  """What every label window of a recording shares: (sequence id, stored
+  (height, width), the boxes RVT's filter keeps, and each label time's
+  [lo, hi) range of them)."""
+  seq_id = sequence_id or f"{spec.name}/{sequence_name(path)}"
+  h, w = spec.height, spec.width
+  if downsample:
+    h, w = h // 2, w // 2
+  filtered = rvt_label_filter(boxes, spec, split)
+  f_lo = np.searchsorted(filtered["t"], label_t, "left")
+  f_hi = np.searchsorted(filtered["t"], label_t, "right")
+  return seq_id, (h, w), filtered, f_lo, f_hi
 
 
 def _example(ev, fb, spec: DatasetSpec, seq_id: str, k: int, t0: int,
@@ -373,14 +382,8 @@ def _examples(events_file, path, boxes, label_t, spec: DatasetSpec, *,
               sequence_id) -> list[dict[str, Any]]:
   """`convert_sequence`'s examples from an `EventFile` of any format (its
   label windows cut in one pass, `_label_windows`)."""
-  name = sequence_name(path)
-  seq_id = sequence_id or f"{spec.name}/{name}"
-  h, w = spec.height, spec.width
-  if downsample:
-    h, w = h // 2, w // 2
-  filtered = rvt_label_filter(boxes, spec, split)
-  f_lo = np.searchsorted(filtered["t"], label_t, "left")
-  f_hi = np.searchsorted(filtered["t"], label_t, "right")
+  seq_id, (h, w), filtered, f_lo, f_hi = _labels(
+      path, boxes, label_t, spec, split, downsample, sequence_id)
   t0s = label_t.astype(np.int64) - window_us
   t1s = label_t.astype(np.int64) + (1 if inclusive_end else 0)
   examples = []

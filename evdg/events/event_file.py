@@ -17,6 +17,7 @@ aedat4 and io (DAT) implement it. This module imports none of them.
 
 from __future__ import annotations
 
+import abc
 import os
 from typing import Callable, Iterator, Optional, Union
 
@@ -36,7 +37,18 @@ DEFAULT_CHUNK_EVENTS = 1 << 20
 Locator = Callable[[int], str]
 
 
-class EventFile:
+def nonempty_size(path: str, what: str) -> int:
+  """The size of the file at `path` in bytes; an empty file raises
+  DataFileError, `what` naming what it should have been ("a DAT
+  recording")."""
+  size = os.path.getsize(path)
+  if size == 0:
+    raise errors.DataFileError(f"{path}: empty file (0 bytes, nothing at "
+                               f"byte offset 0): not {what}")
+  return size
+
+
+class EventFile(abc.ABC):
   """An opened event recording (base class; see the module docstring).
 
   Attributes:
@@ -64,14 +76,15 @@ class EventFile:
   # -- what each format implements -----------------------------------------
 
   @property
+  @abc.abstractmethod
   def num_events(self) -> int:
     """Number of events in the file (may cost a pass over a RAW file)."""
-    raise NotImplementedError
 
+  @abc.abstractmethod
   def time_range(self) -> Optional[tuple[int, int]]:
     """(t of the first event, t of the last event) in us, None if empty."""
-    raise NotImplementedError
 
+  @abc.abstractmethod
   def chunks(self, chunk_events: int = DEFAULT_CHUNK_EVENTS,
              t_start_us: Optional[int] = None) -> Iterator[np.ndarray]:
     """Yields the events, front to back, in checked blocks.
@@ -85,7 +98,6 @@ class EventFile:
     Yields:
       EVENT_DTYPE [N] blocks (possibly empty), in file order.
     """
-    raise NotImplementedError
 
   # -- shared ---------------------------------------------------------------
 

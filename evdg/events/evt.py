@@ -41,7 +41,7 @@ import numpy as np
 
 from evdg.core import errors
 from evdg.events import event_file as ef
-from evdg.events.types import EVENT_DTYPE, empty_events
+from evdg.events.types import EVENT_DTYPE
 
 DataFileError = errors.DataFileError
 
@@ -197,10 +197,7 @@ def raw_header(path: ef.PathLike) -> RawHeader:
       disagreeing size lines.
   """
   path = os.fspath(path)
-  size = os.path.getsize(path)
-  if size == 0:
-    raise DataFileError(f"{path}: empty file (0 bytes, nothing at byte "
-                        "offset 0): not a RAW recording")
+  size = ef.nonempty_size(path, "a RAW recording")
   with open(path, "rb") as f:
     head = f.read(HEADER_LIMIT)
   lines, offset, _ = header_lines(head)

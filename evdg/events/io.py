@@ -149,10 +149,7 @@ def dat_header(path: PathLike) -> DatHeader:
       without the type/size bytes, or unparsable Width/Height.
   """
   path = os.fspath(path)
-  file_size = os.path.getsize(path)
-  if file_size == 0:
-    raise DataFileError(f"{path}: empty file (0 bytes, nothing at byte "
-                        "offset 0): not a DAT recording")
+  file_size = ef.nonempty_size(path, "a DAT recording")
   lines = []
   with open(path, "rb") as f:
     while True:
@@ -559,10 +556,7 @@ def detect_format(path: PathLike) -> str:
       undecoded EVT format.
   """
   path = os.fspath(path)
-  size = os.path.getsize(path)
-  if size == 0:
-    raise DataFileError(f"{path}: empty file (0 bytes, nothing at byte "
-                        "offset 0): not an event recording")
+  ef.nonempty_size(path, "an event recording")
   with open(path, "rb") as f:
     head = f.read(evt.HEADER_LIMIT)
   ext = _EXTENSIONS.get(os.path.splitext(path)[1].lower())

@@ -35,6 +35,16 @@ def _gen1_pair(d, name="seq_a", n=6000, seed=0):
   return ev
 
 
+def _assert_same_examples(got, want):
+  """Two lists of converted examples are equal, array field by field."""
+  assert len(got) == len(want)
+  for a, b in zip(got, want):
+    for k in ("events", "boxes", "labels", "track_ids"):
+      np.testing.assert_array_equal(a[k], b[k])
+    for k in schema.SCALAR_FIELDS:
+      assert a[k] == b[k], k
+
+
 def test_gen1_conversion_end_to_end(tmp_path):
   ev = _gen1_pair(tmp_path)
   exs = prophesee.convert_sequence(tmp_path / "seq_a_td.dat",
@@ -85,12 +95,7 @@ def test_cli_writes_npz_that_reads_back(tmp_path):
   direct = prophesee.convert_sequence(src / "seq_a_td.dat",
                                       src / "seq_a_bbox.npy", "gen1",
                                       split="train")
-  assert len(back) == len(direct)
-  for a, b in zip(back, direct):
-    for k in ("events", "boxes", "labels", "track_ids"):
-      np.testing.assert_array_equal(a[k], b[k])
-    for k in schema.SCALAR_FIELDS:
-      assert a[k] == b[k], k
+  _assert_same_examples(back, direct)
 
 
 def test_missing_box_file_is_an_error(tmp_path):
@@ -176,12 +181,8 @@ def test_any_event_format_converts_to_the_same_examples(tmp_path, fmt, suffix,
     got = prophesee.convert_sequence(other / f"seq_a{suffix}",
                                      other / "seq_a_bbox.npy", "gen1",
                                      **opts)
-    assert len(got) == len(ref) == len(LABEL_T)
-    for a, b in zip(got, ref):
-      for k in ("events", "boxes", "labels", "track_ids"):
-        np.testing.assert_array_equal(a[k], b[k])
-      for k in schema.SCALAR_FIELDS:
-        assert a[k] == b[k], k
+    assert len(ref) == len(LABEL_T)
+    _assert_same_examples(got, ref)
 
 
 def test_one_recording_in_two_formats_is_an_error(tmp_path):
