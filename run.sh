@@ -6,7 +6,7 @@
 #   ./run.sh setup              install only
 #   ./run.sh test [pytest args] the default (fast) test suite
 #   ./run.sh test-slow          the slow tests too
-#   ./run.sh bench NAME         a benchmark: sim | histogram | models | train | render |
+#   ./run.sh bench NAME         a benchmark: sim | histogram | models | train | eval | render |
 #                               dataset | io | all
 #   ./run.sh train [CONFIG] [FLAGS]  python -m evdg.main --config=CONFIG
 #                               (default configs/joint.py: the CPU joint run)

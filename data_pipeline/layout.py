@@ -52,7 +52,7 @@ FRAMES_FORMAT = 1  # bump when the frames file layout changes
 BUILDER_NAME = "evdg_dataset"
 # The packed dataset's version (the TFDS builder's VERSION; its release
 # notes say what each version changed).
-DATASET_VERSION = "1.7.0"
+DATASET_VERSION = "1.8.0"
 SHARD_FORMAT = 2  # bump when the raw shard layout changes
 # Formats `read_shard` still reads: 1 lacks `fine_labels` (read back as -1),
 # so a build resumed across the change keeps its finished sequences.

@@ -12,9 +12,9 @@ Presets:
   smoke: seconds, for tests. 90x160, one 0.5 s sequence per split (10 label
     frames each).
   small: the built-in default of the main training job: a standing camera
-    watching traffic, 90x160 on a 360x640 sensor, 132 scenes of 0.5 s (108
-    for training); the default run builds what it reads in about 10
-    minutes on 2 CPU cores (see `SMALL_NOTE`).
+    watching traffic, 90x160 on a 360x640 sensor, 168 scenes of 0.5 s (108
+    for training, 48 for testing); the default run builds what it reads
+    in about 10 minutes on 2 CPU cores (see `SMALL_NOTE`).
   small_driving: the default of dataset 1.5.0, a camera driving through
     town at 180x320 (`SMALL_DRIVING_NOTE`); harder, for experiments.
   small_many: small_driving with ~3x the scenes, each 0.5 s
@@ -45,7 +45,7 @@ SPLITS: tuple[str, ...] = ("train", "validation", "test")
 PAPER_HEIGHT, PAPER_WIDTH = 720, 1280
 
 SMALL_NOTE = """\
-small (dataset 1.7.0) = a standing camera watching traffic, 90x160 stored
+small (dataset 1.8.0) = a standing camera watching traffic, 90x160 stored
 grid (the paper's 720x1280 scaled by 1/8; the focal length scales with the
 width, so every FoV keeps its geometry) on a 360x640 sensor (sensor_scale =
 4: each stored pixel collects the events of 4x4 sensor pixels; the
@@ -66,18 +66,21 @@ so none are parked. Why 1/8 and not 1/4: with the standing ego a static
 model learnt at least as fast per step at 90x160 as at 180x320 (validation
 AP 3.8 % vs 1.8 % at step 200, same 12 scenes) at about a third of the step
 time, so more steps fit the run's budget.
-Size (1.7.0): per training town the first 12 route seeds whose weather is
+Size (1.8.0): per training town the first 12 route seeds whose weather is
 neither fog nor night (SMALL_ROUTES; the paper's 0..11 are not enough: town 1
-has 4 such routes among them), per validation and test town the first <= 6
-of 0..11 (small_many's scenes); each 0.5 s (10 label frames) at 100 Hz
-rendering: train 108 sequences, validation 12, test 12. 1.6.0 trained on
+has 4 such routes among them), per validation town the first <= 6 of 0..11
+(small_many's scenes), per test town the first 24 such seeds (1.7.0's 6 of
+them and 18 more); each 0.5 s (10 label frames) at 100 Hz rendering: train
+108 sequences, validation 12, test 48. The test split grew 4x so that a
+study's intervals are not dominated by which 12 test scenes it drew (the
+paired scene bootstrap's share of a difference's variance). 1.6.0 trained on
 small_many's 52 scenes: its model scored 53 % AP on its own training scenes
 (E_base) against 23 % on the test towns, and the 108 scenes lifted
 validation AP from 22.6 / 22.1 % (two seeds) to 24.3 % at 3 500 steps
-(docs/benchmark.md). Validation and test scenes are the same as 1.6.0's
-and never looked at when choosing the recipe.
-Cost: the training split's 3 FoVs x 54 s and the test split's 6 FoVs x 6 s
-at 100 Hz, ~24 000 rendered frames of 360x640, plus the simulator runs of
+(docs/benchmark.md). The validation scenes are the same as 1.6.0's; no
+test scene was looked at when choosing the recipe.
+Cost: the training split's 3 FoVs x 54 s and the test split's 6 FoVs x 24 s
+at 100 Hz, ~31 000 rendered frames of 360x640, plus the simulator runs of
 each configuration (`benchmarks/bench_dataset.py` measures them)."""
 
 SMALL_DRIVING_NOTE = """\
@@ -317,10 +320,11 @@ SMALL_MANY_ROUTES = {
     9: (0, 1, 2, 3, 4, 8), 10: (1, 2, 5, 6, 7, 8), 11: (0, 1, 3, 4, 5, 6),
     12: (0, 2, 4, 6, 7, 8)}
 
-# small's routes (1.7.0): per training town (0-8) the first 12 route seeds
-# whose weather is neither fog nor night; validation and test towns keep
-# small_many's (tests/data_pipeline/test_generate.py checks both against the
-# world).
+# small's routes (1.8.0): per training town (0-8) the first 12 route seeds
+# whose weather is neither fog nor night, per test town (11, 12) the first
+# 24 such seeds; the validation towns keep small_many's
+# (tests/data_pipeline/test_generate.py checks them against the world).
+SMALL_TEST_ROUTES_PER_TOWN = 24
 SMALL_ROUTES = dict(SMALL_MANY_ROUTES)
 SMALL_ROUTES.update({
     0: (2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14),
@@ -331,7 +335,11 @@ SMALL_ROUTES.update({
     5: (0, 1, 2, 4, 5, 7, 8, 9, 10, 12, 13, 14),
     6: (0, 1, 2, 3, 7, 8, 10, 11, 12, 14, 16, 18),
     7: (0, 1, 3, 5, 6, 7, 8, 9, 10, 12, 13, 14),
-    8: (0, 1, 2, 4, 5, 7, 8, 9, 10, 11, 12, 13)})
+    8: (0, 1, 2, 4, 5, 7, 8, 9, 10, 11, 12, 13),
+    11: (0, 1, 3, 4, 5, 6, 7, 8, 9, 10, 13, 15, 17, 19, 20, 23, 24, 28, 29,
+         30, 34, 35, 38, 39),
+    12: (0, 2, 4, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 21, 22,
+         24, 25, 26, 28, 31)})
 
 PRESETS: dict[str, Preset] = {
     p.name: p for p in [

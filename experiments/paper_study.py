@@ -44,7 +44,6 @@ Presets (the config argument after the colon, plus field overrides):
 from __future__ import annotations
 
 import ctypes
-import functools
 import importlib.util
 import json
 import os
@@ -61,6 +60,7 @@ from absl import flags
 from evdg.core import command_line as cli
 from evdg.core import errors
 from evdg.core import workdir_lock
+from experiments import study_archive
 from experiments import study_stats
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -117,9 +117,13 @@ def parse_run_name(name: str) -> tuple[str, int]:
   return name, 0
 
 
+ORDERS: tuple[str, ...] = ("seed", "model")
+
+
 def study_runs(preset: str, models: Sequence[str] | None = None,
                steps: int = 0, overrides: dict[str, Any] | None = None,
-               seeds: int = 1) -> list[dict[str, Any]]:
+               seeds: int = 1, order: str = "model"
+               ) -> list[dict[str, Any]]:
   """The runs of the study.
 
   Args:
@@ -130,8 +134,11 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
     overrides: extra dotted config fields for every run (e.g.
       {"data.data_dir": "/data"}).
     seeds: runs per model. 1: one run per model named after it, with the
-      config's seed. N > 1: runs `<model>_s<k>` with `seed=k`, k = 0..N-1
-      (model-major order).
+      config's seed. N > 1: runs `<model>_s<k>` with `seed=k`, k = 0..N-1.
+    order: "model" (every seed of one model, then the next model) or
+      "seed" (seed 0 of every model, then seed 1, ...): a study stopped
+      part-way then has the same seeds of every model, and each seed's
+      models ran in one sitting, on one machine.
 
   Returns:
     One dict per run: name, config (file, relative to the repo), arg (the
@@ -151,6 +158,9 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
                      f"{', '.join(known)}")
   if steps < 0:
     raise ValueError(f"steps must be >= 0, got {steps}")
+  if order not in ORDERS:
+    raise ValueError(f"order must be one of {', '.join(ORDERS)}, got "
+                     f"{order!r}")
   p = PRESETS[preset]
   runs = []
   for name, config, arg in MODELS:
@@ -165,7 +175,9 @@ def study_runs(preset: str, models: Sequence[str] | None = None,
         ov["seed"] = k
       runs.append({"name": run_name(name, k, seeds), "config": config,
                    "arg": ",".join(a for a in (arg, p["arg"]) if a),
-                   "overrides": ov})
+                   "overrides": ov, "seed": k})
+  if order == "seed":
+    runs.sort(key=lambda r: r["seed"])  # stable: models keep their order
   return runs
 
 
@@ -178,15 +190,12 @@ def command(run: dict[str, Any], base) -> list[str]:
   return cmd + [f"--config.{k}={v}" for k, v in run["overrides"].items()]
 
 
-def is_finished(workdir) -> bool:
-  """A run is finished once its evaluation wrote results.json."""
-  return (pathlib.Path(workdir) / "results.json").exists()
-
+is_finished = study_archive.is_finished
 
 # Each finished run's wall time, written next to its results.json so that a
-# study resumed over several invocations (or machines' sessions) still
-# reports what its runs cost in all.
-RUN_TIME_FILE = "study_run_time.json"
+# study resumed over several invocations (or machines) still reports what
+# its runs cost in all.
+RUN_TIME_FILE = study_archive.RUN_TIME_FILE
 
 
 # While a run trains, its record is rewritten every HEARTBEAT_S seconds with
@@ -236,7 +245,8 @@ def _write_record(workdir, wall_s: float, invocations: int,
       "wall_s": wall_s, "complete": complete, "invocations": invocations,
       "finished" if complete else "updated":
           time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-      "cpu": _cpu_name(), "isa": _cpu_isa(), "cores": os.cpu_count()}))
+      "cpu": study_archive.cpu_name(), "isa": study_archive.cpu_isa(),
+      "cores": os.cpu_count()}))
   tmp.replace(wd / RUN_TIME_FILE)  # atomic: a kill never leaves half a file
 
 
@@ -327,13 +337,22 @@ def _run_timed(cmd, workdir, env, heartbeat_s: float = HEARTBEAT_S) -> float:
   return wall
 
 
-def run_all(runs: Sequence[dict[str, Any]], base, log=print
-            ) -> dict[str, float | None]:
+def run_all(runs: Sequence[dict[str, Any]], base, log=print,
+            archive=None) -> dict[str, float | None]:
   """Runs every unfinished run (sequentially, in a subprocess each).
 
   Each run started here keeps `<workdir>/study_run_time.json` (its wall
   seconds summed over the invocations that trained it, the date and the
-  CPU) current while it trains; later invocations read it back.
+  CPU) current while it trains; later invocations read it back. The
+  invocation is recorded as a sitting (`study_archive.Sitting`).
+
+  Args:
+    runs: `study_runs`' list.
+    base: the study folder.
+    log: progress messages.
+    archive: a folder that keeps each finished run's report files
+      (`study_archive`): runs finished there are restored into `base`
+      first, and every run finished here is archived, or None.
 
   Returns:
     {run name: wall seconds of the run -- measured now, or recorded when an
@@ -346,48 +365,63 @@ def run_all(runs: Sequence[dict[str, Any]], base, log=print
   """
   base = pathlib.Path(base)
   base.mkdir(parents=True, exist_ok=True)
-  check_steps(runs, base)
   env = dict(os.environ)
   env["PYTHONPATH"] = os.pathsep.join(
       [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
                      if p])
+  if archive:
+    for name in study_archive.restore_runs(archive, base,
+                                           [r["name"] for r in runs]):
+      log(f"[study] {name}: restored from the archive {archive}")
+    study_archive.sync_sittings(base, archive)
+  check_steps(runs, base)
   times = {}
-  for r in runs:
-    wd = base / r["name"]
-    if is_finished(wd):
-      log(f"[study] {r['name']}: finished, skipped ({wd}/results.json)")
-      times[r["name"]] = recorded_time(wd)
-      continue
-    cmd = command(r, base.resolve())
-    log("[study] " + " ".join(cmd))
-    times[r["name"]] = _run_timed(cmd, wd, env)
-    log(f"[study] {r['name']}: {times[r['name']] / 60:.1f} min")
+  sitting = None
+  try:
+    for r in runs:
+      wd = base / r["name"]
+      if is_finished(wd):
+        log(f"[study] {r['name']}: finished, skipped ({wd}/results.json)")
+        times[r["name"]] = recorded_time(wd)
+        if archive and not is_finished(pathlib.Path(archive) / r["name"]):
+          study_archive.archive_run(wd, archive)
+        continue
+      if sitting is None:
+        sitting = study_archive.Sitting(base, archive)
+      cmd = command(r, base.resolve())
+      log("[study] " + " ".join(cmd))
+      times[r["name"]] = _run_timed(cmd, wd, env)
+      if archive:
+        study_archive.archive_run(wd, archive)
+      sitting.finished(r["name"])
+      log(f"[study] {r['name']}: {times[r['name']] / 60:.1f} min")
+  finally:
+    if sitting is not None:
+      sitting.close()
   return times
 
 
-@functools.cache  # the heartbeat asks every 30 s; the CPU does not change
-def _cpu_name() -> str:
-  """The CPU's model name (Linux), or the platform's processor string."""
-  try:
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-      if line.startswith("model name"):
-        return line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  import platform  # pylint: disable=g-import-not-at-top
-  return platform.processor() or "unknown"
+def report_runs(runs: Sequence[dict[str, Any]], base, archive=None
+                ) -> dict[str, float | None]:
+  """The finished runs among `runs` (restored from `archive` first), as
+  `run_all` returns them, without training any: what a report of a study
+  still under way covers.
 
-
-@functools.cache
-def _cpu_isa() -> str:
-  """"AVX-512" or "AVX2" (or "other"): the vector instructions XLA compiles
-  for here, which move a run's numbers by about a point."""
-  try:
-    flags = pathlib.Path("/proc/cpuinfo").read_text().split()
-  except OSError:
-    return "other"
-  return ("AVX-512" if "avx512f" in flags else
-          "AVX2" if "avx2" in flags else "other")
+  Raises:
+    StudyError: no run is finished.
+  """
+  base = pathlib.Path(base)
+  if archive:
+    base.mkdir(parents=True, exist_ok=True)
+    study_archive.restore_runs(archive, base, [r["name"] for r in runs])
+    study_archive.sync_sittings(base, archive)
+  times = {r["name"]: recorded_time(base / r["name"]) for r in runs
+           if is_finished(base / r["name"])}
+  if not times:
+    raise StudyError(f"no run of this study is finished in {base}"
+                     + (f" nor in {archive}" if archive else "")
+                     + ": train some first (without --report_only)")
+  return times
 
 
 def time_summary(times: dict[str, float | None]) -> str:
@@ -600,7 +634,8 @@ def write_study(workdirs: Sequence[str], base, preset: str,
                 times: dict[str, float | None] | None = None,
                 figures: bool = True, fig4: bool = True, log=print,
                 n_boot: int = 1000, boot_seed: int = 0,
-                flat_tolerance: float = study_stats.FLAT_TOLERANCE) -> str:
+                flat_tolerance: float = study_stats.FLAT_TOLERANCE,
+                planned: Sequence[str] = ()) -> str:
   """Writes <base>/study.md (tables, findings, error bars), study.json and
   figures.
 
@@ -617,6 +652,8 @@ def write_study(workdirs: Sequence[str], base, preset: str,
     n_boot: bootstrap resamples B.
     boot_seed: the bootstrap's generator seed.
     flat_tolerance: the refractory finding's band, AP points.
+    planned: the names of all the study's runs, when `workdirs` are only
+      those finished so far (the report then says that it is partial).
 
   Returns:
     The markdown written.
@@ -649,6 +686,14 @@ def write_study(workdirs: Sequence[str], base, preset: str,
           "## AP (points) per configuration and test-set average, mean ± "
           "sample std over seeds (Table 2 layout)\n\n"
           f"{study_stats.seed_tables(study_stats.seed_summary(ap))}\n")
+  run_rows = run_records(groups)
+  sittings = study_archive.read_sittings(base)
+  md += "\n" + study_archive.sittings_summary(sittings, run_rows) + "\n"
+  done = {pathlib.Path(w).name for w in workdirs}
+  todo = [n for n in planned if n not in done]
+  if todo:
+    md += (f"\n**A study under way**: {len(done)} of {len(done) + len(todo)}"
+           f" runs finished; still to train: {', '.join(todo)}.\n")
   if times:
     md += "\n" + time_summary(times) + "\n"
   bars_md, stats = error_bars(ap, records, n_boot, boot_seed,
@@ -667,7 +712,8 @@ def write_study(workdirs: Sequence[str], base, preset: str,
       "preset": preset, "test_scenes": test_scenes(records),
       "workdirs": [str(w) for w in workdirs],
       "seeds": n_seeds, "run_seconds": times or {},
-      "figures": [str(p) for p in pngs], "runs": run_records(groups)},
+      "figures": [str(p) for p in pngs], "runs": run_rows,
+      "sittings": sittings},
                                                  **stats), indent=2))
   return md
 
@@ -703,6 +749,18 @@ flags.DEFINE_bool("figures", True, "Also write the PNG figures.",
                   flag_values=FLAGS)
 flags.DEFINE_bool("dry_run", False, "Print the commands only.",
                   flag_values=FLAGS)
+flags.DEFINE_enum("order", "seed", list(ORDERS), "Run order: seed = seed 0 "
+                  "of every model, then seed 1, ... (a study stopped part-way "
+                  "has the same seeds of every model); model = all seeds of "
+                  "one model, then the next.", flag_values=FLAGS)
+flags.DEFINE_string("archive", "", "Folder that keeps each finished run's "
+                    "report files (results, match records, logs; no "
+                    "checkpoints), small enough to commit: runs finished "
+                    "there are restored, so a study continues on another "
+                    "machine.", flag_values=FLAGS)
+flags.DEFINE_bool("report_only", False, "Write the report from the runs "
+                  "finished so far (restored from --archive too) without "
+                  "training.", flag_values=FLAGS)
 
 
 def main(argv=None) -> None:
@@ -719,7 +777,8 @@ def main(argv=None) -> None:
     overrides[k] = v
   models = [m.strip() for m in f.models.split(",") if m.strip()] or None
   try:
-    runs = study_runs(f.preset, models, f.steps, overrides, f.seeds)
+    runs = study_runs(f.preset, models, f.steps, overrides, f.seeds,
+                      f.order)
   except ValueError as e:
     raise SystemExit(str(e)) from e
   base = pathlib.Path(f.base or f"workdirs/study_{f.preset}")
@@ -727,9 +786,13 @@ def main(argv=None) -> None:
     for r in runs:
       print(" ".join(command(r, base)))
     return
+  archive = pathlib.Path(f.archive) if f.archive else None
   try:
     with workdir_lock.hold(base, "study"):
-      times = run_all(runs, base)
+      if f.report_only:
+        times = report_runs(runs, base, archive)
+      else:
+        times = run_all(runs, base, archive=archive)
   except (StudyError, errors.EvdgError) as e:
     raise SystemExit(f"error: {e}") from None
   except subprocess.CalledProcessError as e:
@@ -739,9 +802,11 @@ def main(argv=None) -> None:
         f"error: run {run} failed (exit status {e.returncode}; its own "
         "message is above); the finished runs are kept: fix it and rerun "
         "the same command to resume") from None
-  md = write_study([str(base / r["name"]) for r in runs], base, f.preset,
+  md = write_study([str(base / r["name"]) for r in runs
+                    if r["name"] in times], base, f.preset,
                    times, figures=f.figures, n_boot=f.n_boot,
-                   boot_seed=f.boot_seed, flat_tolerance=f.flat_tolerance)
+                   boot_seed=f.boot_seed, flat_tolerance=f.flat_tolerance,
+                   planned=[r["name"] for r in runs])
   print(md)
 
 

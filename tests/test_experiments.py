@@ -95,7 +95,8 @@ def test_study_runs_and_bad_input():
                                 overrides={"data.data_dir": "/d"})
   assert runs == [{"name": "rvt_joint", "config": "configs/joint.py",
                    "arg": "backbone=rvt,smoke",
-                   "overrides": {"train.steps": 5, "data.data_dir": "/d"}}]
+                   "overrides": {"train.steps": 5, "data.data_dir": "/d"},
+                   "seed": 0}]
   with pytest.raises(ValueError, match="unknown preset"):
     paper_study.study_runs("gpu")
   with pytest.raises(ValueError, match="unknown or no models"):

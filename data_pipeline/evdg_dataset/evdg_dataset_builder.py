@@ -154,6 +154,9 @@ class EvdgDataset(tfds.core.GeneratorBasedBuilder):
       "1.7.0": "small preset: 108 training scenes (the first 12 clear "
                "route seeds of each training town, from 52); validation "
                "and test scenes unchanged.",
+      "1.8.0": "small preset: 48 test scenes (the first 24 clear route "
+               "seeds of each test town, from 12, which they include); "
+               "training and validation scenes unchanged.",
   }
   BUILDER_CONFIGS = _all_configs()
   DEFAULT_CONFIG_NAME = builder_config_name(presets_lib.DEFAULT_PRESET,

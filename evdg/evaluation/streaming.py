@@ -22,6 +22,7 @@ The tables and result files built from these numbers are
 from __future__ import annotations
 
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -324,6 +325,16 @@ class ConfigResults(dict):
   def __init__(self, *args, matches=None, **kwargs):
     super().__init__(*args, **kwargs)
     self.matches = dict(matches or {})
+    # What the evaluation cost: wall seconds streaming the model and
+    # scoring, and the frames streamed (every configuration's).
+    self.predict_s = self.score_s = 0.0
+    self.frames = 0
+
+  @property
+  def frames_per_s(self) -> float:
+    """Frames streamed per wall second, model and scoring together."""
+    total = self.predict_s + self.score_s
+    return self.frames / total if total > 0 else 0.0
 
 
 def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
@@ -339,12 +350,17 @@ def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
   """
   results, step = ConfigResults(), None
   for name in config_names:
+    t0 = time.perf_counter()
     frames, step = predict_split(model, variables, source, name,
                                  eval_cfg=eval_cfg, data_cfg=data_cfg,
                                  height=height, width=width, eval_step=step)
+    t1 = time.perf_counter()
     results[name], results.matches[name] = config_metrics(
         frames, eval_cfg=eval_cfg, height=height, width=width,
         num_classes=num_classes, return_matches=True)
+    results.predict_s += t1 - t0
+    results.score_s += time.perf_counter() - t1
+    results.frames += len(frames)
     ap = results[name]["AP"]
     log(f"  {sensors.DISPLAY_NAMES.get(name, name):>7}: AP "
         f"{'n/a' if ap is None else f'{ap:.4f}'}")

@@ -278,8 +278,15 @@ class _Run:
         "step": int(self.eval_step),
         "preset": c.data.preset, "height": self.height, "width": self.width,
         "train_mixture": list(self.names), "steps": c.train.steps,
-        "split": split, "score": evaluation.score_of(c.eval)},
+        "split": split, "score": evaluation.score_of(c.eval),
+        "eval_frames": per_config.frames,
+        "eval_seconds": {"predict": round(per_config.predict_s, 3),
+                         "score": round(per_config.score_s, 3)}},
         matches=per_config.matches)  # the study's bootstrap reads these
+    self.log(f"Evaluated {per_config.frames} frames in "
+             f"{per_config.predict_s + per_config.score_s:.1f} s "
+             f"({per_config.frames_per_s:.0f} frames/s; model "
+             f"{per_config.predict_s:.1f} s, COCO {per_config.score_s:.1f} s)")
     self.log(results_lib.results_markdown({c.name: res}, c.name))
     return res
 

@@ -69,9 +69,9 @@ def test_cli_bad_arguments(argv, message, capsys):
 def test_small_and_small_many_take_the_first_clear_routes_of_each_town():
   """small_many: per town the first <= 6 of routes 0..11 whose weather, as
   the world draws it, is neither fog nor night; small: the same in its
-  validation and test towns, the first 12 such route seeds in its training
-  towns. small_many has small_driving's sensor and rates, small the
-  standing camera at 1/8."""
+  validation towns, the first 12 such route seeds in its training towns and
+  the first 24 in its test towns. small_many has small_driving's sensor and
+  rates, small the standing camera at 1/8."""
   from data_pipeline import world  # pylint: disable=g-import-not-at-top
   many, small = presets.get("small_many"), presets.get("small")
   driving = presets.get("small_driving")
@@ -83,12 +83,14 @@ def test_small_and_small_many_take_the_first_clear_routes_of_each_town():
              for r in range(last)]
     ok = [r for r, k in enumerate(kinds) if k not in ("fog", "night")]
     assert many.routes[town] == tuple(r for r in ok if r < 12)[:6], town
-    want = tuple(ok[:12]) if town in small.towns["train"] else many.routes[
-        town]
+    want = (tuple(ok[:12]) if town in small.towns["train"] else
+            tuple(ok[:presets.SMALL_TEST_ROUTES_PER_TOWN])
+            if town in small.towns["test"] else many.routes[town])
     assert small.routes[town] == want, town
   assert [len(many.sequences(s)) for s in presets.SPLITS] == [52, 12, 12]
-  assert [len(small.sequences(s)) for s in presets.SPLITS] == [108, 12, 12]
-  assert small.sequences("test") == many.sequences("test")
+  assert [len(small.sequences(s)) for s in presets.SPLITS] == [108, 12, 48]
+  # The test split holds 1.7.0's 12 test scenes and 36 more.
+  assert set(many.sequences("test")) < set(small.sequences("test"))
   assert small.sequences("validation") == many.sequences("validation")
   for p in (many, small):
     assert p.frames_per_sequence == 10
