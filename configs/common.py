@@ -329,5 +329,8 @@ def _eval(m: dict) -> ml_collections.ConfigDict:
   e.batch_size = m["eval_batch_size"]
   e.protocol = "paper"  # box filter 60/20 px at 720x1280, scaled
   e.skip_empty_frames = True
-  e.engine = "pycocotools"  # or "faster" (identical numbers)
+  # fast: faster-coco-eval's numbers with evdg's own match records, the
+  # same records and numbers (to 1e-12) as "pycocotools" (the reference)
+  # at about a fifth of its time; "faster" keeps no match records.
+  e.engine = "fast"
   return e

@@ -149,3 +149,50 @@ def test_sequence_weights_and_save_load(tmp_path):
   np.savez(tmp_path / "old.npz", format_version=np.int64(0))
   with pytest.raises(ValueError, match="format"):
     coco_matches.load(tmp_path / "old.npz")
+
+
+_FIELDS = ("iou_thrs", "rec_thrs", "category_ids", "sequence_id",
+           "frame_index", "num_gt", "det_category", "det_image", "det_score",
+           "det_matched", "det_ignore")
+
+
+@pytest.mark.parametrize("num_classes,ties,seed", [(1, False, 0),
+                                                   (2, False, 1),
+                                                   (2, True, 2),
+                                                   (1, True, 3)])
+def test_own_matching_gives_pycocotools_records_and_numbers(num_classes,
+                                                            ties, seed):
+  """engine="fast": faster-coco-eval's numbers, evdg's own matching: the
+  numbers and every record field equal pycocotools' (tied scores, an
+  image past maxDets, images without GT or detections, boxes the filter
+  drops, overlapping GT boxes that compete for one detection)."""
+  rng = np.random.default_rng(seed)
+  gt, det = _frames(rng, n=40, num_classes=num_classes, ties=ties)
+  # Two GT boxes with the same IoU to one detection (the later one wins in
+  # pycocotools) and a box below the filter.
+  gt.append((np.array([[10, 10, 20, 20.0], [20, 10, 20, 20.0],
+                       [100, 100, 2, 2.0]]), np.array([0, 0, 0])))
+  det.append((np.array([[15, 10, 20, 20.0], [15, 10, 20, 20.0]]),
+              np.array([0.5, 0.5]), np.array([0, 0])))
+  seqs = [f"s{i // 4}" for i in range(len(gt))]
+  kw = dict(sequence_ids=seqs, min_side=3.0, min_diag=6.0,
+            frame_indices=list(range(len(gt))))
+  m_ref, ref = coco.coco_metrics_and_matches(gt, det, H, W, num_classes,
+                                             **kw)
+  m_own, own = coco.coco_metrics_and_matches(gt, det, H, W, num_classes,
+                                             engine="fast", **kw)
+  # faster-coco-eval sums in another order: equal to the last digits.
+  assert m_own.keys() == m_ref.keys()
+  for k, v in m_ref.items():
+    assert (m_own[k] is None) if v is None else (
+        m_own[k] == pytest.approx(v, abs=1e-12, rel=0)), k
+  for f in _FIELDS:
+    a, b = getattr(ref, f), getattr(own, f)
+    assert a.shape == b.shape and np.array_equal(a, b), f
+  # maxDets below the detections of an image.
+  _, ref = coco.coco_metrics_and_matches(gt, det, H, W, num_classes,
+                                         max_dets=3, **kw)
+  _, own = coco.coco_metrics_and_matches(gt, det, H, W, num_classes,
+                                         engine="fast", max_dets=3, **kw)
+  for f in _FIELDS:
+    assert np.array_equal(getattr(ref, f), getattr(own, f)), f

@@ -14,14 +14,17 @@ absolute bins are used, so the same object falls into a smaller bin (at
 180x320, a 96 px side at 720x1280 is 24 px): compare AP_S/M/L only between
 runs at one resolution.
 
-faster-coco-eval can serve as the engine (`engine='faster'`); it gives
-identical numbers (tested) and is several times faster. pycocotools stays
-the reference.
+Engines: "pycocotools" (the reference); "faster" (faster-coco-eval:
+identical numbers, tested, several times faster, but no per-image
+results); "fast" (faster-coco-eval's numbers and evdg's own NumPy matching
+for the match records, `evdg.evaluation.matching`: the same records as
+pycocotools and its numbers to 1e-12 -- faster-coco-eval sums in another
+order --, tested, at about a fifth of its time).
 
 `coco_metrics_and_matches` also returns the evaluation's per-image match
 records (`evdg.evaluation.matches`), from which the AP of any subset or
-bootstrap multiset of the frames is recomputed without pycocotools (pycocotools
-engine only).
+bootstrap multiset of the frames is recomputed without pycocotools
+("pycocotools" and "fast" engines).
 """
 
 from __future__ import annotations
@@ -45,11 +48,12 @@ def _engine(name):
     from pycocotools.coco import COCO  # pylint: disable=g-import-not-at-top
     from pycocotools.cocoeval import COCOeval  # pylint: disable=g-import-not-at-top
     return COCO, COCOeval
-  if name == "faster":
+  if name in ("faster", "fast"):
     from faster_coco_eval import COCO  # pylint: disable=g-import-not-at-top
     from faster_coco_eval import COCOeval_faster  # pylint: disable=g-import-not-at-top
     return COCO, COCOeval_faster
-  raise ValueError(f"unknown COCO engine {name!r} (pycocotools | faster)")
+  raise ValueError(f"unknown COCO engine {name!r} (pycocotools | faster | "
+                   "fast)")
 
 
 def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -67,7 +71,8 @@ def coco_metrics(gt: Sequence[tuple[np.ndarray, np.ndarray]],
     height, width: image size in pixels.
     num_classes: number of classes (categories 1..num_classes).
     min_side, min_diag: the box filter applied to GT and detections.
-    engine: "pycocotools" (reference) or "faster" (faster-coco-eval).
+    engine: "pycocotools" (reference), "faster" (faster-coco-eval) or
+      "fast" (faster-coco-eval's numbers, evdg's match records).
     max_dets: detections per image scored, the highest by score (COCO's
       maxDets, 100 by default); pass every detection, COCO keeps these.
   Returns:
@@ -102,12 +107,14 @@ def coco_metrics_and_matches(
     any multiset of the frames can be recomputed), or None with
     engine='faster' (its C++ evaluator keeps no per-image results).
   """
+  _engine(engine)  # an unknown engine fails before any work
   from evdg.evaluation import matches as coco_matches  # pylint: disable=g-import-not-at-top
   if len(gt) != len(det):
     raise ValueError(f"{len(gt)} GT frames but {len(det)} detection frames")
   if sequence_ids is not None and len(sequence_ids) != len(gt):
     raise ValueError(f"{len(sequence_ids)} sequence ids for {len(gt)} frames")
   images, annotations, results = [], [], []
+  kept = []  # the filtered frames, for engine="fast"'s own matching
   for i, ((gb, gl), (db, ds, dl)) in enumerate(zip(gt, det), start=1):
     images.append({"id": i, "height": int(height), "width": int(width)})
     gb = np.asarray(gb, np.float64).reshape(-1, 4)
@@ -121,8 +128,10 @@ def coco_metrics_and_matches(
     db = np.asarray(db, np.float64).reshape(-1, 4)
     ds = np.asarray(ds, np.float64).reshape(-1)
     dl = np.asarray(dl).reshape(-1)
-    keep = boxes_lib.size_mask(db, min_side, min_diag)
-    for b, s, l in zip(db[keep], ds[keep], dl[keep]):
+    dkeep = boxes_lib.size_mask(db, min_side, min_diag)
+    if engine == "fast":
+      kept.append(((gb[keep], gl[keep]), (db[dkeep], ds[dkeep], dl[dkeep])))
+    for b, s, l in zip(db[dkeep], ds[dkeep], dl[dkeep]):
       results.append({"image_id": i, "category_id": int(l) + 1,
                       "bbox": [float(v) for v in b], "score": float(s),
                       "area": float(b[2] * b[3])})
@@ -154,9 +163,17 @@ def coco_metrics_and_matches(
   metrics = {k: (None if v < 0 else float(v))
              for k, v in zip(METRIC_NAMES, stats)}
   # Image ids 1..n are in frame order, as pycocotools sorts them.
-  records = (coco_matches.from_cocoeval(ev, _ids(sequence_ids, len(gt)),
-                                        frame_indices)
-             if engine == "pycocotools" else None)
+  if engine == "pycocotools":
+    records = coco_matches.from_cocoeval(ev, _ids(sequence_ids, len(gt)),
+                                         frame_indices)
+  elif engine == "fast":
+    from evdg.evaluation import matching  # pylint: disable=g-import-not-at-top
+    records = matching.match_records(
+        [k[0] for k in kept], [k[1] for k in kept], num_classes,
+        sequence_ids=_ids(sequence_ids, len(gt)),
+        frame_indices=frame_indices, max_dets=int(max_dets))
+  else:
+    records = None
   return metrics, records
 
 

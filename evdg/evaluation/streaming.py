@@ -271,7 +271,8 @@ def frame_metrics(frames, *, height, width, num_classes, protocol,
     {AP, AP50, ...} as `evdg.evaluation.coco.coco_metrics`; with
     `return_matches`, (metrics, records): records an
     `evdg.evaluation.matches.MatchRecords` over the evaluated frames, each image
-    tagged with its `sequence_id` and `frame_index` (None with engine='faster').
+    tagged with its `sequence_id` and `frame_index` (None with engine='faster';
+    engines: `evdg.evaluation.coco`).
   """
   gt, det, seqs, idx = [], [], [], []
   for f in frames:

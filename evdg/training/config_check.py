@@ -197,7 +197,7 @@ RULES: dict[str, Rule] = {
     # (a test keeps the two equal).
     "eval.protocol": one_of("gen1", "gen4", "paper", "gen1_ds2", "gen4_ds2"),
     "eval.skip_empty_frames": boolean,
-    "eval.engine": one_of("pycocotools", "faster"),
+    "eval.engine": one_of("pycocotools", "faster", "fast"),
     "eval.split": one_of("train", "validation", "test"),
 }
 
