@@ -98,8 +98,10 @@ class ResimulatedDataset:
     self._labels: dict[tuple[str, float], dict[str, list[dict]]] = {}
 
   @classmethod
-  def from_config(cls, config) -> "ResimulatedDataset":
-    """The resimulated dataset of a run's `config.data`.
+  def from_config(cls, config, data_dir: str | None = None
+                  ) -> "ResimulatedDataset":
+    """The resimulated dataset of a run's `config.data` (at `data_dir`
+    instead of the run's data dir when given).
 
     Raises:
       errors.ConfigError: the run did not train on the generated dataset
@@ -109,7 +111,8 @@ class ResimulatedDataset:
       raise errors.ConfigError(
           f"data.source={config.data.source!r}: resimulated events need the "
           "generated dataset's kept frames (data.source=synthetic)")
-    return cls(config.data.preset, config.data.get("data_dir", "") or None)
+    return cls(config.data.preset,
+               data_dir or config.data.get("data_dir", "") or None)
 
   def frame_size(self) -> tuple[int, int]:
     """(height, width) of the stored grid, pixels."""

@@ -92,9 +92,7 @@ def adaptive_workdir(workdir, target_rate: float, *, initial="base",
     if not 0 < th <= 10:
       raise ValueError(f"--fixed thresholds must be in (0, 10], got {th}")
   config = ckpt_lib.load_config(workdir)
-  data = resimulated_source.ResimulatedDataset.from_config(config)
-  if data_dir:
-    data = resimulated_source.ResimulatedDataset(data.preset, data_dir)
+  data = resimulated_source.ResimulatedDataset.from_config(config, data_dir)
   data.check(split, [start.fov_deg])
   config, model, variables, step, (h, w) = sources.load_trained(workdir,
                                                                 checkpoint)

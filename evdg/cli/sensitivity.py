@@ -94,9 +94,7 @@ def sensitivity_workdir(workdir, grid_flags, *, checkpoint="best",
   explicit = _fovs(f)
   _grid(f, explicit or (maps_lib.BASE.fov_deg,))  # refuse bad values first
   config = ckpt_lib.load_config(workdir)
-  data = resimulated_source.ResimulatedDataset.from_config(config)
-  if data_dir:
-    data = resimulated_source.ResimulatedDataset(data.preset, data_dir)
+  data = resimulated_source.ResimulatedDataset.from_config(config, data_dir)
   fovs = explicit
   if fovs is None:
     data.check(split, ())  # no frames at all: the command that keeps them

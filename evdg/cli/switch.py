@@ -70,9 +70,7 @@ def switch_workdir(workdir, schedule: str, *, checkpoint="best",
     raise ValueError(f"--bin_ms must be > 0, got {bin_ms}")
   switch_eval.parse_schedule(schedule)  # syntax and names, before loading
   config = ckpt_lib.load_config(workdir)
-  data = resimulated_source.ResimulatedDataset.from_config(config)
-  if data_dir:
-    data = resimulated_source.ResimulatedDataset(data.preset, data_dir)
+  data = resimulated_source.ResimulatedDataset.from_config(config, data_dir)
   p = data.preset
   parse = functools.partial(switch_eval.parse_schedule,
                             period_us=p.label_period_us,
