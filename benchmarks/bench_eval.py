@@ -1,7 +1,7 @@
 """Streaming evaluation throughput: frames per second, model and COCO apart.
 
   ./run.sh bench eval --workdir=workdirs/study_cpu/rvt_joint_s0 [--configs=all]
-      [--split=test] [--rounds=2] [--json]
+      [--split=test] [--rounds=3] [--json]
 
 Restores a trained run (its `best` checkpoint), opens its test split and
 runs what the final evaluation of a training run runs
@@ -10,13 +10,15 @@ streamed prediction of every sequence and the COCO scoring with its match
 records. A trained model matters: an untrained one sends hundreds of
 low-score boxes per frame through NMS and COCO.
 
-Prints per round the frames evaluated, the seconds spent in the model
-(reading frames, histograms, detector, NMS) and in COCO, and frames/s;
-then the medians over the rounds after the first (which compiles; the
-first is reported apart), and with --json last a line
-{"frames", "frames_per_s", "predict_s", "score_s", "first_round_s"}.
-The same results as the run's own evaluation are checked against its
-results.json (AP equal to 1e-12) so a faster evaluation cannot drift.
+Two evaluations in interleaved rounds, after one round of each that
+compiles: "before" (pycocotools, the step making the histograms from
+events padded to data.min_events) and "after" (the default: engine
+"fast", histograms made on the host). Prints per round the frames, the
+seconds in the model (reading frames, histograms, detector, NMS) and in
+COCO, and frames/s; then per variant the medians and the ratio; with
+--json last a line {"frames", "before": {...}, "after": {...},
+"speedup"}. Both must give the run's results.json APs (to 1e-12) and the
+same match records, so a faster evaluation cannot drift.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import json
 import statistics
 import sys
 import time
+
+import numpy as np
 
 from absl import flags
 
@@ -40,8 +44,8 @@ cli.define_workdir(FLAGS, "A trained, evaluated run.")
 flags.DEFINE_string("configs", "all", "Configurations to evaluate.",
                     flag_values=FLAGS)
 cli.define_split(FLAGS, "test", "Split to evaluate on.")
-flags.DEFINE_integer("rounds", 2, "Evaluations timed (the first compiles).",
-                     flag_values=FLAGS)
+flags.DEFINE_integer("rounds", 3, "Timed rounds of each variant (after one "
+                     "that compiles).", flag_values=FLAGS)
 flags.DEFINE_bool("json", False, "Print a JSON line last.", flag_values=FLAGS)
 
 
@@ -57,42 +61,65 @@ def main(argv=None) -> None:
   names = sensors.parse_names(f.configs)
   source = input_pipeline.open_split(data, f.split, names,
                                      config.data.get("train_sequences", ""))
-  rounds = []
-  for r in range(max(1, f.rounds)):
-    t0 = time.perf_counter()
-    res = evaluation.evaluate_configs(
-        model, variables, source, names, eval_cfg=config.eval,
-        data_cfg=config.data, height=h, width=w,
-        num_classes=config.model.num_classes, log=lambda *_: None)
-    wall = time.perf_counter() - t0
-    rounds.append(res)
-    print(f"round {r}: {res.frames} frames, model {res.predict_s:.2f} s, "
-          f"COCO {res.score_s:.2f} s, {res.frames_per_s:.1f} frames/s "
-          f"(wall {wall:.2f} s)", flush=True)
-  if f.split == "test":
-    try:
-      want = results_lib.load_results(f.workdir)["per_config"]
-    except (OSError, ValueError, KeyError):
-      want = {}
-    for n in names:
-      if n in want and want[n].get("AP") is not None:
-        got = rounds[-1][n]["AP"]
-        if abs(got - want[n]["AP"]) > 1e-12:
-          raise SystemExit(f"{n}: AP {got} differs from results.json's "
-                           f"{want[n]['AP']}")
-  timed = rounds[1:] or rounds
-  out = {"frames": rounds[-1].frames,
-         "frames_per_s": round(statistics.median(
-             r.frames_per_s for r in timed), 1),
-         "predict_s": round(statistics.median(r.predict_s for r in timed), 3),
-         "score_s": round(statistics.median(r.score_s for r in timed), 3),
-         "first_round_s": round(rounds[0].predict_s + rounds[0].score_s, 3),
+  variants = {"before": dict(engine="pycocotools", host_histograms=False),
+              "after": dict(engine="fast", host_histograms=True)}
+  got: dict[str, list] = {k: [] for k in variants}
+  for r in range(max(1, f.rounds) + 1):  # round 0 compiles
+    for name, v in variants.items():
+      eval_cfg = config.eval.copy_and_resolve_references()
+      eval_cfg.engine = v["engine"]
+      t0 = time.perf_counter()
+      res = evaluation.evaluate_configs(
+          model, variables, source, names, eval_cfg=eval_cfg,
+          data_cfg=config.data, height=h, width=w,
+          num_classes=config.model.num_classes, log=lambda *_: None,
+          host_histograms=v["host_histograms"])
+      wall = time.perf_counter() - t0
+      got[name].append(res)
+      print(f"round {r} {name}: {res.frames} frames, model "
+            f"{res.predict_s:.2f} s, COCO {res.score_s:.2f} s, "
+            f"{res.frames_per_s:.1f} frames/s (wall {wall:.2f} s)",
+            flush=True)
+  _check(got, names, f.workdir if f.split == "test" else None)
+  out = {"frames": got["after"][-1].frames, "rounds": max(1, f.rounds),
          "step": int(step)}
-  print(f"median over {len(timed)} round(s): {out['frames_per_s']} frames/s "
-        f"(model {out['predict_s']} s, COCO {out['score_s']} s for "
-        f"{out['frames']} frames)")
+  for name, rs in got.items():
+    timed = rs[1:]
+    out[name] = {
+        "frames_per_s": round(statistics.median(r.frames_per_s
+                                                for r in timed), 1),
+        "predict_s": round(statistics.median(r.predict_s for r in timed), 3),
+        "score_s": round(statistics.median(r.score_s for r in timed), 3)}
+    print(f"{name}: median {out[name]['frames_per_s']} frames/s (model "
+          f"{out[name]['predict_s']} s, COCO {out[name]['score_s']} s for "
+          f"{out['frames']} frames)")
+  out["speedup"] = round(out["after"]["frames_per_s"]
+                         / out["before"]["frames_per_s"], 2)
+  print(f"after / before: {out['speedup']}x frames/s")
   if f.json:
     print(json.dumps(out))
+
+
+def _check(got, names, workdir) -> None:
+  """Both variants give the same APs and match records (and those of the
+  run's results.json, for the test split)."""
+  want = {}
+  if workdir is not None:
+    try:
+      want = results_lib.load_results(workdir)["per_config"]
+    except (OSError, ValueError, KeyError):
+      want = {}
+  a, b = got["before"][-1], got["after"][-1]
+  for n in names:
+    for ref in ([want[n]["AP"]] if n in want else []) + [a[n]["AP"]]:
+      if ref is not None and abs(b[n]["AP"] - ref) > 1e-12:
+        raise SystemExit(f"{n}: AP {b[n]['AP']} differs from {ref}")
+    ra, rb = a.matches[n], b.matches[n]
+    if (ra is None) != (rb is None) or (ra is not None and not all(
+        np.array_equal(getattr(ra, k), getattr(rb, k))
+        for k in ("det_score", "det_matched", "num_gt", "det_image"))):
+      raise SystemExit(f"{n}: the match records differ between the "
+                       "variants")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from evdg.data import input_pipeline
 from evdg.data import model_input
 from evdg.evaluation import coco
 from evdg.evaluation import protocol as eval_protocol
+from evdg.events import histogram
 from evdg.models import postprocess as post_lib
 from evdg.models import yolox_head
 
@@ -166,13 +167,31 @@ def run_chunk(eval_step, variables, rnn, frames, *, reset: bool,
   return out, rnn
 
 
+def with_histogram(frame: dict, data_cfg, height: int, width: int) -> dict:
+  """A frame with events, its stacked histogram added (a new dict; the
+  source's stays as it was): the step then gets ready histograms instead
+  of events padded to `data.min_events`, which in a standing camera's
+  windows of a few thousand events was most of the step's work. The same
+  counts as the step's own histogram (`histogram.stacked_histogram_numpy`),
+  so the same detections. Frames without events are returned as they are.
+  """
+  if "events" not in frame or "histogram" in frame:
+    return frame
+  return dict(frame, histogram=histogram.stacked_histogram_numpy(
+      frame["events"], height, width, frame["t_start_us"], frame["t_end_us"],
+      n_bins=data_cfg.n_bins, clip=data_cfg.clip, binning=data_cfg.binning))
+
+
 def predict_split(model, variables, source, config_name: str, *, eval_cfg,
                   data_cfg, height: int, width: int, eval_step=None,
-                  with_events: bool = False):
+                  with_events: bool = False, host_histograms: bool = True):
   """Streams every sequence of one configuration; returns per-frame GT and
   detections in a stable order (sequence id, frame index).
 
-  Every frame of the source is a step of the recurrent model; a frame
+  `host_histograms`: the frames' histograms are made on the host
+  (`with_histogram`; False: the step makes them from the padded events,
+  the same counts; kept for benchmarks). Every frame of the source is a
+  step of the recurrent model; a frame
   marked `scored=False` (a window that does not end at a label time, from
   `evdg.evaluation.window_length`) is run but not returned, and `label_index`,
   where a frame has it, is the label frame it is scored as.
@@ -209,7 +228,9 @@ def predict_split(model, variables, source, config_name: str, *, eval_cfg,
         for l in range(seq_len):
           i = min(c * seq_len + l, n - 1)
           if (s, i) not in loaded:
-            loaded[s, i] = source.frame(config_name, s, i)
+            f = source.frame(config_name, s, i)
+            loaded[s, i] = (with_histogram(f, data_cfg, height, width)
+                            if host_histograms else f)
           row.append(loaded[s, i])
         frames.append(row)
       dets, rnn = run_chunk(eval_step, variables, rnn, frames,
@@ -340,8 +361,10 @@ class ConfigResults(dict):
 
 def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
                      data_cfg, height, width, num_classes,
-                     log=print) -> dict[str, dict[str, float | None]]:
-  """Metrics per configuration (streamed prediction + COCO).
+                     log=print, host_histograms: bool = True
+                     ) -> dict[str, dict[str, float | None]]:
+  """Metrics per configuration (streamed prediction + COCO;
+  `host_histograms` as `predict_split`).
 
   Returns:
     A `ConfigResults`: {configuration: {AP, AP50, ...}}, with the per-image
@@ -354,7 +377,8 @@ def evaluate_configs(model, variables, source, config_names, *, eval_cfg,
     t0 = time.perf_counter()
     frames, step = predict_split(model, variables, source, name,
                                  eval_cfg=eval_cfg, data_cfg=data_cfg,
-                                 height=height, width=width, eval_step=step)
+                                 height=height, width=width, eval_step=step,
+                                 host_histograms=host_histograms)
     t1 = time.perf_counter()
     results[name], results.matches[name] = config_metrics(
         frames, eval_cfg=eval_cfg, height=height, width=width,

@@ -314,6 +314,51 @@ def stacked_histogram(events: np.ndarray, height: int, width: int,
   return np.asarray(hist)
 
 
+def stacked_histogram_numpy(events: np.ndarray, height: int, width: int,
+                            t_start_us: int, t_end_us: int, n_bins: int = 10,
+                            clip: int = 10, binning: str = "window"
+                            ) -> np.ndarray:
+  """`stacked_histogram` in NumPy on the host, the same counts.
+
+  The integer rule itself (`floor(dt * n_bins / span)` in int64, or RVT's
+  first / last event normalisation) and one `np.bincount`: no padding and
+  no device call, so a loader can hand a step ready histograms of windows
+  of any size (the streaming evaluation does; tested equal to the jitted
+  histogram, bin edges included).
+
+  Args and returns: as `stacked_histogram` (events must be in the image
+  and of polarity 0 / 1; those outside [t_start_us, t_end_us) are
+  dropped).
+  """
+  padding.check_events(events)
+  check_static(height, width, n_bins, clip, binning)
+  t_start_us = _whole_us("t_start_us", t_start_us)
+  span = _whole_us("t_end_us", t_end_us) - t_start_us
+  if span <= 0:
+    raise ValueError(f"t_end_us ({t_end_us}) must be > t_start_us "
+                     f"({t_start_us})")
+  size = 2 * n_bins * height * width
+  dt = events["t"].astype(np.int64) - np.int64(t_start_us)
+  x = events["x"].astype(np.int64)
+  y = events["y"].astype(np.int64)
+  p = events["p"].astype(np.int64)
+  keep = ((dt >= 0) & (dt < span) & (x < width) & (y < height)
+          & ((p == 0) | (p == 1)))
+  dt, x, y, p = dt[keep], x[keep], y[keep], p[keep]
+  if not dt.size:
+    return np.zeros((2 * n_bins, height, width), np.uint8)
+  if binning == "window":
+    b = dt * n_bins // span
+  else:
+    t0 = dt.min()
+    b = (dt - t0) * n_bins // max(int(dt.max() - t0), 1)
+  b = np.clip(b, 0, n_bins - 1)
+  counts = np.bincount(((p * n_bins + b) * height + y) * width + x,
+                       minlength=size)
+  return np.minimum(counts, clip).astype(np.uint8).reshape(
+      2 * n_bins, height, width)
+
+
 def stacked_histogram_batch(events: Mapping[str, jax.Array],
                             t_end: jax.Array, *, height: int, width: int,
                             n_bins: int = 10, clip: int = 10,

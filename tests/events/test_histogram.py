@@ -243,3 +243,31 @@ def test_batch_channels_last_is_the_transposed_batch(binning):
   assert last.shape == (b, l, H, W, 8) and last.dtype == np.uint8
   np.testing.assert_array_equal(last, np.moveaxis(np.asarray(first), 2, -1))
   assert np.asarray(last).max() == 3
+
+
+@pytest.mark.parametrize("binning", ["window", "rvt"])
+@pytest.mark.parametrize("n_bins,clip", [(10, 10), (3, 2)])
+def test_numpy_histogram_equals_the_jitted_one(binning, n_bins, clip):
+  """The host's NumPy histogram (what the streaming evaluation hands its
+  step) equals `stacked_histogram` on unsorted events, events outside the
+  window, a clipped hot pixel, bin edges and an empty window."""
+  rng = np.random.default_rng(7)
+  t_start, span = 2_000_000, 999_999
+  ev = _random_events(rng, 5000, t_start - 20_000, t_start + span + 20_000)
+  hot = _random_events(rng, 60, t_start, t_start + 4000)
+  hot["x"], hot["y"], hot["p"] = 3, 4, 0
+  edges = t_start - (-np.arange(n_bins + 1) * span // n_bins)
+  on_edges = make_events(np.concatenate([edges, edges - 1]),
+                         np.arange(2 * n_bins + 2) % W,
+                         np.arange(2 * n_bins + 2) // W % H,
+                         np.ones(2 * n_bins + 2))
+  ev = np.concatenate([ev, hot, on_edges])
+  for events in (ev, ev[:0], hot):
+    args = (events, H, W, t_start, t_start + span)
+    kw = dict(n_bins=n_bins, clip=clip, binning=binning)
+    got = histogram.stacked_histogram_numpy(*args, **kw)
+    want = histogram.stacked_histogram(*args, **kw)
+    assert got.dtype == np.uint8 and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)
+  with pytest.raises(ValueError, match="must be >"):
+    histogram.stacked_histogram_numpy(ev, H, W, 10, 10)
