@@ -619,6 +619,34 @@ def batch_deltas(grays, size=None):
                          size)
 
 
+def rows_layout(prev, idx, times, *, sensor_width: int, scale: int,
+                n_bins: int, clip: int, state: str) -> tuple[int, ...]:
+  """(B, N, H, W) of a rows simulation's inputs: prev uint8 [B, N] (N =
+  Hs * Ws), idx [Wn, P, M], times [B, Wn, P]; the stored grid H x W =
+  (Hs / scale) x (Ws / scale).
+
+  Raises:
+    ValueError: prev not uint8 gray levels, N not Hs x sensor_width with
+      both sides multiples of scale, bad histogram settings, or times that
+      do not match the states and the changes (`state` names the state
+      type in the message).
+  """
+  b, n_pix = prev.shape
+  if prev.dtype != jnp.uint8:
+    raise ValueError(f"{state}.prev must hold uint8 gray levels, got "
+                     f"{prev.dtype}")
+  ws = int(sensor_width)
+  if n_pix % ws or (n_pix // ws) % scale or ws % scale:
+    raise ValueError(f"a {n_pix}-pixel state is not Hs x {ws} with both "
+                     f"sides multiples of scale={scale}")
+  h, w = n_pix // ws // scale, ws // scale
+  histogram.check_static(h, w, n_bins, clip, "window")
+  if times.shape[0] != b or idx.shape[:2] != times.shape[1:]:
+    raise ValueError(f"times [B, Wn, P] = {times.shape} does not match "
+                     f"{b} states and idx [Wn, P, M] = {idx.shape}")
+  return b, n_pix, h, w
+
+
 def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
                   times: jax.Array, settings: Setting, table: jax.Array, *,
                   sensor_width: int, window_us: int, scale: int,
@@ -657,19 +685,10 @@ def simulate_rows(states: SimState, idx: jax.Array, val: jax.Array,
     (histograms uint8 [B, Wn, 2 * n_bins, H, W], channel `p * n_bins + bin`
     as `histogram.stacked_histogram`; the new states).
   """
-  b, n_pix = states.prev.shape
-  if states.prev.dtype != jnp.uint8:
-    raise ValueError(f"SimState.prev must hold uint8 gray levels (from "
-                     f"init_state / blank_states), got {states.prev.dtype}")
+  b, n_pix, h, w = rows_layout(states.prev, idx, times,
+                               sensor_width=sensor_width, scale=scale,
+                               n_bins=n_bins, clip=clip, state="SimState")
   ws = int(sensor_width)
-  if n_pix % ws or (n_pix // ws) % scale or ws % scale:
-    raise ValueError(f"a {n_pix}-pixel state is not Hs x {ws} with both "
-                     f"sides multiples of scale={scale}")
-  h, w = n_pix // ws // scale, ws // scale
-  histogram.check_static(h, w, n_bins, clip, "window")
-  if times.shape[0] != b or idx.shape[:2] != times.shape[1:]:
-    raise ValueError(f"times [B, Wn, P] = {times.shape} does not match "
-                     f"{b} states and idx [Wn, P, M] = {idx.shape}")
   m = idx.shape[-1]
   if m % BLOCK or not m:  # whole blocks to compact; padding is dropped
     extra = BLOCK - m % BLOCK

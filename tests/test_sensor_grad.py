@@ -1,0 +1,94 @@
+"""`python -m evdg.sensor_grad` on the smoke preset: the relaxed gradient
+of a frozen detector's loss and the exact finite differences, and the
+one-line errors (a setting outside the range, no kept frames)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from evdg.applications import sensor_grad
+from evdg.cli import sensor_grad as sensor_grad_cli
+from evdg.core import errors
+from evdg.core import sensors
+
+pytestmark = pytest.mark.usefixtures("fast_compiles")
+
+SETTING = "th_p=0.3,th_n=0.45,refractory_us=200,fov=90"
+
+
+@pytest.fixture(scope="module")
+def probe(kept_run):
+  data, wd = kept_run
+  sensor = sensors.parse_setting(SETTING)
+  return wd, sensor, sensor_grad_cli.open_probe(
+      wd, sensor, checkpoint="last", batches=1, batch_size=1, seq_len=2,
+      data_dir=str(data))
+
+
+def test_the_command_writes_the_gradient_and_the_differences(kept_run,
+                                                             tmp_path,
+                                                             capsys):
+  data, wd = kept_run
+  out = tmp_path / "g.json"
+  assert sensor_grad_cli.main([
+      f"--workdir={wd}", f"--sensor={SETTING}", "--batch_size=1",
+      "--batches=1", "--seq_len=2", "--checkpoint=last",
+      f"--data_dir={data}", f"--out={out}"]) == 0
+  res = json.loads(out.read_text())
+  for key in ("grad", "fd"):
+    assert set(res[key]) == {"th_p", "th_n", "refractory_us"}
+    assert all(math.isfinite(v) for v in res[key].values())
+  assert math.isfinite(res["loss"]) and math.isfinite(res["exact_loss"])
+  assert res["fd_step"] == sensor_grad.FD_STEP
+  assert res["setting"] == {"th_p": 0.3, "th_n": 0.45,
+                            "refractory_us": 200.0, "fov": 90.0}
+  assert res["frames"] == 2 and res["batches"] == 1
+  assert "wrote" in capsys.readouterr().out
+
+
+def test_relaxed_loss_tracks_the_exact_one_and_moves_with_the_setting(probe):
+  _, sensor, p = probe
+  v = sensor_grad.log_vector(sensor)
+  loss, grad, rate = p.relaxed(v)
+  exact, exact_rate = p.exact(v)
+  # A soft count at a moderate temperature: the same loss to a few %.
+  assert loss == pytest.approx(exact, rel=0.05)
+  assert rate == pytest.approx(exact_rate, rel=0.2)
+  assert np.all(np.isfinite(grad)) and np.any(grad != 0)
+  # Doubling both thresholds makes fewer events, in both simulators.
+  up = v + np.log([2.0, 2.0, 1.0])
+  assert p.exact(up)[1] < exact_rate
+  assert p.relaxed(up)[2] < rate
+  fd = sensor_grad.finite_differences(p, v)
+  assert fd.shape == (3,) and np.all(np.isfinite(fd))
+
+
+def test_bad_settings_and_missing_frames_are_one_line(kept_run, tmp_path,
+                                                      capsys):
+  data, wd = kept_run
+  for spec, words in (("th_p=9,th_n=0.5,refractory_us=10,fov=90",
+                       "th_p=9 is outside"),
+                      ("th_p=0.5,th_n=0.5,refractory_us=0,fov=90",
+                       "refractory_us=0 is outside")):
+    with pytest.raises(errors.ConfigError, match=words):
+      sensor_grad.check_setting(sensors.parse_setting(spec))
+    assert sensor_grad_cli.main([
+        f"--workdir={wd}", f"--sensor={spec}", f"--out={tmp_path}/x.json",
+        f"--data_dir={data}"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err
+  # A data dir without kept frames: the command that stores them.
+  empty = tmp_path / "empty"
+  empty.mkdir()
+  assert sensor_grad_cli.main([
+      f"--workdir={wd}", f"--sensor={SETTING}", f"--out={tmp_path}/x.json",
+      f"--data_dir={empty}"]) == 1
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "--keep_frames" in err
+  # Usage errors: exit status 2.
+  with pytest.raises(SystemExit) as e:
+    sensor_grad_cli.main([f"--workdir={wd}", f"--sensor={SETTING}",
+                          "--out=x.txt"])
+  assert e.value.code == 2
