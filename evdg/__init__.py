@@ -14,7 +14,7 @@ Subpackages, bottom up (each imports only from those before it):
 
 `python -m evdg.main` trains; `python -m evdg.<command>` runs the command
 `evdg.cli.<command>` (evaluate, predict, visualize_predictions,
-sensitivity, switch, adaptive, export, sensor_grad).
+sensitivity, switch, adaptive, export, sensor_grad, sensor_search).
 """
 
 import importlib
@@ -26,7 +26,7 @@ __version__ = "0.1.0"
 
 # The commands of evdg.cli that `python -m evdg.<name>` runs.
 COMMANDS = ("evaluate", "predict", "visualize_predictions", "sensitivity",
-            "switch", "adaptive", "export", "sensor_grad")
+            "switch", "adaptive", "export", "sensor_grad", "sensor_search")
 
 
 class _CommandAlias(importlib.abc.MetaPathFinder, importlib.abc.Loader):

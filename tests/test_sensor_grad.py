@@ -92,3 +92,56 @@ def test_bad_settings_and_missing_frames_are_one_line(kept_run, tmp_path,
     sensor_grad_cli.main([f"--workdir={wd}", f"--sensor={SETTING}",
                           "--out=x.txt"])
   assert e.value.code == 2
+
+
+def test_search_keeps_the_budget_and_measures_its_setting(kept_run, tmp_path,
+                                                         capsys):
+  """`python -m evdg.sensor_search` on the smoke model: every trajectory
+  point within the budget (half of E_base's rate on the batches), the
+  final setting's AP and rate measured over the split, one line for an
+  unreachable budget."""
+  from evdg.applications import sensor_search  # pylint: disable=g-import-not-at-top
+  from evdg.cli import sensor_search as search_cli  # pylint: disable=g-import-not-at-top
+  data, wd = kept_run
+  base = sensors.get("base")
+  p = sensor_grad_cli.open_probe(wd, base, checkpoint="last", batches=1,
+                                 batch_size=1, seq_len=2,
+                                 mode="straight_through",
+                                 data_dir=str(data))
+  rate0 = p.exact_rate(sensor_grad.log_vector(base))
+  assert rate0 > 0
+  budget = 0.5 * rate0
+  v, rate, n = sensor_search.project(p, sensor_grad.log_vector(base),
+                                     budget)
+  assert rate <= budget and n > 2
+  assert v[0] > np.log(base.pos_threshold) and v[2] == pytest.approx(
+      np.log(base.refractory_us))
+  out = tmp_path / "s.json"
+  assert search_cli.main([
+      f"--workdir={wd}", "--checkpoint=last", "--fov=90",
+      f"--max_events_per_s={budget}", "--steps=2", "--batch_size=1",
+      "--batches=1", "--seq_len=2", f"--data_dir={data}",
+      f"--out={out}"]) == 0
+  res = json.loads(out.read_text())
+  assert set(res["setting"]) == {"th_p", "th_n", "refractory_us", "fov"}
+  assert len(res["trajectory"]) == 3 and res["evaluations"] == 1
+  assert all(t["events_per_s"] <= budget * (1 + 1e-9)
+             for t in res["trajectory"])
+  assert res["events_per_s"] > 0 and "AP" in res and "AP50" in res
+  assert "wrote" in capsys.readouterr().out
+  # A budget that is no rate: one line naming it.
+  assert search_cli.main([
+      f"--workdir={wd}", "--checkpoint=last", "--max_events_per_s=0",
+      "--steps=1", "--batch_size=1", "--batches=1", "--seq_len=2",
+      f"--data_dir={data}", f"--out={out}"]) == 1
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "max_events_per_s=0" in err
+
+  # A budget below what the highest thresholds and the longest refractory
+  # period make (a scene that always fires): the least rate and the fix.
+  class Busy:
+    def exact_rate(self, v):
+      return 5e5 - 1e4 * float(np.sum(v))
+  with pytest.raises(errors.ConfigError, match="below what any setting "
+                     "reaches.*raise --max_events_per_s"):
+    sensor_search.project(Busy(), sensor_grad.log_vector(base), 1e3)

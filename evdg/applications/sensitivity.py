@@ -254,6 +254,45 @@ def events_per_second(source, config: str) -> tuple[float, int]:
   return (float(np.mean(rates)) if rates else 0.0), len(rates)
 
 
+def evaluate_setting(name: str, data, *, split: str, model, variables,
+                     eval_cfg, data_cfg, height: int, width: int,
+                     num_classes: int, train_sequences: str = "",
+                     eval_step=None) -> tuple[dict, dict, Any]:
+  """A trained detector's AP at one sensor setting, and its event rate.
+
+  `data.split(split, [name])` is opened for the setting alone (its events
+  live while it is evaluated), streamed through the detector as
+  `evdg.evaluate` does (`evaluation.predict_split`) and scored by
+  `evaluation.config_metrics`.
+
+  Args:
+    name: the setting (`setting_name`).
+    data: a dataset whose configuration names are settings
+      (`ResimulatedDataset`).
+    split, model, variables, eval_cfg, data_cfg, height, width,
+      num_classes, train_sequences: as `run_grid`.
+    eval_step: a compiled step to reuse (None: compile one).
+
+  Returns:
+    ({AP, AP50 (fractions, None without GT), events_per_s, windows},
+    {setting, events_s, evaluate_s} seconds, the eval step).
+  """
+  t1 = time.perf_counter()
+  src = input_pipeline.open_split(data, split, [name], train_sequences)
+  rate, n = events_per_second(src, name)  # simulates every sequence
+  t2 = time.perf_counter()
+  frames, step = evaluation.predict_split(
+      model, variables, src, name, eval_cfg=eval_cfg, data_cfg=data_cfg,
+      height=height, width=width, eval_step=eval_step)
+  m = evaluation.config_metrics(frames, eval_cfg=eval_cfg, height=height,
+                                width=width, num_classes=num_classes)
+  del src, frames  # this setting's events
+  return ({"AP": m["AP"], "AP50": m["AP50"], "events_per_s": rate,
+           "windows": n},
+          {"setting": name, "events_s": t2 - t1,
+           "evaluate_s": time.perf_counter() - t2}, step)
+
+
 def run_grid(grid: Grid, data, *, split: str, model, variables, eval_cfg,
              data_cfg, height: int, width: int, num_classes: int,
              train_sequences: str = "",
@@ -298,22 +337,13 @@ def run_grid(grid: Grid, data, *, split: str, model, variables, eval_cfg,
   for c in all_cells:
     name = c.sensor.name
     if name not in done:
-      t1 = time.perf_counter()
-      src = input_pipeline.open_split(data, split, [name], train_sequences)
-      rate, n = events_per_second(src, name)  # simulates every sequence
-      t2 = time.perf_counter()
-      frames, step = evaluation.predict_split(
-          model, variables, src, name, eval_cfg=eval_cfg, data_cfg=data_cfg,
-          height=height, width=width, eval_step=step)
-      m = evaluation.config_metrics(frames, eval_cfg=eval_cfg,
-                                    height=height, width=width,
-                                    num_classes=num_classes)
-      del src, frames  # this setting's events
-      done[name] = {"AP": m["AP"], "AP50": m["AP50"],
-                    "events_per_s": rate, "windows": n}
-      costs.append({"setting": name, "events_s": t2 - t1,
-                    "evaluate_s": time.perf_counter() - t2})
-      ap = m["AP"]
+      done[name], cost, step = evaluate_setting(
+          name, data, split=split, model=model, variables=variables,
+          eval_cfg=eval_cfg, data_cfg=data_cfg, height=height, width=width,
+          num_classes=num_classes, train_sequences=train_sequences,
+          eval_step=step)
+      costs.append(cost)
+      rate, ap = done[name]["events_per_s"], done[name]["AP"]
       log(f"  [{len(done)}/{n_settings}] {name}: AP "
           f"{'n/a' if ap is None else f'{100 * ap:.2f} %'}, "
           f"{rate:.4g} events/s")

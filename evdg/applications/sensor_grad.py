@@ -51,6 +51,9 @@ from evdg.training import losses
 THRESHOLD_RANGE = (0.05, 4.0)  # log-intensity units
 REFRACTORY_RANGE_US = (1.0, 200_000.0)
 PARAMS = ("th_p", "th_n", "refractory_us")
+# The event rate is counted in histograms clipped at the most a uint8
+# holds, where the detector's input clips at data.clip: ~every event.
+RATE_CLIP = 255
 MODES = ("soft", "straight_through")
 # Central differences of the exact loss: +-0.15 in log units (x 0.86 to
 # x 1.16 of the setting) spans many pixels' crossings, so the difference
@@ -203,12 +206,24 @@ class Probe:
   def exact(self, log3) -> tuple[float, float]:
     """(loss, events per second) under the exact simulator at the float64
     setting exp(log3), mean over the batches."""
-    setting = sim_histogram.Setting(*(
-        np.tile(sim_histogram.f64_bits(math.exp(v))[None], (self._rows, 1))
-        for v in np.asarray(log3, np.float64)))
+    setting = self._exact_setting(log3)
     out = [self._fns["exact"](self.variables, self._state_inputs(b),
                               setting) for b in self.batches]
     return _means(out)
+
+  def exact_rate(self, log3) -> float:
+    """Events per second of sensor time under the exact simulator at
+    exp(log3), mean over the batches (counts clipped only at 255 per
+    cell and bin, so ~every event counts; no detector run)."""
+    setting = self._exact_setting(log3)
+    return float(np.mean([float(self._fns["rate"](self._state_inputs(b),
+                                                  setting))
+                          for b in self.batches]))
+
+  def _exact_setting(self, log3) -> sim_histogram.Setting:
+    return sim_histogram.Setting(*(
+        np.tile(sim_histogram.f64_bits(math.exp(v))[None], (self._rows, 1))
+        for v in np.asarray(log3, np.float64)))
 
   def relaxed(self, log3) -> tuple[float, np.ndarray, float]:
     """(loss, d loss / d log setting float64 [3], events per second) of the
@@ -291,6 +306,12 @@ def _make_loss_functions(p: Probe) -> dict[str, Callable]:
     rate = _rate(hist, window_s)
     return detection_loss(variables, hist, b), rate
 
+  def rate(b, setting):
+    hist, _ = sim_histogram.simulate_rows(
+        fresh_exact(b), b["idx"], b["val"], b["times"], setting, table,
+        **dict(static, clip=RATE_CLIP))
+    return _rate(hist, window_s)
+
   def relaxed(v, variables, b):
     rows = b["times"].shape[0]
     log = relaxed_sim.LogSetting(*(jnp.broadcast_to(v[i], (rows,))
@@ -309,7 +330,7 @@ def _make_loss_functions(p: Probe) -> dict[str, Callable]:
           **opts, **static)
     return detection_loss(variables, hist, b), _rate(hist, window_s)
 
-  return {"exact": jax.jit(exact),
+  return {"exact": jax.jit(exact), "rate": jax.jit(rate),
           "relaxed": jax.jit(jax.value_and_grad(relaxed, has_aux=True))}
 
 

@@ -45,12 +45,20 @@ cli.define_split(FLAGS, "validation", "Split whose kept frames make the "
 flags.DEFINE_string("sensor", None, "The setting: th_p=..,th_n=..,"
                     "refractory_us=..,fov=.. (or a paper name).",
                     flag_values=FLAGS)
-flags.DEFINE_integer("batches", 2, "Batches of the split (0 = all).",
-                     flag_values=FLAGS)
-flags.DEFINE_integer("batch_size", 4, "Sequences per batch.",
-                     flag_values=FLAGS)
-flags.DEFINE_integer("seq_len", 0, "Windows per sequence (0 = the run's "
-                     "train.seq_len).", flag_values=FLAGS)
+
+
+def define_batch_flags(flag_values, batches: int) -> None:
+  """--batches (default `batches`), --batch_size, --seq_len: the probe's
+  fixed batches (`open_probe`), for this command and sensor_search."""
+  flags.DEFINE_integer("batches", batches, "Batches of the split (0 = "
+                       "all).", flag_values=flag_values)
+  flags.DEFINE_integer("batch_size", 4, "Sequences per batch.",
+                       flag_values=flag_values)
+  flags.DEFINE_integer("seq_len", 0, "Windows per sequence (0 = the run's "
+                       "train.seq_len).", flag_values=flag_values)
+
+
+define_batch_flags(FLAGS, 2)
 flags.DEFINE_enum("mode", "soft", list(sensor_grad.MODES), "soft: the "
                   "relaxed simulator forward and backward; straight_through:"
                   " the exact forward, the relaxed gradient.",
