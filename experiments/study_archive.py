@@ -161,17 +161,25 @@ def _write_sittings(folder, rows: Sequence[Mapping[str, Any]]) -> None:
   tmp.replace(folder / SITTINGS_FILE)
 
 
+def _key(row: Mapping[str, Any]) -> tuple:
+  """A sitting's identity: its id (host, process, start in ns), or for
+  rows written without one its start and host."""
+  return (row.get("id"),) if row.get("id") else (row.get("started"),
+                                                 row.get("host"))
+
+
 def _merged(*lists: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-  """Sittings of several copies, each once (by start and host), oldest
-  first; of two copies of one sitting the one that finished more runs."""
+  """Sittings of several copies, each once (`_key`), oldest first; of two
+  copies of one sitting the one that finished more runs."""
   by_key: dict[tuple, dict[str, Any]] = {}
   for rows in lists:
     for r in rows:
-      k = (r.get("started"), r.get("host"))
+      k = _key(r)
       if k not in by_key or (len(r.get("finished", []))
                              > len(by_key[k].get("finished", []))):
         by_key[k] = dict(r)
-  return sorted(by_key.values(), key=lambda r: str(r.get("started")))
+  return sorted(by_key.values(), key=lambda r: (str(r.get("started")),
+                                                str(r.get("id"))))
 
 
 class Sitting:
@@ -182,14 +190,15 @@ class Sitting:
   def __init__(self, base, archive=None):
     self.folders = [pathlib.Path(base)] + ([pathlib.Path(archive)]
                                            if archive else [])
-    self.row = dict(started=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                    ended=None, finished=[], **machine())
+    m = machine()
+    self.row = dict(id=f"{m['host']}:{os.getpid()}:{time.time_ns()}",
+                    started=time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+                    ended=None, finished=[], **m)
     self._save()
 
   def _save(self) -> None:
     rows = _merged(*(read_sittings(f) for f in self.folders))
-    key = (self.row["started"], self.row["host"])
-    rows = [r for r in rows if (r.get("started"), r.get("host")) != key]
+    rows = [r for r in rows if _key(r) != _key(self.row)]
     rows = _merged(rows, [self.row])
     for f in self.folders:
       _write_sittings(f, rows)

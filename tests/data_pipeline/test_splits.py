@@ -74,11 +74,11 @@ def test_parse_splits_and_needs():
 
 def test_plan_skips_what_no_configuration_needs(tmp_path):
   """On `small`, the default run's needs (train + validation + test of
-  S_train, test of the rest) plan 432 of the 792 rendering passes and 1008
-  of the 1848 simulated (config, sequence) pairs of a full build."""
+  S_train, test of the rest) plan 648 of the 1008 rendering passes and
+  1512 of the 2352 simulated (config, sequence) pairs of a full build."""
   small = presets.get("small")
   seqs = {s: len(small.sequences(s)) for s in presets.SPLITS}
-  assert seqs == {"train": 108, "validation": 12, "test": 12}
+  assert seqs == {"train": 108, "validation": 12, "test": 48}
   names = list(sensors.ALL_CONFIGS)
   full = generate.plan(small, names, str(tmp_path))
   needs = layout.merge_needs({n: ("train", "validation")
@@ -86,8 +86,8 @@ def test_plan_skips_what_no_configuration_needs(tmp_path):
                              {n: ("test",) for n in names})
   part = generate.plan(small, names, str(tmp_path), splits=needs)
   count = lambda units: (len(units), sum(len(u.configs) for u in units))
-  assert count(full) == (6 * 132, 14 * 132)
-  assert count(part) == (3 * 132 + 3 * 12, 7 * 132 + 7 * 12)
+  assert count(full) == (6 * 168, 14 * 168)
+  assert count(part) == (3 * 168 + 3 * 48, 7 * 168 + 7 * 48)
   # FoVs 135, 65, 130 (e8, e12, e13 only) are rendered for test alone;
   # at 90 and 45 deg the test-only configurations are simulated on test.
   for u in part:
