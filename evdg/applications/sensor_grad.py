@@ -204,10 +204,11 @@ class Probe:
     return sum(int(np.prod(b["times"].shape[:2])) for b in self.batches)
 
   def exact(self, log3) -> tuple[float, float]:
-    """(loss, events per second) under the exact simulator at the float64
-    setting exp(log3), mean over the batches."""
+    """(loss, events per second in the detector's clipped histograms)
+    under the exact simulator at the float64 setting exp(log3), mean over
+    the batches (`exact_rate` counts every event)."""
     setting = self._exact_setting(log3)
-    out = [self._fns["exact"](self.variables, self._state_inputs(b),
+    out = [self._fns["exact"](self.variables, b,
                               setting) for b in self.batches]
     return _means(out)
 
@@ -216,7 +217,7 @@ class Probe:
     exp(log3), mean over the batches (counts clipped only at 255 per
     cell and bin, so ~every event counts; no detector run)."""
     setting = self._exact_setting(log3)
-    return float(np.mean([float(self._fns["rate"](self._state_inputs(b),
+    return float(np.mean([float(self._fns["rate"](b,
                                                   setting))
                           for b in self.batches]))
 
@@ -226,13 +227,14 @@ class Probe:
         for v in np.asarray(log3, np.float64)))
 
   def relaxed(self, log3) -> tuple[float, np.ndarray, float]:
-    """(loss, d loss / d log setting float64 [3], events per second) of the
-    relaxed sensor at exp(log3), mean over the batches."""
+    """(loss, d loss / d log setting float64 [3], events per second in
+    the clipped histograms) of the relaxed sensor at exp(log3), mean over
+    the batches."""
     v = jnp.asarray(np.asarray(log3, np.float32))
     losses_, grads, rates = [], [], []
     for b in self.batches:
       (loss, rate), g = self._fns["relaxed"](v, self.variables,
-                                             self._state_inputs(b))
+                                             b)
       losses_.append(float(loss))
       grads.append(np.asarray(g, np.float64))
       rates.append(float(rate))
@@ -242,10 +244,6 @@ class Probe:
   @property
   def _rows(self) -> int:
     return int(self.batches[0]["times"].shape[0])
-
-  def _state_inputs(self, b):
-    return {k: b[k] for k in ("idx", "val", "times", "first", "first_time",
-                              "boxes", "labels", "box_valid")}
 
 
 def _means(out) -> tuple[float, float]:
@@ -362,14 +360,15 @@ def gradient_check(probe: Probe, sensor: sensors.SensorConfig,
     {"loss": the relaxed objective, "exact_loss", "grad": {th_p, th_n,
     refractory_us}, "fd": {...} (both per unit of log setting), "fd_step",
     "cosine", "signs_agree" (of the three components, `signs_agree`),
-    "events_per_s"
+    "events_per_s" (`Probe.exact_rate`)
     (exact), "setting", "frames", "seconds"}.
   """
   check_setting(sensor)
   v = log_vector(sensor)
   t0 = time.perf_counter()
   loss, grad, _ = probe.relaxed(v)
-  exact_loss, rate = probe.exact(v)
+  exact_loss, _ = probe.exact(v)
+  rate = probe.exact_rate(v)
   fd = finite_differences(probe, v, fd_step)
   return {
       "loss": loss, "exact_loss": exact_loss,

@@ -27,7 +27,6 @@ from absl import flags
 
 from data_pipeline import resimulated_source
 from evdg.applications import sensitivity as maps_lib
-from evdg.applications import sensor_grad
 from evdg.applications import sensor_search
 from evdg.cli import sensor_grad as sensor_grad_cli
 from evdg.core import command_line as cli
