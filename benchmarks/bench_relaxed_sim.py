@@ -18,6 +18,10 @@ a round times one call of every row in turn):
   relaxed forward+backward  grad of sum(histograms * random weights)
                             w.r.t. the LogSetting
   straight-through fwd+bwd  the same through straight_through_rows
+  shared v: reverse / forward mode
+                            the gradient w.r.t. one setting v [3] for every
+                            row (as the co-design trains it) by jax.grad and
+                            by jax.jacfwd (three tangents)
 and each one's ratio to the exact forward; then the relaxed / exact total
 counts (the relaxation's count bias on this scene).
 
@@ -153,22 +157,35 @@ def main(argv=None):
                                     **temps, **static)[0]
 
   weighted = lambda fn: lambda log, data: jnp.sum(fn(log, data) * data[-1])
+
+  def shared(v, data):
+    # One setting v [3] for every row, as the co-design trains it.
+    rows = log.log_pos.shape[0]
+    return weighted(relaxed_hist)(
+        rs.LogSetting(*(jnp.broadcast_to(v[i], (rows,)) for i in range(3))),
+        data)
+
+  v0 = jnp.stack([log.log_pos[0], log.log_neg[0], log.log_refractory_us[0]])
   cases = [("exact forward", jax.jit(exact)),
            ("relaxed forward", jax.jit(relaxed_hist)),
            ("relaxed forward+backward",
             jax.jit(jax.grad(weighted(relaxed_hist)))),
-           ("straight-through fwd+bwd", jax.jit(jax.grad(weighted(straight))))]
+           ("straight-through fwd+bwd", jax.jit(jax.grad(weighted(straight)))),
+           ("shared v: reverse mode", jax.jit(jax.grad(shared))),
+           ("shared v: forward mode", jax.jit(jax.jacfwd(shared)))]
+  args = {"shared v: reverse mode": v0, "shared v: forward mode": v0}
   results, compile_s = {}, {}
   for name, fn in cases:
     t0 = time.perf_counter()
-    results[name] = jax.block_until_ready(fn(log, data))
+    results[name] = jax.block_until_ready(fn(args.get(name, log), data))
     compile_s[name] = time.perf_counter() - t0
   # Rounds of one call of each, so that the machine's drift (other jobs)
   # reaches every case alike.
   times_ms = {name: [] for name, _ in cases}
   for _ in range(a.repeats):
     for name, fn in cases:
-      times_ms[name].append(timing.median_ms(lambda fn=fn: fn(log, data),
+      x = args.get(name, log)
+      times_ms[name].append(timing.median_ms(lambda fn=fn, x=x: fn(x, data),
                                              1))
   base = statistics.median(times_ms[cases[0][0]])
   for name, _ in cases:
@@ -180,6 +197,10 @@ def main(argv=None):
   st = np.asarray(jax.jit(straight)(log, data))
   if not np.array_equal(st, he):
     raise AssertionError("straight-through forward != exact histograms")
+  fwd, rev = (np.asarray(results[f"shared v: {m} mode"], np.float64)
+              for m in ("forward", "reverse"))
+  if not np.allclose(fwd, rev, rtol=1e-3, atol=1e-3 * np.abs(rev).max()):
+    raise AssertionError(f"forward-mode gradient {fwd} != reverse {rev}")
   g = results["relaxed forward+backward"]
   print("relaxed / exact total count per row: "
         + ", ".join(f"{x:.3f}" for x in hr.sum((1, 2, 3, 4))

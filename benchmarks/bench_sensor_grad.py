@@ -1,7 +1,8 @@
 """The relaxed sensor's gradient against finite differences of the exact loss.
 
   ./run.sh bench sensor_grad --workdir=W [--settings=8] [--seed=0]
-      [--batches=0] [--modes=soft,straight_through] [--fd_step=0.15]
+      [--batches=0] [--modes=soft,straight_through,secant]
+      [--fd_step=0.15] [--secant_step=0.15] [--smooth_points=1]
       [--json]
 
 For `--settings` random settings (th_p, th_n log-uniform in S_train's
@@ -29,6 +30,7 @@ from evdg.applications import sensor_grad
 from evdg.cli import sensor_grad as sensor_grad_cli
 from evdg.core import command_line as cli
 from evdg.core import sensor_distribution
+from evdg.events import secant_sim
 
 FLAGS = flags.FlagValues()
 cli.define_workdir(FLAGS, "A trained run whose data has kept validation "
@@ -38,12 +40,17 @@ flags.DEFINE_integer("settings", 8, "Random settings checked.",
 flags.DEFINE_integer("seed", 0, "Seed of the settings.", flag_values=FLAGS)
 flags.DEFINE_integer("batches", 0, "Batches of 4 sequences (0 = all).",
                      flag_values=FLAGS)
-flags.DEFINE_string("modes", "soft,straight_through", "Relaxations.",
+flags.DEFINE_string("modes", "soft,straight_through,secant", "Gradients.",
                     flag_values=FLAGS)
 flags.DEFINE_float("fd_step", sensor_grad.FD_STEP, "Difference step, log "
                    "units.", flag_values=FLAGS)
 flags.DEFINE_float("temperature", 0.1, "Soft crossings' temperature.",
                    flag_values=FLAGS)
+flags.DEFINE_float("secant_step", secant_sim.STEP, "The "
+                   "secant's half-width, log units.", flag_values=FLAGS)
+flags.DEFINE_integer("smooth_points", 1, "Gradients averaged around each "
+                     "setting (1, 4 or 8; half-width fd_step / 2).",
+                     flag_values=FLAGS)
 flags.DEFINE_bool("json", False, "Print a JSON line last.", flag_values=FLAGS)
 
 
@@ -73,7 +80,8 @@ def main(argv=None) -> None:
     for s in settings:
       probe = sensor_grad_cli.open_probe(
           f.workdir, s, batches=f.batches, mode=mode,
-          temperature=f.temperature)
+          temperature=f.temperature, secant_step=f.secant_step,
+          smooth_points=f.smooth_points, smooth_radius=f.fd_step / 2)
       r = sensor_grad.gradient_check(probe, s, f.fd_step)
       checks.append(r)
       g, d = r["grad"], r["fd"]

@@ -23,6 +23,10 @@ both alike. Each
 run's frames/s is its own `perf/frames_per_s` (after the compiling step).
 It prints, last, {"joint_frames_per_s", "in_step_frames_per_s", "ratio",
 "step_ms": {"joint", "in_step"}, "rounds", "steps"} (medians over rounds).
+`--runs=in_step,codesign,codesign_every1` times the co-design runs (the
+sensor updated every 4th step, and every step) against the in-step one
+instead: "<run>_frames_per_s" and "<run>_step_ratio" (its step time over
+the in-step one's).
 """
 
 from __future__ import annotations
@@ -133,13 +137,29 @@ LOOP_RUNS = {
     "joint": ["configs/joint.py:preset={preset}"],
     "in_step": ["configs/randomized.py:preset={preset},in_step",
                 "--config.randomize.validate_on=base"],
+    # The co-designed sensor moving from the first step: every 4th step
+    # (the default) and every step.
+    "codesign": ["configs/codesign.py:preset={preset}",
+                 "--config.randomize.validate_on=base",
+                 "--config.codesign.start_fraction=0"],
+    "codesign_every1": ["configs/codesign.py:preset={preset}",
+                        "--config.randomize.validate_on=base",
+                        "--config.codesign.start_fraction=0",
+                        "--config.codesign.every=1"],
 }
+DEFAULT_RUNS = "joint,in_step"
 
 
 def loop_runs(steps: int, rounds: int, data_dir: str | None,
-              preset: str = "small", log=print) -> dict[str, Any]:
-  """Times the joint and the in-step training runs, `rounds` times each in
-  alternation, `steps` steps a run; returns the --json record."""
+              preset: str = "small", log=print,
+              runs: str = DEFAULT_RUNS) -> dict[str, Any]:
+  """Times the training runs named in `runs` (keys of LOOP_RUNS), `rounds`
+  times each in alternation, `steps` steps a run; returns the --json
+  record."""
+  names = [n.strip() for n in runs.split(",") if n.strip()]
+  unknown = sorted(set(names) - set(LOOP_RUNS))
+  if unknown or not names:
+    raise ValueError(f"--runs={runs!r}: choose from {', '.join(LOOP_RUNS)}")
   import json  # pylint: disable=g-import-not-at-top
   import os  # pylint: disable=g-import-not-at-top
   import subprocess  # pylint: disable=g-import-not-at-top
@@ -151,11 +171,12 @@ def loop_runs(steps: int, rounds: int, data_dir: str | None,
   data_dir = os.path.abspath(data_dir or layout.default_data_dir())
   generate.run(preset, list(sensors.TRAIN_SET), data_dir, progress=False,
                keep_frames=True)
-  fps: dict[str, list[float]] = {k: [] for k in LOOP_RUNS}
+  fps: dict[str, list[float]] = {k: [] for k in names}
   batch = None
   with tempfile.TemporaryDirectory() as tmp:
     for r in range(rounds):
-      for name, args in LOOP_RUNS.items():
+      for name in names:
+        args = LOOP_RUNS[name]
         wd = os.path.join(tmp, f"{name}_{r}")
         cmd = [sys.executable, "-m", "evdg.main",
                f"--config={args[0].format(preset=preset)}",
@@ -172,12 +193,17 @@ def loop_runs(steps: int, rounds: int, data_dir: str | None,
           tc = json.load(f)["train"]
         batch = tc["batch_size"] * tc["seq_len"]
         fps[name].append(last["perf/frames_per_s"])
-        log(f"round {r + 1}/{rounds} {name:>8}: "
+        log(f"round {r + 1}/{rounds} {name:>15}: "
             f"{fps[name][-1]:6.1f} frames/s", flush=True)
   med = {k: statistics.median(v) for k, v in fps.items()}
-  return {"joint_frames_per_s": med["joint"],
-          "in_step_frames_per_s": med["in_step"],
-          "ratio": med["in_step"] / med["joint"],
+  rec = {f"{k}_frames_per_s": v for k, v in med.items()}
+  if "joint" in med and "in_step" in med:
+    rec["ratio"] = med["in_step"] / med["joint"]
+  for k in ("codesign", "codesign_every1"):
+    if k in med and "in_step" in med:
+      # A co-design step against the exact in-step one.
+      rec[f"{k}_step_ratio"] = med["in_step"] / med[k]
+  return {**rec,
           "step_ms": {k: 1e3 * batch / v for k, v in med.items()},
           "rounds": rounds, "steps": steps, "preset": preset,
           "allocator": runtime.active_allocator(),
@@ -195,6 +221,8 @@ flags.DEFINE_integer("rounds", 2, "with --json: runs of each kind",
                      flag_values=FLAGS)
 flags.DEFINE_string("preset", "small", "with --json: the dataset preset",
                     flag_values=FLAGS)
+flags.DEFINE_string("runs", DEFAULT_RUNS, "with --json: the runs timed, of "
+                    + ", ".join(LOOP_RUNS), flag_values=FLAGS)
 cli.define_data_dir(FLAGS)
 
 
@@ -204,7 +232,7 @@ def main(argv=None):
   if args.json:
     import json  # pylint: disable=g-import-not-at-top
     rec = loop_runs(args.steps or 150, args.rounds, args.data_dir,
-                    args.preset)
+                    args.preset, runs=args.runs)
     print(json.dumps(rec))
     return
   steps = args.steps or (2 if args.quick else 6)

@@ -95,3 +95,27 @@ def test_checkpoints_of_one_array_per_leaf_still_load(tmp_path):
   ck.close()
   _equal(got, state)
   assert meta == {"sampler": {"step": 5}}
+
+
+def test_a_leading_part_of_the_state_restores_verified(tmp_path):
+  """A reader that knows the state's leading leaves only (a model restored
+  without its run's simulator or sensor state, which a TrainState keeps
+  last) gets them exactly; the rest is read and checked with the whole."""
+  state = {"a": _state(), "z_extra": {"sim": jnp.arange(5, dtype=jnp.uint8),
+                                      "sensor": jnp.ones((3,), jnp.float32)}}
+  ckpt = ckpt_lib.Checkpointer(tmp_path / "ckpt")
+  ckpt.save(3, state, {"k": 1})
+  got, meta = ckpt.restore(3, {"a": _state(1)}, leading=True)
+  _equal(got, {"a": state["a"]})
+  assert meta["k"] == 1
+  # Without `leading` the structures must match.
+  with pytest.raises(ckpt_lib.CheckpointError):
+    ckpt.restore(3, {"a": _state(1)})
+  # A reader whose leaves are not the saved ones' beginning is refused.
+  with pytest.raises(ckpt_lib.CheckpointError, match="leaf"):
+    ckpt.restore(3, {"b": jnp.zeros((9, 9), jnp.float32)}, leading=True)
+  ckpt.close()
+  _, layout = packing.pack(state)
+  with pytest.raises(ValueError, match="does not list its leaves"):
+    packing.saved_leaves(jax.tree.leaves(_state()),
+                         {k: v for k, v in layout.items() if k != "leaves"})

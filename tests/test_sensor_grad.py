@@ -2,6 +2,7 @@
 of a frozen detector's loss and the exact finite differences, and the
 one-line errors (a setting outside the range, no kept frames)."""
 
+import dataclasses
 import json
 import math
 
@@ -65,6 +66,30 @@ def test_relaxed_loss_tracks_the_exact_one_and_moves_with_the_setting(probe):
   assert fd.shape == (3,) and np.all(np.isfinite(fd))
 
 
+def test_a_smoothed_gradient_is_the_mean_over_its_design(probe):
+  _, sensor, p = probe
+  v = sensor_grad.log_vector(sensor)
+  r = 0.05
+  smooth = dataclasses.replace(p, smooth_points=4, smooth_radius=r)
+  loss, grad, rate = smooth.relaxed(v)
+  own = p.relaxed(v)
+  assert loss == own[0] and rate == own[2]
+  want = np.mean([p.relaxed(v + r * np.asarray(u))[1]
+                  for u in sensor_grad.SMOOTHING_DESIGNS[4]], axis=0)
+  np.testing.assert_allclose(grad, want, rtol=1e-6)
+  with pytest.raises(ValueError, match="smooth_points"):
+    dataclasses.replace(p, smooth_points=3)
+
+
+def test_the_secant_mode_is_the_exact_loss_with_the_exact_secant(probe):
+  _, sensor, p = probe
+  v = sensor_grad.log_vector(sensor)
+  secant = dataclasses.replace(p, mode="secant")
+  loss, grad, _ = secant.relaxed(v)
+  assert loss == pytest.approx(p.exact(v)[0], rel=1e-6)
+  assert np.all(np.isfinite(grad)) and np.any(grad != 0)
+
+
 def test_bad_settings_and_missing_frames_are_one_line(kept_run, tmp_path,
                                                       capsys):
   data, wd = kept_run
@@ -111,8 +136,8 @@ def test_search_keeps_the_budget_and_measures_its_setting(kept_run, tmp_path,
   rate0 = p.exact_rate(sensor_grad.log_vector(base))
   assert rate0 > 0
   budget = 0.5 * rate0
-  v, rate, n = sensor_search.project(p, sensor_grad.log_vector(base),
-                                     budget)
+  v, rate, n = sensor_search.project(p.exact_rate,
+                                     sensor_grad.log_vector(base), budget)
   assert rate <= budget and n > 2
   assert v[0] > np.log(base.pos_threshold) and v[2] == pytest.approx(
       np.log(base.refractory_us))
@@ -128,6 +153,9 @@ def test_search_keeps_the_budget_and_measures_its_setting(kept_run, tmp_path,
   assert all(t["events_per_s"] <= budget * (1 + 1e-9)
              for t in res["trajectory"])
   assert res["events_per_s"] > 0 and "AP" in res and "AP50" in res
+  # The split's own rate keeps the budget too (the batches' is scaled).
+  assert res["events_per_s"] <= budget * (1 + 1e-9)
+  assert res["rate_scale"] > 0 and res["split_rate_evaluations"] >= 2
   assert "wrote" in capsys.readouterr().out
   # A budget that is no rate: one line naming it.
   assert search_cli.main([
@@ -144,4 +172,5 @@ def test_search_keeps_the_budget_and_measures_its_setting(kept_run, tmp_path,
       return 5e5 - 1e4 * float(np.sum(v))
   with pytest.raises(errors.ConfigError, match="below what any setting "
                      "reaches.*raise --max_events_per_s"):
-    sensor_search.project(Busy(), sensor_grad.log_vector(base), 1e3)
+    sensor_search.project(Busy().exact_rate, sensor_grad.log_vector(base),
+                          1e3)

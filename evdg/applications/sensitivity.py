@@ -403,8 +403,10 @@ def _map_records(result, name):
   return [r for r in result["records"] if r["map"] == name]
 
 
-def _axes(result, name):
-  """(row values, column values, row label, column label) of a map."""
+def map_axes(result, name):
+  """(row values, column values, row label, column label) of a map of a
+  sensitivity result (`load_sensitivity`), `name` as in its records'
+  "map" ("th_tr_fov90", "thp_thn")."""
   g = result["meta"]["grid"]
   if name == "thp_thn":
     return (g["thresholds"], g["thresholds"], "th_p (ON, log units)",
@@ -420,12 +422,14 @@ def _rate(v: float) -> str:
   return f"{v:.3g}"
 
 
-def _draw(ax, result, name, vmin, vmax, title, rates=True):
-  """One map on `ax`: AP % per cell (with `rates`, events/s below it),
-  paper configurations outlined and named. Returns the image."""
+def draw_map(ax, result, name, vmin, vmax, title, rates=True):
+  """One map of a sensitivity result on the matplotlib axes `ax`: AP %
+  per cell (colour scale vmin..vmax %; with `rates`, events/s below it),
+  paper configurations outlined and named; cell (row, col) centred at
+  (x = col, y = row). Returns the image."""
   import matplotlib  # pylint: disable=g-import-not-at-top
   from matplotlib import patches  # pylint: disable=g-import-not-at-top
-  rows, cols, ylabel, xlabel = _axes(result, name)
+  rows, cols, ylabel, xlabel = map_axes(result, name)
   ap = np.full((len(rows), len(cols)), np.nan)
   recs = _map_records(result, name)
   for r in recs:
@@ -490,7 +494,7 @@ def write_heatmaps(workdir, result: dict[str, Any]) -> list[str]:
   out = []
   for name in meta["maps"]:
     fig, ax = plt.subplots(figsize=(5.2, 4.2))
-    im = _draw(ax, result, name, vmin, vmax,
+    im = draw_map(ax, result, name, vmin, vmax,
                f"{_map_title(result, name)}\n{who}")
     fig.colorbar(im, ax=ax, label="AP %")
     fig.tight_layout()
@@ -525,7 +529,7 @@ def compare_figure(results: dict[str, dict[str, Any]], out_path) -> str:
         ax.set_axis_off()
         ax.set_title(f"{n}: no {m} map", fontsize=8)
         continue
-      im = _draw(ax, results[n], m, vmin, vmax,
+      im = draw_map(ax, results[n], m, vmin, vmax,
                  f"{n}\n{_map_title(results[n], m)}", rates=False)
   if im is not None:
     fig.colorbar(im, ax=axes, label="AP %", shrink=0.8)
@@ -540,7 +544,7 @@ def markdown(result: dict[str, Any]) -> str:
   configurations named in brackets."""
   lines = []
   for name in result["meta"]["maps"]:
-    rows, cols, ylabel, xlabel = _axes(result, name)
+    rows, cols, ylabel, xlabel = map_axes(result, name)
     cell = {(r["row"], r["col"]): r for r in _map_records(result, name)}
     head = [f"{c:g}" if name == "thp_thn" else f"{c / 1000:g} ms"
             for c in cols]

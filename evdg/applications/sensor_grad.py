@@ -13,7 +13,10 @@ objective. Two simulators make the histograms:
   relaxed  `evdg.events.relaxed_sim` (soft crossings, soft refractory
            period, or the exact forward with that relaxation's gradient,
            "straight_through"): the loss is differentiable and
-           `jax.grad` gives its gradient.
+           `jax.grad` gives its gradient;
+  secant   `evdg.events.secant_sim` (the exact forward, whose gradient is
+           the exact histograms' secant in each setting contracted with
+           the loss's gradient in the histograms): `jax.grad` again.
 
 Both gradients are per unit of *log* setting (d loss / d log th_p, ...),
 so the three components are comparable and a step multiplies a setting.
@@ -41,25 +44,31 @@ from evdg.core import errors
 from evdg.core import sensors
 from evdg.data import input_pipeline
 from evdg.events import relaxed_sim
+from evdg.events import secant_sim
 from evdg.events import sim_histogram
 from evdg.training import losses
 
-# The settings the differentiable sensor is defined on (the exact
-# simulator takes any threshold > 0; the relaxation counts at most
-# `relaxed_sim.MAX_CROSSINGS` crossings a frame pair one by one, and the log
-# of a zero refractory period is -inf).
-THRESHOLD_RANGE = (0.05, 4.0)  # log-intensity units
-REFRACTORY_RANGE_US = (1.0, 200_000.0)
-PARAMS = ("th_p", "th_n", "refractory_us")
+# The settings the differentiable sensor is defined on.
+THRESHOLD_RANGE = sensors.TUNABLE_THRESHOLD_RANGE  # log-intensity units
+REFRACTORY_RANGE_US = sensors.TUNABLE_REFRACTORY_RANGE_US
+PARAMS = sensors.TUNABLE
 # The event rate is counted in histograms clipped at the most a uint8
 # holds, where the detector's input clips at data.clip: ~every event.
 RATE_CLIP = 255
-MODES = ("soft", "straight_through")
+MODES = ("soft", "straight_through", "secant")
 # Central differences of the exact loss: +-0.15 in log units (x 0.86 to
 # x 1.16 of the setting) spans many pixels' crossings, so the difference
 # over a few batches changes smoothly with the setting (docs/
 # sensor_search.md, "The gradient check").
 FD_STEP = 0.15
+# Where a smoothed gradient is averaged (`Probe.smooth_points`), in units
+# of the radius: none; a half fraction of the 2^3 design (balanced: the
+# linear part of the gradient's change cancels); the full 2^3 design.
+SMOOTHING_DESIGNS = {
+    1: (),
+    4: ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)),
+    8: tuple((a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)),
+}
 
 
 def check_setting(sensor: sensors.SensorConfig) -> None:
@@ -177,8 +186,14 @@ class Probe:
     height, width: the detector's input (stored grid), pixels.
     temperature, refractory_temperature: the relaxation's
       (`relaxed_sim.relaxed_rows`).
-    mode: "soft" (relaxed forward) or "straight_through" (exact forward,
-      relaxed gradient).
+    mode: "soft" (relaxed forward), "straight_through" (exact forward,
+      relaxed gradient) or "secant" (exact forward, the exact histograms'
+      secant as gradient).
+    secant_step: the secant's half-width in log units (mode "secant").
+    smooth_points: gradients averaged per evaluation: 1 (the setting's
+      own), 4 or 8 (a two-level design of half-width `smooth_radius`
+      around it, log units: the gradient of the loss smoothed over the
+      box a finite difference of step 2 x smooth_radius spans).
   """
   model: Any
   variables: Any
@@ -191,11 +206,20 @@ class Probe:
   temperature: float = 0.1
   refractory_temperature: float = 0.1
   mode: str = "soft"
+  secant_step: float = secant_sim.STEP
+  smooth_points: int = 1
+  smooth_radius: float = 0.075
 
   def __post_init__(self):
     if self.mode not in MODES:
       raise ValueError(f"mode must be one of {', '.join(MODES)}, got "
                        f"{self.mode!r}")
+    if self.smooth_points not in SMOOTHING_DESIGNS:
+      raise ValueError(f"smooth_points must be one of "
+                       f"{sorted(SMOOTHING_DESIGNS)}, got "
+                       f"{self.smooth_points!r}")
+    if not self.smooth_radius > 0:
+      raise ValueError(f"smooth_radius={self.smooth_radius} must be > 0")
     self._fns = _loss_functions(self)
 
   @property
@@ -229,17 +253,28 @@ class Probe:
   def relaxed(self, log3) -> tuple[float, np.ndarray, float]:
     """(loss, d loss / d log setting float64 [3], events per second in
     the clipped histograms) of the relaxed sensor at exp(log3), mean over
-    the batches."""
-    v = jnp.asarray(np.asarray(log3, np.float32))
-    losses_, grads, rates = [], [], []
-    for b in self.batches:
-      (loss, rate), g = self._fns["relaxed"](v, self.variables,
-                                             b)
-      losses_.append(float(loss))
-      grads.append(np.asarray(g, np.float64))
-      rates.append(float(rate))
-    return (float(np.mean(losses_)), np.mean(grads, axis=0),
-            float(np.mean(rates)))
+    the batches; with `smooth_points` > 1 the gradient is the mean of the
+    gradients at exp(log3 + smooth_radius * u) over the design's points
+    u (`SMOOTHING_DESIGNS`), the loss and rate still log3's."""
+    center = np.asarray(log3, np.float64)
+    offsets = [np.zeros(3)] + [float(self.smooth_radius) * np.asarray(u)
+                               for u in SMOOTHING_DESIGNS[
+                                   self.smooth_points]]
+    out = []
+    for off in offsets:
+      v = jnp.asarray((center + off).astype(np.float32))
+      losses_, grads, rates = [], [], []
+      for b in self.batches:
+        (loss, rate), g = self._fns["relaxed"](v, self.variables, b)
+        losses_.append(float(loss))
+        grads.append(np.asarray(g, np.float64))
+        rates.append(float(rate))
+      out.append((float(np.mean(losses_)), np.mean(grads, axis=0),
+                  float(np.mean(rates))))
+    loss, grad, rate = out[0]
+    if len(out) > 1:
+      grad = np.mean([g for _, g, _ in out[1:]], axis=0)
+    return loss, grad, rate
 
   @property
   def _rows(self) -> int:
@@ -259,7 +294,8 @@ def _loss_functions(p: Probe) -> dict[str, Callable]:
   probe of the same detector architecture and simulation (the variables
   and batches are arguments, so a second probe compiles nothing new)."""
   key = (repr(p.model), p.geometry, p.n_bins, p.clip, p.height, p.width,
-         float(p.temperature), float(p.refractory_temperature), p.mode)
+         float(p.temperature), float(p.refractory_temperature), p.mode,
+         float(p.secant_step))
   if key not in _FUNCTIONS:
     _FUNCTIONS[key] = _make_loss_functions(p)
   return _FUNCTIONS[key]
@@ -322,6 +358,10 @@ def _make_loss_functions(p: Probe) -> dict[str, Callable]:
       s = s._replace(time=b["first_time"])
       hist, _ = relaxed_sim.relaxed_rows(s, b["idx"], b["val"], b["times"],
                                          log, table, **opts, **static)
+    elif p.mode == "secant":
+      hist, _ = secant_sim.secant_rows(
+          fresh_exact(b), b["idx"], b["val"], b["times"], log, table,
+          step=p.secant_step, **static)
     else:
       hist, _ = relaxed_sim.straight_through_rows(
           fresh_exact(b), b["idx"], b["val"], b["times"], log, table,
@@ -378,6 +418,8 @@ def gradient_check(probe: Probe, sensor: sensors.SensorConfig,
       "signs_agree": signs_agree(grad, fd),
       "events_per_s": rate, "setting": setting_dict(sensor),
       "mode": probe.mode, "temperature": probe.temperature,
+      "smooth_points": probe.smooth_points,
+      "smooth_radius": probe.smooth_radius,
       "refractory_temperature": probe.refractory_temperature,
       "frames": probe.frames, "batches": len(probe.batches),
       "seconds": round(time.perf_counter() - t0, 2)}

@@ -17,17 +17,20 @@ loss's slope; its direction is what the gradient check measures).
 `project` keeps the setting in the differentiable sensor's range and, if
 the exact event rate on the probe's batches exceeds the budget, raises
 both thresholds by one common factor (bisection in log units) until it
-does not: the rate falls monotonically as the thresholds rise. The point
-of the trajectory with the lowest exact loss is the result; the caller
-measures its AP and event rate on the whole split with the exact
-simulator (`sensitivity.evaluate_setting`).
+does not: the rate falls monotonically as the thresholds rise. The
+batches are each sequence's first windows, whose rate differs from the
+whole split's: given the split's rate (`split_rate`), the batches' one
+is scaled by their ratio at the start, and the result is projected with
+the split's rate itself. The point of the trajectory with the lowest
+exact loss is the result; the caller measures its AP and event rate on
+the whole split with the exact simulator (`sensitivity.evaluate_setting`).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -45,11 +48,19 @@ def _clip(v: np.ndarray) -> np.ndarray:
                    np.clip(v[2], lo_r, hi_r)])
 
 
-def project(probe: sensor_grad.Probe, v, budget: float
+def project(rate_fn: Callable[[np.ndarray], float], v, budget: float,
+            where: str = "on these batches"
             ) -> tuple[np.ndarray, float, int]:
   """The setting in range with the exact rate at most `budget`: v itself
   if it is, else its thresholds raised by the smallest common factor
   that makes it (bisection).
+
+  Args:
+    rate_fn: events per second at a log setting (float64 [3]; e.g.
+      `Probe.exact_rate`), falling as the thresholds rise.
+    v: the log setting.
+    budget: events per second.
+    where: what `rate_fn` counts over, for the error message.
 
   Returns:
     (v, its events per second, rate evaluations spent).
@@ -59,23 +70,23 @@ def project(probe: sensor_grad.Probe, v, budget: float
       refractory period) exceed the budget.
   """
   v = _clip(np.asarray(v, np.float64))
-  rate, n = probe.exact_rate(v), 1
+  rate, n = rate_fn(v), 1
   if rate <= budget:
     return v, rate, n
   top = float(np.log(sensor_grad.THRESHOLD_RANGE[1]))
   hi = top - min(v[0], v[1])
   up = _clip(v + np.array([hi, hi, 0.0]))
-  high_rate = probe.exact_rate(up)
+  high_rate = rate_fn(up)
   n += 1
   if high_rate > budget:
     floor = _clip(np.array([top, top, np.log(
         sensor_grad.REFRACTORY_RANGE_US[1])]))
-    least = probe.exact_rate(floor)
+    least = rate_fn(floor)
     n += 1
     if least > budget:
       raise errors.ConfigError(
           f"max_events_per_s={budget:g} is below what any setting reaches "
-          f"on these batches: the least, th_p = th_n = "
+          f"{where}: the least, th_p = th_n = "
           f"{sensor_grad.THRESHOLD_RANGE[1]:g} with refractory_us="
           f"{sensor_grad.REFRACTORY_RANGE_US[1]:g}, makes {least:.4g} "
           "events/s; raise --max_events_per_s")
@@ -83,7 +94,7 @@ def project(probe: sensor_grad.Probe, v, budget: float
   lo = 0.0
   for _ in range(BISECTIONS):
     mid = 0.5 * (lo + hi)
-    r = probe.exact_rate(_clip(v + np.array([mid, mid, 0.0])))
+    r = rate_fn(_clip(v + np.array([mid, mid, 0.0])))
     n += 1
     if r <= budget:
       hi, high_rate = mid, r
@@ -94,7 +105,8 @@ def project(probe: sensor_grad.Probe, v, budget: float
 
 def search(probe: sensor_grad.Probe, init: sensors.SensorConfig,
            budget: float, *, steps: int = 10, lr: float = 0.3,
-           log=print) -> dict[str, Any]:
+           log=print, split_rate: Callable[[np.ndarray], float] | None = None
+           ) -> dict[str, Any]:
   """Projected, normalised gradient steps from `init` under `budget`.
 
   Args:
@@ -105,18 +117,34 @@ def search(probe: sensor_grad.Probe, init: sensors.SensorConfig,
     steps: gradient steps.
     lr: the first step's length in log units (x e^lr on a setting).
     log: progress lines.
+    split_rate: events per second over the whole split at a log setting
+      (simulation only), the rate the budget is meant for. The batches'
+      rate then stands for it scaled by their ratio at `init`, and the
+      result is projected once more with it, so that the setting keeps
+      the budget over the split. None: the batches' rate is the rate.
 
   Returns:
-    {"setting" (the trajectory's lowest exact loss), "loss",
-    "events_per_s" (on the batches), "trajectory": [{"setting", "loss",
-    "events_per_s"}], "loss_evaluations", "rate_evaluations", "seconds"}.
+    {"setting" (the trajectory's lowest exact loss, projected), "loss",
+    "events_per_s_batches", "trajectory": [{"setting", "loss",
+    "events_per_s"}] (rates as the budget counts them), "rate_scale"
+    (split / batches at init, 1 without `split_rate`),
+    "loss_evaluations", "rate_evaluations", "split_rate_evaluations",
+    "seconds"}.
   """
   if not budget > 0 or not math.isfinite(budget):
     raise errors.ConfigError(f"max_events_per_s={budget!r} must be a "
                              "positive number of events per second")
   sensor_grad.check_setting(init)
   t0 = time.perf_counter()
-  v, rate, n_rate = project(probe, sensor_grad.log_vector(init), budget)
+  v0 = sensor_grad.log_vector(init)
+  scale, n_split = 1.0, 0
+  if split_rate is not None:
+    # The batches are each sequence's first windows; the split's rate at
+    # the same setting differs from theirs by a factor measured here.
+    scale = split_rate(v0) / max(probe.exact_rate(v0), 1e-9)
+    n_split = 1
+  rate_fn = lambda x: scale * probe.exact_rate(x)
+  v, rate, n_rate = project(rate_fn, v0, budget)
   traj, n_loss = [], 0
   for t in range(steps + 1):
     loss, g, _ = probe.relaxed(v)
@@ -132,18 +160,26 @@ def search(probe: sensor_grad.Probe, init: sensors.SensorConfig,
     norm = float(np.linalg.norm(g))
     if norm == 0 or not math.isfinite(norm):
       break
-    v, rate, k = project(probe, v - lr / math.sqrt(t + 1) * g / norm,
+    v, rate, k = project(rate_fn, v - lr / math.sqrt(t + 1) * g / norm,
                          budget)
     n_rate += k
   best = min(traj, key=lambda r: r["loss"])
-  return {"setting": best["setting"], "loss": best["loss"],
+  setting = best["setting"]
+  if split_rate is not None:
+    vb, _, k = project(split_rate, np.asarray(best["log_setting"]), budget,
+                       "over the split")
+    n_split += k
+    setting = sensor_grad.setting_dict(sensor_grad.setting_of(
+        vb, init.fov_deg))
+  return {"setting": setting, "loss": best["loss"],
           "events_per_s_batches": best["events_per_s"],
           "trajectory": [{k: r[k] for k in ("setting", "loss",
                                             "events_per_s")}
                          for r in traj],
           "budget": budget, "init": sensor_grad.setting_dict(init),
           "steps": steps, "lr": lr, "loss_evaluations": n_loss,
-          "rate_evaluations": n_rate, "frames_per_loss": probe.frames,
+          "rate_evaluations": n_rate, "split_rate_evaluations": n_split,
+          "rate_scale": scale, "frames_per_loss": probe.frames,
           "seconds": round(time.perf_counter() - t0, 2)}
 
 

@@ -2,8 +2,9 @@
 
   python -m evdg.sensor_grad --workdir=DIR --split=validation
       --sensor=th_p=0.4,th_n=0.6,refractory_us=300,fov=90 [--batches=N]
-      --out=F.json [--mode=soft|straight_through] [--temperature=0.1]
-      [--fd_step=0.15]
+      --out=F.json [--mode=straight_through|soft|secant]
+      [--temperature=0.2] [--smooth_points=4|1|8] [--fd_step=0.15]
+      [--secant_step=0.15]
 
 Restores the checkpoint, simulates fixed batches of the split's kept
 frames (a `--keep_frames` build) at the setting, and writes F.json:
@@ -34,6 +35,7 @@ from evdg.core import command_line as cli
 from evdg.core import errors
 from evdg.core import sensors
 from evdg.core import storage
+from evdg.events import secant_sim
 from evdg.training import checkpoint as ckpt_lib
 
 PROG = "python -m evdg.sensor_grad"
@@ -59,16 +61,26 @@ def define_batch_flags(flag_values, batches: int) -> None:
 
 
 define_batch_flags(FLAGS, 2)
-flags.DEFINE_enum("mode", "soft", list(sensor_grad.MODES), "soft: the "
+flags.DEFINE_enum("mode", "straight_through", list(sensor_grad.MODES),
+                  "soft: the "
                   "relaxed simulator forward and backward; straight_through:"
-                  " the exact forward, the relaxed gradient.",
+                  " the exact forward, the relaxed gradient; secant: the "
+                  "exact forward, the exact histograms' secant as gradient.",
                   flag_values=FLAGS)
-flags.DEFINE_float("temperature", 0.1, "Soft crossings' temperature "
+flags.DEFINE_float("secant_step", secant_sim.STEP, "The "
+                   "secant's half-width, log units (--mode=secant).",
+                   flag_values=FLAGS)
+flags.DEFINE_float("temperature", 0.2, "Soft crossings' temperature "
                    "(thresholds).", flag_values=FLAGS)
 flags.DEFINE_float("refractory_temperature", 0.1, "Soft refractory gate's "
                    "temperature (refractory periods).", flag_values=FLAGS)
 flags.DEFINE_float("fd_step", sensor_grad.FD_STEP, "Central difference step "
                    "of the exact loss, log units.", flag_values=FLAGS)
+flags.DEFINE_enum("smooth_points", "4",
+                  [str(k) for k in sensor_grad.SMOOTHING_DESIGNS],
+                  "Gradients averaged over a two-level design of half-width"
+                  " fd_step / 2 around the setting (1: the setting's own).",
+                  flag_values=FLAGS)
 flags.DEFINE_string("out", None, "The JSON file to write.",
                     flag_values=FLAGS)
 cli.define_data_dir(FLAGS, of_run=True)
@@ -78,6 +90,8 @@ cli.define_verbosity(FLAGS)
 def open_probe(workdir, sensor: sensors.SensorConfig, *, checkpoint="best",
                split="validation", batches=2, batch_size=4, seq_len=0,
                mode="soft", temperature=0.1, refractory_temperature=0.1,
+               secant_step=secant_sim.STEP, smooth_points=1,
+               smooth_radius=sensor_grad.FD_STEP / 2,
                data_dir=None) -> sensor_grad.Probe:
   """The frozen detector of `workdir` and fixed batches of `split`'s kept
   frames at `sensor`'s FoV (`sensor_grad.Probe`).
@@ -103,7 +117,9 @@ def open_probe(workdir, sensor: sensors.SensorConfig, *, checkpoint="best",
           grid, int(config.data.max_boxes)),
       frames.geometry([sensor]), int(config.data.n_bins),
       int(config.data.clip), h, w, temperature=temperature,
-      refractory_temperature=refractory_temperature, mode=mode)
+      refractory_temperature=refractory_temperature, mode=mode,
+      secant_step=secant_step, smooth_points=smooth_points,
+      smooth_radius=smooth_radius)
 
 
 def write_json(path, obj) -> None:
@@ -134,9 +150,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   if not f.out or not f.out.endswith(".json"):
     cli.usage_error(PROG, f"--out must name a .json file, got {f.out!r}")
   if not f.fd_step > 0 or not f.temperature > 0 or not (
-      f.refractory_temperature > 0):
-    cli.usage_error(PROG, "--fd_step, --temperature and "
-                    "--refractory_temperature must be > 0")
+      f.refractory_temperature > 0) or not f.secant_step > 0:
+    cli.usage_error(PROG, "--fd_step, --temperature, "
+                    "--refractory_temperature and --secant_step must be > 0")
   if f.batches < 0 or f.batch_size < 1 or f.seq_len < 0:
     cli.usage_error(PROG, "--batches >= 0, --batch_size >= 1 and --seq_len "
                     ">= 0 are required")
@@ -150,6 +166,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                        batch_size=f.batch_size, seq_len=f.seq_len,
                        mode=f.mode, temperature=f.temperature,
                        refractory_temperature=f.refractory_temperature,
+                       secant_step=f.secant_step,
+                       smooth_points=int(f.smooth_points),
+                       smooth_radius=f.fd_step / 2,
                        data_dir=f.data_dir)
     res = sensor_grad.gradient_check(probe, sensor, f.fd_step)
     res.update(workdir=str(f.workdir), split=f.split,

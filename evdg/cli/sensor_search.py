@@ -2,7 +2,7 @@
 
   python -m evdg.sensor_search --workdir=DIR --split=validation --fov=90
       --max_events_per_s=R [--init=base] [--steps=10] [--lr=0.3]
-      [--batches=0] --out=F.json
+      [--smooth_points=4] [--batches=0] --out=F.json
 
 Restores the checkpoint and runs projected gradient steps on
 (th_p, th_n, T_r) at the FoV (`evdg.applications.sensor_search`: the
@@ -27,11 +27,13 @@ from absl import flags
 
 from data_pipeline import resimulated_source
 from evdg.applications import sensitivity as maps_lib
+from evdg.applications import sensor_grad
 from evdg.applications import sensor_search
 from evdg.cli import sensor_grad as sensor_grad_cli
 from evdg.core import command_line as cli
 from evdg.core import errors
 from evdg.core import sensors
+from evdg.data import input_pipeline
 from evdg.training import checkpoint as ckpt_lib
 
 PROG = "python -m evdg.sensor_search"
@@ -54,6 +56,11 @@ flags.DEFINE_float("lr", 0.3, "First step's length, log units.",
 sensor_grad_cli.define_batch_flags(FLAGS, 0)
 flags.DEFINE_float("temperature", 0.2, "Soft crossings' temperature.",
                    flag_values=FLAGS)
+flags.DEFINE_enum("smooth_points", "4",
+                  [str(k) for k in sensor_grad.SMOOTHING_DESIGNS],
+                  "Gradients averaged per step over a two-level design "
+                  "around the setting (1: the setting's own).",
+                  flag_values=FLAGS)
 flags.DEFINE_string("out", None, "The JSON file to write.",
                     flag_values=FLAGS)
 cli.define_data_dir(FLAGS, of_run=True)
@@ -67,19 +74,28 @@ def search_workdir(f, init: sensors.SensorConfig, log=print) -> dict:
       f.workdir, init, checkpoint=f.checkpoint, split=f.split,
       batches=f.batches, batch_size=f.batch_size, seq_len=f.seq_len,
       mode="straight_through", temperature=f.temperature,
-      data_dir=f.data_dir)
-  res = sensor_search.search(probe, init, f.max_events_per_s,
-                             steps=f.steps, lr=f.lr, log=log)
-  best = sensor_search.best_sensor(res)
+      smooth_points=int(f.smooth_points),
+      smooth_radius=sensor_grad.FD_STEP / 2, data_dir=f.data_dir)
   config = ckpt_lib.load_config(f.workdir)
   data = resimulated_source.ResimulatedDataset.from_config(config,
                                                            f.data_dir)
+  sequences = config.data.get("train_sequences", "")
+
+  def split_rate(v) -> float:
+    # Events per second over the split at a log setting (no detector).
+    name = maps_lib.setting_name(sensor_grad.setting_of(v, init.fov_deg))
+    src = input_pipeline.open_split(data, f.split, [name], sequences)
+    return maps_lib.events_per_second(src, name)[0]
+
+  res = sensor_search.search(probe, init, f.max_events_per_s,
+                             steps=f.steps, lr=f.lr, log=log,
+                             split_rate=split_rate)
+  best = sensor_search.best_sensor(res)
   got, cost, _ = maps_lib.evaluate_setting(
       maps_lib.setting_name(best), data, split=f.split, model=probe.model,
       variables=probe.variables, eval_cfg=config.eval, data_cfg=config.data,
       height=probe.height, width=probe.width,
-      num_classes=config.model.num_classes,
-      train_sequences=config.data.get("train_sequences", ""))
+      num_classes=config.model.num_classes, train_sequences=sequences)
   res.update(AP=got["AP"], AP50=got["AP50"],
              events_per_s=got["events_per_s"], evaluations=1,
              evaluation_seconds=round(cost["events_s"] + cost["evaluate_s"],

@@ -204,6 +204,14 @@ def parse_names(spec: str | Sequence[str]) -> list[str]:
   return out
 
 
+# What a sensor setting's search and co-design move (short keys, below),
+# and where: the exact simulator takes any threshold > 0; its relaxation
+# (`evdg.events.relaxed_sim`) counts at most a few crossings a frame pair
+# one by one, and the log of a zero refractory period is -inf.
+TUNABLE = ("th_p", "th_n", "refractory_us")
+TUNABLE_THRESHOLD_RANGE = (0.05, 4.0)  # log-intensity units
+TUNABLE_REFRACTORY_RANGE_US = (1.0, 200_000.0)
+
 # The short keys of a sensor setting on a command line (`parse_setting`),
 # beside the field names themselves.
 SETTING_KEYS: dict[str, str] = {

@@ -92,6 +92,24 @@ def simulated_histograms(states: sim_histogram.SimState, sim, reset, *,
     `histograms`; the rows' new states).
   """
   g = geometry
+  states = start_states(states, sim, reset, geometry=g)
+  settings = sim_histogram.Setting(sim["pos_threshold"], sim["neg_threshold"],
+                                   sim["refractory_us"])
+  hist, states = sim_histogram.simulate_rows(
+      states, sim["idx"], sim["val"], sim["times"], settings,
+      jnp.asarray(sim_histogram.log_table(g.log_eps)),
+      sensor_width=g.sensor_width, window_us=g.window_us, scale=g.scale,
+      n_bins=n_bins, clip=clip)
+  return hist, states
+
+
+def start_states(states: sim_histogram.SimState, sim, reset, *, geometry
+                 ) -> sim_histogram.SimState:
+  """The rows' simulator states before their chunk: a row that starts
+  (`reset`, bool [B]) from its first frame (`sim["first"]` uint8 [B, Hs,
+  Ws] at `sim["first_time"]` int32 [B] µs), the others as carried
+  (`simulated_histograms`)."""
+  g = geometry
   h, w = g.sensor_height // g.scale, g.sensor_width // g.scale
   table = jnp.asarray(sim_histogram.log_table(g.log_eps))
   fresh = jax.vmap(lambda f: sim_histogram.init_state(
@@ -99,14 +117,7 @@ def simulated_histograms(states: sim_histogram.SimState, sim, reset, *,
   fresh = fresh._replace(time=sim["first_time"])
   start = lambda a, b: jnp.where(
       reset.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
-  states = jax.tree.map(start, fresh, states)
-  settings = sim_histogram.Setting(sim["pos_threshold"], sim["neg_threshold"],
-                                   sim["refractory_us"])
-  hist, states = sim_histogram.simulate_rows(
-      states, sim["idx"], sim["val"], sim["times"], settings, table,
-      sensor_width=g.sensor_width, window_us=g.window_us, scale=g.scale,
-      n_bins=n_bins, clip=clip)
-  return hist, states
+  return jax.tree.map(start, fresh, states)
 
 
 def reset_mask(reset_rows: jax.Array, seq_len: int) -> jax.Array:

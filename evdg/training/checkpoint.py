@@ -209,14 +209,24 @@ class Checkpointer:
     if step not in self.all_steps():
       shutil.rmtree(self.directory / str(step), ignore_errors=True)
 
-  def _read(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
-    """(state, meta) at `step`, verified; raises `_Unreadable(reason)`."""
+  def _read(self, step: int, abstract_state: Any,
+            leading: bool = False) -> tuple[Any, dict]:
+    """(state, meta) at `step`, verified; raises `_Unreadable(reason)`.
+    `leading`: `abstract_state` may be a leading part of the saved state
+    (`restore`)."""
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
     try:
       meta = self.manager.restore(step, args=ocp.args.Composite(
           meta=ocp.args.JsonRestore())).meta
       meta = dict(meta or {})
       layout = meta.pop(_PACKING_KEY, None)
+      treedef, n_leaves = None, 0
+      # Checkpoints saved before the layout listed its leaves are read
+      # with the whole template.
+      if leading and layout is not None and "leaves" in layout:
+        leaves, treedef = jax.tree.flatten(abstract)
+        n_leaves = len(leaves)
+        abstract = packing.saved_leaves(leaves, layout)
       template = (abstract if layout is None else
                   packing.abstract(abstract, layout))
       state = self.manager.restore(step, args=ocp.args.Composite(
@@ -237,22 +247,29 @@ class Checkpointer:
       if got is not None and got != expected:
         raise _Unreadable("its state does not match the checksum saved "
                           "with it")
+    if treedef is not None:
+      state = jax.tree.unflatten(treedef, state[:n_leaves])
     return state, meta
 
-  def restore(self, step: int, abstract_state: Any) -> tuple[Any, dict]:
+  def restore(self, step: int, abstract_state: Any,
+              leading: bool = False) -> tuple[Any, dict]:
     """Restores (state, meta) at `step`, verified against its checksum.
 
     Args:
       step: a step from `all_steps()`.
       abstract_state: a pytree of `jax.ShapeDtypeStruct` (or arrays) with
         the structure of the saved state; keeps optax containers intact.
+      leading: `abstract_state` may be the saved state's leading leaves
+        only (a model restored without its run's simulator or sensor
+        state, which come last in a `TrainState`); the rest is read,
+        verified with the whole and dropped.
 
     Raises:
       CheckpointError: the step is damaged (one line naming it and the
         other steps).
     """
     try:
-      return self._read(step, abstract_state)
+      return self._read(step, abstract_state, leading)
     except _Unreadable as e:
       others = [s for s in self.all_steps() if s != step]
       raise CheckpointError(
@@ -415,7 +432,9 @@ def load_trained(workdir, which: str | int = "best",
     abstract = jax.eval_shape(lambda: train_state_lib.create_train_state(
         config, model, tx, jax.random.key_data(jax.random.key(0)), height,
         width))
-    state, _ = ckpt.restore(step, abstract)
+    # An in-step or co-design run's state also holds its simulator's and
+    # sensor's (last in the tree): not needed to run the model.
+    state, _ = ckpt.restore(step, abstract, leading=True)
   finally:
     ckpt.close()
   return (config, model, {"params": train_state_lib.eval_params(state),

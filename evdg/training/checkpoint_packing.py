@@ -10,9 +10,10 @@ processes (the recurrent stream states, sharded by batch row) stay arrays
 of their own, so that each process still writes and reads only its
 shards. `unpack` inverts it against the state's abstract structure.
 
-The layout (which dtypes, which leaves kept apart) is a small JSON object
-saved with the checkpoint's metadata; `unpack` needs it, and `abstract`
-turns it into the restore template.
+The layout (which dtypes, which leaves kept apart, every leaf's dtype and
+shape) is a small JSON object saved with the checkpoint's metadata;
+`unpack` needs it, and `abstract` turns it into the restore template.
+`saved_leaves` lets a reader restore the leading part of a state.
 """
 
 from __future__ import annotations
@@ -66,8 +67,51 @@ def pack(state: Any) -> tuple[dict, dict]:
   apart = {str(i): x for i, (x, w) in enumerate(zip(leaves, whole))
            if not w}
   layout = {"version": LAYOUT_VERSION, "dtypes": list(flat),
-            "apart": sorted(int(i) for i in apart)}
+            "apart": sorted(int(i) for i in apart),
+            # Every leaf's dtype and shape: a reader that knows only a
+            # leading part of the state (`saved_leaves`) reads the rest.
+            "leaves": [[np.dtype(x.dtype).name, [int(d) for d in x.shape]]
+                       for x in leaves]}
   return {"flat": flat, "apart": apart}, layout
+
+
+def saved_leaves(prefix_leaves, layout: dict) -> list:
+  """Every saved leaf, for a reader whose state is a leading part of the
+  saved one (e.g. a model restored for evaluation from a run whose state
+  also holds its simulator's or sensor's state, which come last).
+
+  Args:
+    prefix_leaves: the reader's leaves (`jax.tree.leaves` of its abstract
+      state), the first leaves of the saved state.
+    layout: what `pack` returned with the saved state.
+
+  Returns:
+    `prefix_leaves` followed by a `jax.ShapeDtypeStruct` per further saved
+    leaf: the leaves to `abstract` and `unpack` against.
+
+  Raises:
+    ValueError: a layout without the leaves' list (saved before it was
+      recorded), the reader's leaves not the saved ones' beginning, or a
+      further leaf kept apart (split over processes).
+  """
+  saved = layout.get("leaves")
+  if saved is None:
+    raise ValueError("the checkpoint does not list its leaves (saved by an "
+                     "older evdg): restore it with the run's whole state")
+  if len(prefix_leaves) > len(saved):
+    raise ValueError(f"the state has {len(prefix_leaves)} leaves, the "
+                     f"checkpoint {len(saved)}")
+  for i, (x, (dtype, shape)) in enumerate(zip(prefix_leaves, saved)):
+    if np.dtype(x.dtype).name != dtype or tuple(x.shape) != tuple(shape):
+      raise ValueError(f"leaf {i} is {np.dtype(x.dtype).name}{list(x.shape)}"
+                       f" in the state, {dtype}{shape} in the checkpoint")
+  extra = range(len(prefix_leaves), len(saved))
+  if set(extra) & set(layout["apart"]):
+    raise ValueError("the checkpoint's further leaves are split over "
+                     "processes: restore it with the run's whole state")
+  return list(prefix_leaves) + [
+      jax.ShapeDtypeStruct(tuple(saved[i][1]), np.dtype(saved[i][0]))
+      for i in extra]
 
 
 def abstract(abstract_state: Any, layout: dict) -> dict:

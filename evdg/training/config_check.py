@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterable, Sequence
 import ml_collections
 
 from evdg.core import errors
+from evdg.training import codesign_config
 
 ConfigError = errors.ConfigError
 
@@ -263,6 +264,7 @@ def problems(config: ml_collections.ConfigDict, *,
     if need is not None:
       out.append(f"{path}={value!r} must be {need}")
   out.extend(_cross_checks(config, sensor_names))
+  out.extend(codesign_config.problems(config))
   out.extend(extra)
   return out
 

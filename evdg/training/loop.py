@@ -35,6 +35,8 @@ from evdg.evaluation import streaming as evaluation
 from evdg.events import sim_histogram
 from evdg.models import detector
 from evdg.training import checkpoint as ckpt_lib
+from evdg.training import codesign
+from evdg.training import codesign_config
 from evdg.training import config_check
 from evdg.training import metrics_log
 from evdg.training import optim
@@ -75,6 +77,8 @@ def restore_or_init(config, model, tx, height, width, ckpt, sampler,
     state = state.replace(sim=sim_histogram.blank_states(
         config.train.batch_size, sensor_height=g.sensor_height,
         sensor_width=g.sensor_width, scale=g.scale))
+  if codesign_config.enabled(config):
+    state = state.replace(sensor=codesign.init_state(config.codesign))
   if mesh is not None:
     state = sharding.put_global(state, step_lib.state_shardings(state, mesh))
   # The newest readable step; damaged newer ones are set aside with a
@@ -148,8 +152,11 @@ class _Run:
   writer: metrics_log.MetricsWriter
   log: Callable[..., Any]
   watch: peers.PeerWatch
-  # The in-step simulation (`make_sim_fn`) for a source of frames.
+  # The in-step simulation (`step.make_sim_fn`, `codesign.StepHooks`) for
+  # a source of frames, and what runs after a step (the co-designed
+  # sensor's update).
   sim_fn: Callable[..., Any] | None = None
+  after_step: Callable[..., Any] | None = None
   _val_src: Any = None
 
   def meta(self) -> dict:
@@ -180,9 +187,10 @@ class _Run:
         if t_mark is not None:  # the first step includes compilation
           t_data += time.perf_counter() - t0
         if "sim" in batch:
-          sim, batch = self.sim_fn(state.sim, batch)
-          state = state.replace(sim=sim)
+          state, batch = self.sim_fn(state, batch)
         state, metrics = step_fn(state, batch)
+        if self.after_step is not None:
+          state, metrics = self.after_step(state, batch, metrics, step)
         losses_seen.add(step + 1, metrics,
                         [f"{s.config}/{s.sequence_id}@{s.start}"
                          for s in slots])
@@ -348,6 +356,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str,
   return res
 
 
+def _step_hooks(config, sim_geometry):
+  """(the simulation before each step for a source of frames, what runs
+  after it): the rows' own settings and nothing; the co-designed setting
+  and its update; (None, None) for sources of events."""
+  if sim_geometry is None:
+    return None, None
+  if codesign_config.enabled(config):
+    hooks = codesign.StepHooks(sim_geometry, config.data,
+                               codesign_config.resolved(config))
+    return hooks.before, hooks.after
+  return step_lib.make_sim_fn(sim_geometry, config.data), None
+
+
 def _train_and_evaluate(config, workdir: pathlib.Path, data,
                         watch: peers.PeerWatch):
   """`train_and_evaluate` once the config is checked and the workdir is
@@ -386,8 +407,8 @@ def _train_and_evaluate(config, workdir: pathlib.Path, data,
                  workdir, tensorboard=config.get("log", {}).get(
                      "tensorboard", False)),
              log=logging.info if not config.progress else print,
-             sim_fn=(step_lib.make_sim_fn(sim_geometry, config.data)
-                     if sim_geometry is not None else None))
+             **dict(zip(("sim_fn", "after_step"),
+                        _step_hooks(config, sim_geometry))))
   try:
     state, start = restore_or_init(config, model, tx, height, width, ckpt,
                                    sampler, mesh, sim_geometry)

@@ -33,6 +33,9 @@ class TrainState:
       its input (`randomize.in_step`; `sim_histogram.SimState` with a
       leading [B] axis), carried along a stream as `rnn` is; None
       otherwise.
+    sensor: the co-designed sensor setting and its optimiser
+      (`evdg.training.codesign.SensorState`); None unless the run trains
+      its sensor (`codesign.enabled`).
   """
   step: jax.Array
   params: Any
@@ -42,6 +45,7 @@ class TrainState:
   rnn: Any
   ema: Any = None
   sim: Any = None
+  sensor: Any = None
 
 
 def eval_params(state: TrainState):

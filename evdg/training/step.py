@@ -26,6 +26,8 @@ from evdg.data import augment as augment_lib
 from evdg.data import model_input
 from evdg.models import detector
 from evdg.models import h2 as h2_lib
+from evdg.training import codesign as codesign_lib
+from evdg.training import codesign_config
 from evdg.training import losses
 from evdg.training import precision
 from evdg.training import runtime
@@ -49,30 +51,49 @@ def make_train_step(config, model, tx, schedule, height, width):
                                                      "float32"))
   decay = train_state_lib.ema_decay(config)
 
+  codesigned = codesign_config.enabled(config)
+
   def step_fn(state: train_state_lib.TrainState, batch):
     seq_len = batch["window_us"].shape[1]
-    # The counts stay uint8 through the augmentation (a gather and a mask,
-    # exact in any dtype): a quarter of the bytes to move.
-    x = model_input.event_histograms(batch, height=height, width=width,
-                                     n_bins=dc.n_bins, clip=dc.clip,
-                                     binning=dc.binning, dtype=None)
-    boxes, box_valid = batch["boxes"], batch["box_valid"]
-    if aug_random.enabled:
-      # One transform per row, drawn from the row's sequence seed: stream
-      # rows keep theirs for the whole sequence (the seed is fixed when the
-      # sequence starts), random rows get a fresh one. Stream rows use RVT's
-      # stream recipe (zoom-out only), random rows the random-access one.
-      def augment_row(seed, is_stream, h, b, v):
-        k = jax.random.fold_in(state.rng, seed)
-        p_rand = augment_lib.sample_params(k, b, v, height, width, aug_random)
-        p_strm = augment_lib.sample_params(k, b, v, height, width, aug_stream)
-        params = jax.tree.map(lambda a, c: jnp.where(is_stream, c, a),
-                              p_rand, p_strm)
-        return augment_lib.apply_params(h, b, v, params,
-                                        aug_random.min_box_size)
-      x, boxes, box_valid = jax.vmap(augment_row)(
-          batch["aug_seed"], batch["stream_row"], x, boxes, box_valid)
-    x = jnp.swapaxes(x, 0, 1).astype(compute)  # [L, B, H, W, C]
+
+    def model_input_of(hist_batch):
+      # The counts stay uint8 through the augmentation (a gather and a
+      # mask, exact in any dtype): a quarter of the bytes to move.
+      x = model_input.event_histograms(hist_batch, height=height,
+                                       width=width, n_bins=dc.n_bins,
+                                       clip=dc.clip, binning=dc.binning,
+                                       dtype=None)
+      boxes, box_valid = batch["boxes"], batch["box_valid"]
+      if aug_random.enabled:
+        # One transform per row, drawn from the row's sequence seed: stream
+        # rows keep theirs for the whole sequence (the seed is fixed when
+        # the sequence starts), random rows get a fresh one. Stream rows
+        # use RVT's stream recipe (zoom-out only), random rows the
+        # random-access one.
+        def augment_row(seed, is_stream, h, b, v):
+          k = jax.random.fold_in(state.rng, seed)
+          p_rand = augment_lib.sample_params(k, b, v, height, width,
+                                             aug_random)
+          p_strm = augment_lib.sample_params(k, b, v, height, width,
+                                             aug_stream)
+          params = jax.tree.map(lambda a, c: jnp.where(is_stream, c, a),
+                                p_rand, p_strm)
+          return augment_lib.apply_params(h, b, v, params,
+                                          aug_random.min_box_size)
+        x, boxes, box_valid = jax.vmap(augment_row)(
+            batch["aug_seed"], batch["stream_row"], x, boxes, box_valid)
+      return jnp.swapaxes(x, 0, 1).astype(compute), (boxes, box_valid)
+
+    if codesigned:
+      # The input is differentiated too: the loss's gradient in the
+      # histograms is what the sensor's update pulls back through the
+      # relaxed simulator.
+      hist_f32 = batch["histograms"].astype(jnp.float32)
+      x, input_vjp, (boxes, box_valid) = jax.vjp(
+          lambda h: model_input_of(dict(batch, histograms=h)), hist_f32,
+          has_aux=True)
+    else:
+      x, (boxes, box_valid) = model_input_of(batch)  # [L, B, H, W, C]
     reset = model_input.reset_mask(batch["reset"], seq_len)
     # Frames of all L steps and B rows enter the loss: [L*B, M, ...].
     gt = boxes_lib.xywh_to_cxcywh(jnp.swapaxes(boxes, 0, 1)).reshape(
@@ -81,7 +102,7 @@ def make_train_step(config, model, tx, schedule, height, width):
         (-1, boxes.shape[2]))
     gt_valid = jnp.swapaxes(box_valid, 0, 1).reshape((-1, boxes.shape[2]))
 
-    def loss_fn(params):
+    def loss_fn(params, x):
       (out, new_rnn), mutated = model.apply(
           {"params": precision.cast_params(params, compute),
            "batch_stats": state.batch_stats}, x, state.rnn,
@@ -99,8 +120,14 @@ def make_train_step(config, model, tx, schedule, height, width):
       terms["total_loss"] = total
       return total, (terms, new_rnn, mutated.get("batch_stats", {}))
 
-    grads, (terms, new_rnn, new_bs) = jax.grad(loss_fn, has_aux=True)(
-        state.params)
+    g_hist = None
+    if codesigned:
+      (grads, g_x), (terms, new_rnn, new_bs) = jax.grad(
+          loss_fn, argnums=(0, 1), has_aux=True)(state.params, x)
+      (g_hist,) = input_vjp(g_x.astype(x.dtype))
+    else:
+      grads, (terms, new_rnn, new_bs) = jax.grad(loss_fn, has_aux=True)(
+          state.params, x)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = jax.tree.map(lambda p, u: p + u, state.params, updates)
     ema = state.ema
@@ -115,6 +142,9 @@ def make_train_step(config, model, tx, schedule, height, width):
     metrics["train/lr"] = schedule(state.step)
     metrics["train/l2_grads"] = optax.tree.norm(grads)
     metrics["train/l2_params"] = optax.tree.norm(params)
+    if g_hist is not None:
+      # For the sensor's update after the step (`codesign.StepHooks`).
+      metrics[codesign_lib.GRAD_KEY] = g_hist
     new_state = state.replace(
         step=state.step + 1, params=params, batch_stats=new_bs,
         opt_state=opt_state, ema=ema,
@@ -147,8 +177,9 @@ def state_shardings(state: train_state_lib.TrainState, mesh):
 
 
 def make_sim_fn(sim_geometry, data_config):
-  """The jitted in-step simulation `(sim states, batch) -> (sim states,
-  batch with histograms)` for a source of frames (`randomize.in_step`).
+  """The in-step simulation `(state, batch) -> (state, batch with
+  histograms)` for a source of frames (`randomize.in_step`), the train
+  state's `sim` advanced.
 
   It runs on the device before each training step: the `sim` block of a
   batch (the rows' frame changes, times and settings) becomes its
@@ -163,11 +194,11 @@ def make_sim_fn(sim_geometry, data_config):
       model_input.simulated_histograms, geometry=sim_geometry,
       n_bins=data_config.n_bins, clip=data_config.clip), donate_argnums=0)
 
-  def run(states, batch):
-    hist, states = sim(states, batch["sim"], batch["reset"])
+  def run(state, batch):
+    hist, states = sim(state.sim, batch["sim"], batch["reset"])
     batch = {k: v for k, v in batch.items() if k != "sim"}
     batch["histograms"] = hist
-    return states, batch
+    return state.replace(sim=states), batch
 
   return run
 

@@ -30,6 +30,7 @@ from evdg.data import model_input
 from evdg.events import histogram
 from evdg.events import sim_histogram as sh
 from evdg.events import simulator
+from tests import in_step_runs
 
 RANDOMIZED = sensors.RANDOMIZED
 SETTINGS = ("e3", "e9", "base")
@@ -127,19 +128,8 @@ def test_a_row_that_starts_mid_sequence_starts_its_sensor_there(kept):
 
 
 def _config(kept, in_step):
-  c = randomized_config.get_config("smoke,discrete" +
-                                   (",in_step" if in_step else ""))
-  c.data.data_dir = kept
-  c.data.build_if_missing = False
-  c.progress = False
-  c.randomize.validate_on = "base"
-  c.randomize.prefetch_workers = 1
-  c.eval.at_end = False
-  c.train.sampling = "stream"
-  c.train.steps = 3
-  c.train.eval_every = 0
-  c.train.checkpoint_every = 2
-  return c
+  return in_step_runs.three_step_run(randomized_config.get_config(
+      "smoke,discrete" + (",in_step" if in_step else "")), kept)
 
 
 def _losses(workdir):
