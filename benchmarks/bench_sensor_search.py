@@ -31,7 +31,6 @@ from absl import flags
 
 from evdg.applications import plotting
 from evdg.applications import sensitivity as maps_lib
-from evdg.applications import sensor_grad
 from evdg.cli import sensor_search as search_cli
 from evdg.core import command_line as cli
 from evdg.core import sensors

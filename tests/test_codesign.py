@@ -9,7 +9,6 @@ restores its detector for evaluation.
 
 import json
 import math
-import shutil
 
 import jax
 import jax.numpy as jnp
@@ -181,10 +180,7 @@ def test_a_codesign_run_moves_its_setting_resumes_and_restores(
     assert np.all(np.diff(th_p) > 0) and np.all(np.diff(th_n) > 0)
     assert all(m["train/sensor/rate_penalty"] > 0 for m in first)
     assert all(m["train/sensor/events_per_s"] > 1e3 for m in first)
-    for d in (wd / "checkpoints").iterdir():
-      if d.name.isdigit() and int(d.name) > 2:
-        shutil.rmtree(d)
-    train.train_and_evaluate(c, str(wd), sources.from_config(c))
+    in_step_runs.resume_from_step_2(wd, c)
   finally:
     jax.config.update("jax_disable_most_optimizations", False)
   again = _metrics(wd)

@@ -145,7 +145,6 @@ def test_training_in_the_step_equals_training_on_simulated_events(
   (the same histograms); a run killed after its step-2 checkpoint resumes
   with the simulator state it saved and ends with the same loss."""
   from evdg.training import loop as train  # pylint: disable=g-import-not-at-top
-  import shutil  # pylint: disable=g-import-not-at-top
   out = {}
   # Compiled without most optimisations (both runs alike): a third of the
   # compile time, the same comparison.
@@ -164,10 +163,7 @@ def test_training_in_the_step_equals_training_on_simulated_events(
     # Resume: keep the step-2 checkpoint only, train again to step 3.
     c = _config(kept, True)
     wd = tmp_path / "in_step_True"
-    for d in (wd / "checkpoints").iterdir():
-      if d.name.isdigit() and int(d.name) > 2:
-        shutil.rmtree(d)
-    train.train_and_evaluate(c, str(wd), sources.from_config(c))
+    in_step_runs.resume_from_step_2(wd, c)
   finally:
     jax.config.update("jax_disable_most_optimizations", False)
   np.testing.assert_allclose(_losses(wd)[-1][1], out[True][-1][1],
