@@ -97,12 +97,12 @@ def _position(values, v):
 
 def draw(result, runs, fov: float, path: str) -> str:
   """The two maps at `fov` with each search's trajectory (the th x T_r
-  map at the geometric mean of th_p and th_n) and the grid's best cell
-  within its budget."""
+  map at the geometric mean of th_p and th_n) and its chosen setting (a
+  star). `runs`: the --json record's "budgets"."""
   plt = plotting.pyplot()
   aps = [100 * r["AP"] for r in result["records"] if r["AP"] is not None]
   names = [f"th_tr_fov{fov:g}", "thp_thn"]
-  fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+  fig, axes = plt.subplots(1, 2, figsize=(11, 5.4))
   colours = ("tab:red", "tab:orange", "tab:pink", "tab:cyan")
   for ax, name in zip(axes, names):
     im = maps_lib.draw_map(ax, result, name, 0.0, max(aps),
@@ -111,6 +111,7 @@ def draw(result, runs, fov: float, path: str) -> str:
     for k, run in enumerate(runs):
       c = colours[k % len(colours)]
       pts = [t["setting"] for t in run["trajectory"]]
+      pts.append(run["search"]["setting"])
       if name == "thp_thn":
         xy = [(_position(cols, p["th_n"]), _position(rows, p["th_p"]))
               for p in pts]
@@ -118,12 +119,17 @@ def draw(result, runs, fov: float, path: str) -> str:
         xy = [(_position(cols, p["refractory_us"]),
                _position(rows, math.sqrt(p["th_p"] * p["th_n"])))
               for p in pts]
-      xs, ys = zip(*xy)
+      xs, ys = zip(*xy[:-1])
       ax.plot(xs, ys, "-o", color=c, ms=3, lw=1.2,
-              label=f"budget {run['budget_config']}: "
-                    f"{run['budget'] / 1e6:.2g}M ev/s")
-      ax.plot(xs[-1], ys[-1], "*", color=c, ms=10, mec="black")
-    ax.legend(fontsize=6, loc="upper right")
+              label=f"budget {sensors.DISPLAY_NAMES[run['budget_config']]}"
+                    f"'s rate, {run['budget'] / 1e3:.3g}k ev/s: AP "
+                    f"{100 * run['search']['AP']:.1f} %")
+      ax.plot(*xy[-1], "*", color=c, ms=12, mec="black")
+  handles, labels = axes[0].get_legend_handles_labels()
+  fig.legend(handles, labels, loc="lower center", ncol=len(runs),
+             fontsize=7, title="searches from E_base (star: the setting "
+             "chosen)", title_fontsize=7)
+  fig.subplots_adjust(bottom=0.24)
   fig.colorbar(im, ax=axes, label="AP %")
   return plotting.save(fig, path)
 
