@@ -91,6 +91,17 @@ def active(cc, step) -> jax.Array:
   return (step >= int(cc.start_step)) & (step % int(cc.every) == 0)
 
 
+def _simulation(geometry, data_config):
+  """(level table, `simulate_rows` / `relaxed_rows` static arguments at
+  the rate's clip, the window in seconds) of a source's geometry."""
+  g = geometry
+  static = dict(sensor_width=g.sensor_width, window_us=g.window_us,
+                scale=g.scale, n_bins=int(data_config.n_bins),
+                clip=RATE_CLIP)
+  return (jnp.asarray(sim_histogram.log_table(g.log_eps)), static,
+          g.window_us * 1e-6)
+
+
 def make_sim_fn(geometry, data_config, cc):
   """The jitted simulation of a co-design step's rows.
 
@@ -102,15 +113,11 @@ def make_sim_fn(geometry, data_config, cc):
   histograms clipped at `data.clip`; `events` float32 scalar the batch's
   events per second (every event); `states` after the chunk.
   """
-  g, dc = geometry, data_config
-  table = jnp.asarray(sim_histogram.log_table(g.log_eps))
-  static = dict(sensor_width=g.sensor_width, window_us=g.window_us,
-                scale=g.scale, n_bins=int(dc.n_bins), clip=RATE_CLIP)
-  clip, jitter = int(dc.clip), float(cc.jitter)
-  window_s = g.window_us * 1e-6
+  table, static, window_s = _simulation(geometry, data_config)
+  clip, jitter = int(data_config.clip), float(cc.jitter)
 
   def simulate(states, sim, reset, log, rng, step_no):
-    start = model_input.start_states(states, sim, reset, geometry=g)
+    start = model_input.start_states(states, sim, reset, geometry=geometry)
     rows = reset.shape[0]
     key = jax.random.fold_in(jax.random.fold_in(rng, JITTER_STREAM),
                              step_no)
@@ -143,12 +150,8 @@ def make_sensor_update(geometry, data_config, cc):
   gradient in the histograms the step saw; `terms` {"rate_penalty",
   "events_per_s"}.
   """
-  g, dc = geometry, data_config
-  table = jnp.asarray(sim_histogram.log_table(g.log_eps))
-  static = dict(sensor_width=g.sensor_width, window_us=g.window_us,
-                scale=g.scale, n_bins=int(dc.n_bins), clip=RATE_CLIP)
-  clip = int(dc.clip)
-  window_s = g.window_us * 1e-6
+  table, static, window_s = _simulation(geometry, data_config)
+  clip = int(data_config.clip)
   budget, w = float(cc.max_events_per_s), float(cc.rate_weight)
 
   def objective(center, start, sim, logs, events, g_hist):
@@ -246,9 +249,7 @@ class StepHooks:
     del batch  # what the update needs was kept by `before`
     g_hist = metrics.pop(GRAD_KEY)
     cd, self._pending = self._pending, None
-    on = (step >= int(self.cc.start_step)
-          and step % int(self.cc.every) == 0)
-    if on:
+    if bool(active(self.cc, step)):
       sensor, grad, terms = self._update(
           state.sensor, cd["start"], cd["sim"], cd["logs"], cd["events"],
           g_hist, jnp.int32(step))
